@@ -218,10 +218,10 @@ class OpenSign(tfds.core.GeneratorBasedBuilder):
     self._bad = collections.Counter()
     self._bad_examples: list[str] = []
     focal = read_focal(manual_dir)
-    return {k: self._generate_examples(v, focal, k) for k, v in splits.items()}
+    return {k: self._generate_examples(v, focal, k, manual_dir) for k, v in splits.items()}
 
   def _generate_examples(self, frames: Sequence[Frame], focal_px: float = 0.0,
-                         split: str = '') -> Iterator[tuple[str, dict]]:
+                         split: str = '', root: str = '') -> Iterator[tuple[str, dict]]:
     size = self.builder_config.crop_size
     for frame in frames:
       try:
@@ -234,7 +234,10 @@ class OpenSign(tfds.core.GeneratorBasedBuilder):
       if not found:
         continue  # Both hands low or undetected: nothing to classify (ch. 3.3).
       for h in found:
-        key = f'{frame.bin_path}:{h["side"]}'
+        # TFDS orders examples by a hash of the key: relative to the data
+        # root, so the same data gives the same order wherever it lies.
+        rel = os.path.relpath(frame.bin_path, root) if root else frame.bin_path
+        key = f'{rel}:{h["side"]}'
         # Pre-encoded PNG: TFDS encodes arrays with TensorFlow, which we avoid.
         png = cv2.imencode('.png', np.ascontiguousarray(h['image'][..., ::-1]))[1].tobytes()
         yield key, {'image': png,

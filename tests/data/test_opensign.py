@@ -31,10 +31,7 @@ def _frame(stem, hand_rgb, low_left=True):
   openpose.write_frame(stem + '_keypoints.json', pose)
 
 
-@pytest.fixture(scope='module')
-def built(tmp_path_factory):
-  root = tmp_path_factory.mktemp('opensign')
-  manual = root / 'manual'
+def _write_manual(manual):
   for si, subject in enumerate(SUBJECTS):
     for li, label in enumerate(['A', 'L']):
       d = manual / subject / label
@@ -46,11 +43,34 @@ def built(tmp_path_factory):
   opensign_io.write_bin(str(bad_json) + '.bin', np.zeros((10, 10, 3), np.uint8),
                         np.ones((10, 10), np.float32))
   (manual / 's1' / 'L' / 'badjson_keypoints.json').write_text('{"people": [')
+
+
+def _build(root):
+  manual = root / 'manual'
+  _write_manual(manual)
   builder = opensign.OpenSign(config='crop64', data_dir=str(root / 'tfds'),
                               file_format='array_record')
   builder.download_and_prepare(
       download_config=tfds.download.DownloadConfig(manual_dir=str(manual)))
   return builder
+
+
+@pytest.fixture(scope='module')
+def built(tmp_path_factory):
+  return _build(tmp_path_factory.mktemp('opensign'))
+
+
+def test_same_data_elsewhere_gives_the_same_records(built, tmp_path):
+  # TFDS orders examples by a hash of their keys: keys must not contain the
+  # data root, or a demo in another directory trains on another order.
+  other = _build(tmp_path / 'elsewhere')
+  for split in ('train', 'validation', 'test'):
+    a = [dict(x) for x in built.as_data_source(split)]
+    b = [dict(x) for x in other.as_data_source(split)]
+    assert len(a) == len(b) > 0
+    for x, y in zip(a, b):
+      assert x['source'] == y['source']
+      np.testing.assert_array_equal(x['image'], y['image'])
 
 
 def test_crops_are_centred_on_the_forearm_extension(built):
