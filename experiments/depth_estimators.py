@@ -13,7 +13,7 @@ checkpoint by validation loss. With ``data.source='synthetic'`` and an empty
 ``data.dir`` the run generates its own synthetic upper-body world
 (``data.generate``) inside the run directory.
 
-Args: ``quick`` (default; CPU minutes), ``tiny`` (unit tests: small widths,
+Args: ``quick`` (default; 40 synthetic subjects, ~15 min on 2 cores), ``tiny`` (unit tests: small widths,
 2 epochs), ``full`` (the thesis-sized run: more synthetic subjects, more
 epochs).
 """
@@ -25,7 +25,11 @@ def get_config(arg=None):
   arg = arg or 'quick'
   c = depth_estimators.base_config()
   if arg == 'quick':
-    c.data.generate.subjects = 20
+    # 40 subjects: 24 to train on. With 12 (a 20-subject world) the neck
+    # estimator learns the training subjects' statures (validation loss is
+    # best after 5 of 60 epochs) and misses the 5 % goal on new ones.
+    c.data.generate.subjects = 40
+    c.data.generate.num_workers = 2
     c.data.generate.videos_per_class = 2
     c.phases.all.epochs = 60
   elif arg == 'tiny':

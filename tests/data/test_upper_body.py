@@ -100,6 +100,22 @@ def test_split_by_subject(dataset):
   assert sorted(sum(split.values(), [])) == list(range(10))
 
 
+def test_subject_heights_follow_the_stature_model():
+  subjects = [ub.subject_params(3, i) for i in range(2000)]
+  heights = {sex: np.array([s['height_m'] for s in subjects if s['sex'] == sex])
+             for sex in ('female', 'male')}
+  assert abs(len(heights['female']) / 2000 - 0.5) < 0.05
+  for sex, h in heights.items():
+    mean, sd = ub.STATURE_M[sex]
+    assert h.min() >= ub.HEIGHT_M[0] and h.max() <= ub.HEIGHT_M[1]
+    # Truncation at 1.5 / 1.95 m is > 2 SD away: it barely moves the moments.
+    assert abs(h.mean() - mean) < 0.01, sex
+    assert abs(h.std() - sd) < 0.01, sex
+  for s in subjects[:50]:
+    assert s == ub.subject_params(3, s['index'])   # a pure function of (seed, index)
+    np.testing.assert_allclose(s['bones']['trunk'] / body.bone_lengths(s['height_m']).trunk, 1.0)
+
+
 # ------------------------------------------------------------------ videos --
 
 

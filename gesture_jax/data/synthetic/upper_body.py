@@ -102,7 +102,13 @@ WIDTH, HEIGHT = 320, 240         # IsoGD resolution (ch. 4.2.1)
 FOCAL_PX = 290.0
 FRAMES = (40, 80)                # frames per video
 DISTANCE_M = (1.5, 5.0)          # camera distance (SPEC 2.1)
-HEIGHT_M = (1.5, 1.95)           # subject body height
+HEIGHT_M = (1.5, 1.95)           # subject body height, hard limits
+# Adult stature by sex, (mean, SD) in metres: typical of high-income Western
+# populations (NCD Risk Factor Collaboration 2016, eLife 5:e13410; within-sex
+# SD ~7 cm). Heights are drawn from these and redrawn outside HEIGHT_M, so the
+# mixed population has SD ~9 cm instead of the 13 cm of a uniform draw over
+# HEIGHT_M, which put as many 1.5 m as 1.72 m subjects in every split.
+STATURE_M = {'female': (1.64, 0.065), 'male': (1.77, 0.07)}
 SPLITS = ('train', 'valid', 'test')
 SPLIT_RATIO = (3, 1, 1)          # subjects per split (SPEC 2.2, 3:1:1)
 MIN_SUBJECTS = sum(SPLIT_RATIO)
@@ -432,10 +438,19 @@ def _rng(*keys: int) -> np.random.Generator:
   return np.random.default_rng(np.random.SeedSequence([int(k) for k in keys]))
 
 
+def _stature(rng: np.random.Generator, mean: float, sd: float) -> float:
+  """A normal height redrawn until it lies in HEIGHT_M (a truncated normal)."""
+  while True:
+    h = float(rng.normal(mean, sd))
+    if HEIGHT_M[0] <= h <= HEIGHT_M[1]:
+      return h
+
+
 def subject_params(seed: int, subject_index: int) -> dict:
   """Per-subject anatomy, appearance, style and room; a pure function of (seed, index).
 
-  Returns a JSON-ready dict: name, index, height_m (1.5-1.95), bones
+  Returns a JSON-ready dict: name, index, sex, height_m (``STATURE_M`` for
+  the sex, truncated to 1.5-1.95), bones
   (`body.bone_lengths` with +-5-8 % per-bone variation), dominant_hand,
   speed / amplitude style factors, wrist-position offsets, wall distance
   behind the subject, plus the appearance fields of
@@ -446,7 +461,8 @@ def subject_params(seed: int, subject_index: int) -> dict:
   if seed < 0 or subject_index < 0:
     raise ValueError(f'seed and subject_index must be non-negative, got {seed}, {subject_index}')
   rng = _rng(seed, _STREAM_SUBJECT, subject_index)
-  height = float(rng.uniform(*HEIGHT_M))
+  sex = 'female' if rng.random() < 0.5 else 'male'
+  height = _stature(rng, *STATURE_M[sex])
   scale = {'upper_arm': float(rng.uniform(0.95, 1.05)), 'forearm': float(rng.uniform(0.95, 1.05)),
            'shoulder_half_width': float(rng.uniform(0.92, 1.08)),
            'hip_half_width': float(rng.uniform(0.92, 1.08))}
@@ -460,6 +476,7 @@ def subject_params(seed: int, subject_index: int) -> dict:
   subject.update({
       'name': f'subject_{subject_index:03d}',
       'index': int(subject_index),
+      'sex': sex,
       'height_m': height,
       'bones': {k: float(v) for k, v in bones._asdict().items()},
       'hand_length_m': float(0.108 * height * rng.uniform(0.95, 1.05)),
