@@ -11,7 +11,11 @@ every coordinate and 5 % of the keypoints dropped (confidence 0):
     PA-MPJPE (mm, over the mode's keypoints, hip-centred body frame; PA =
     after a similarity Procrustes alignment), the fraction of fittable
     frames that end OK, the fraction within 1.5x the noise (RMSE <= 3 px),
-    single-frame latency (ms, after compile) and batched throughput;
+    single-frame latency (ms, after compile) and batched throughput; rows:
+    LM (default budget), LM with a 10-iteration budget, LM with 3 extra
+    starts on every frame, the same only on the frames whose first fit is
+    worse than 3 px (``restart_above_px``), all MAX_STARTS starts on those
+    frames (default and 10-iteration budget), then BFGS;
   * the same objective (a NumPy re-implementation of FK, projection and the
     ch. 5.4 normalization, checked against the JAX one) solved by
     scipy.optimize L-BFGS-B with its finite-difference gradient, from the
@@ -40,6 +44,7 @@ from gesture_jax.kinematics import body, camera, fit, fk, normalize
 from gesture_jax.pose import skeleton
 
 NOISE_PX = 2.0
+RESTART_PX = 1.5 * NOISE_PX   # adaptive multi-start: restart frames fitting worse than this
 DROP = 0.05
 LO, HI = body.JOINT_LIMITS[:, 0].astype(np.float64), body.JOINT_LIMITS[:, 1].astype(np.float64)
 
@@ -266,6 +271,8 @@ def main():
   parser.add_argument('--modes', nargs='+', default=['upper', 'lower', 'full'])
   parser.add_argument('--multi-start', type=int, default=3,
                       help='extra starts for the "lm+ms" row (0 to skip it)')
+  parser.add_argument('--fast-budget', type=int, default=10,
+                      help='LM iteration budget of the "fast" rows')
   parser.add_argument('--seed', type=int, default=0)
   args = parser.parse_args()
 
@@ -281,35 +288,42 @@ def main():
         f'noise {NOISE_PX} px, {DROP:.0%} keypoints dropped -> {fittable.mean():.1%} fittable '
         f'(neck and hip centre seen)')
 
-  header = (f'{"mode":6s} {"solver":8s} {"2D RMSE px":>11s} {"vs clean":>8s} {"MPJPE":>7s} '
+  header = (f'{"mode":6s} {"solver":13s} {"2D RMSE px":>11s} {"vs clean":>8s} {"MPJPE":>7s} '
             f'{"PA-MPJPE":>8s} {"OK":>6s} {"<=1.5sd":>7s} {"iters":>6s} {"1 frame":>9s} '
             f'{"batched":>14s}')
   print('\n' + header + '\n' + '-' * len(header))
   rows = {}
   for mode in args.modes:
-    configs = [('lm', 'lm', 0)]
+    # (row name, fit_pose_3d keyword arguments)
+    configs = [('lm', dict(solver='lm')),
+               (f'lm {args.fast_budget}it', dict(solver='lm', max_iterations=args.fast_budget))]
     if args.multi_start:
-      configs.append((f'lm+ms{args.multi_start}', 'lm', args.multi_start))
-    configs.append(('bfgs', 'bfgs', 0))
-    for name, solver, ms in configs:
-      n = args.num if solver == 'lm' else min(args.bfgs_num or args.num, args.num)
+      ms, rs = args.multi_start, fit.MAX_STARTS
+      configs += [(f'lm+ms{ms}', dict(solver='lm', multi_start=ms)),
+                  (f'lm+ms{ms}>{RESTART_PX:g}', dict(solver='lm', multi_start=ms,
+                                                    restart_above_px=RESTART_PX)),
+                  (f'lm+ms{rs}>{RESTART_PX:g}', dict(solver='lm', multi_start=rs,
+                                                    restart_above_px=RESTART_PX)),
+                  (f'lm{args.fast_budget}+ms{rs}>{RESTART_PX:g}',
+                   dict(solver='lm', multi_start=rs, restart_above_px=RESTART_PX,
+                        max_iterations=args.fast_budget))]
+    configs.append(('bfgs', dict(solver='bfgs')))
+    for name, kw in configs:
+      n = args.num if kw['solver'] == 'lm' else min(args.bfgs_num or args.num, args.num)
       x = kp[:n]
-      run = lambda x=x, solver=solver, ms=ms: fit.fit_pose_3d(x, mode=mode, solver=solver,
-                                                               multi_start=ms)
+      run = lambda x=x, kw=kw: fit.fit_pose_3d(x, mode=mode, **kw)
       _, compile_s = timed(run)
       res, batch_s = timed(run, repeats=2)
-      one = lambda solver=solver, ms=ms: fit.fit_pose_3d(kp[0], mode=mode, solver=solver,
-                                                        multi_start=ms)
-      block(one())
+      block(fit.fit_pose_3d(kp[0], mode=mode, **kw))
       lat = []
       for i in range(10):
         frame = kp[i]
         t0 = time.perf_counter()
-        block(fit.fit_pose_3d(frame, mode=mode, solver=solver, multi_start=ms))
+        block(fit.fit_pose_3d(frame, mode=mode, **kw))
         lat.append(time.perf_counter() - t0)
       m = metrics(res, x, clean[:n], gt3d[:n], mode)
       rows[(mode, name)] = (m, batch_s / n, np.median(lat))
-      print(f'{mode:6s} {name:8s} {m["rmse_med"]:5.2f}/{m["rmse_mean"]:5.2f} '
+      print(f'{mode:6s} {name:13s} {m["rmse_med"]:5.2f}/{m["rmse_mean"]:5.2f} '
             f'{m["rmse_clean_med"]:8.2f} {m["mpjpe"]:6.0f}mm {m["pa_mpjpe"]:6.0f}mm '
             f'{m["ok"]:6.1%} {m["within"]:7.1%} {m["iters"]:6.1f} {1e3 * np.median(lat):7.2f}ms '
             f'{n / batch_s:8.0f} fr/s ({1e3 * batch_s / n:.3f} ms/fr; compile {compile_s:.0f} s)')

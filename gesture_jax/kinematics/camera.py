@@ -96,9 +96,20 @@ def project(points, K, R, t):
   return uvw[..., :2] / z
 
 
-def _apply(M, v):
-  """M [..., 3, 3] times each v [..., N, 3] (broadcast sums: fuses on CPU)."""
-  return jnp.sum(M[..., None, :, :] * v[..., :, None, :], axis=-1)
+def _apply(M, v, axis=-1):
+  """M [..., 3, 3] times each 3-vector of v along `axis` (-1: v [..., N, 3];
+  -2: v [..., N, 3, P], one vector per column). Written out as three
+  multiply-adds per row: a sum over a broadcast axis becomes a reduction
+  that XLA:CPU runs several times slower for these tiny shapes."""
+  if axis == -1:
+    m = M[..., None, :, :]                                  # [..., 1, 3, 3]
+    rows = [m[..., i, 0] * v[..., 0] + m[..., i, 1] * v[..., 1] + m[..., i, 2] * v[..., 2]
+            for i in range(3)]
+    return jnp.stack(rows, axis=-1)
+  m = M[..., None, :, :, None]                              # [..., 1, 3, 3, 1]
+  rows = [m[..., i, 0, :] * v[..., 0, :] + m[..., i, 1, :] * v[..., 1, :]
+          + m[..., i, 2, :] * v[..., 2, :] for i in range(3)]
+  return jnp.stack(rows, axis=-2)
 
 
 def project_and_jacobian(points, jacobian, K, R, t):
@@ -115,7 +126,7 @@ def project_and_jacobian(points, jacobian, K, R, t):
   C = jnp.einsum('...ij,...jk->...ik', K, R)
   uvw = _apply(C, points) + jnp.einsum('...ij,...j->...i', K, t)[..., None, :]
   # d uvw = C d points, for each parameter column.
-  duvw = jnp.sum(C[..., None, :, :, None] * jacobian[..., :, None, :, :], axis=-2)
+  duvw = _apply(C, jacobian, axis=-2)
   z = jnp.maximum(uvw[..., 2:3], MIN_DEPTH_M)
   uv = uvw[..., :2] / z
   duv = (duvw[..., :2, :] - uv[..., :, None] * duvw[..., 2:3, :]) / z[..., None]

@@ -250,6 +250,101 @@ def _mv(m, v):
   return jnp.sum(m * v[..., None, :], axis=-1)
 
 
+def _mm(a, b):
+  """a @ b for [..., 3, 3] matrices as broadcast sums (elementwise work that
+  fuses with its neighbours, instead of batched dot calls under vmap)."""
+  return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+
+_TAN_PI_8 = 0.41421356237309503
+
+
+def _atan2(y, x):
+  """arctan2 to ~1e-7 rad from adds, multiplies and one division.
+
+  XLA:CPU's arctan2 / arcsin / arccos cost 17-25 ns per element (against
+  ~1 ns for a multiply) and were most of the closed-form starts' time. This
+  is the Cephes atanf polynomial on [0, tan(pi/8)] after octant reduction.
+  _atan2(0, 0) = 0; signed zeros are not told apart (the starts do not care).
+  """
+  ax, ay = jnp.abs(x), jnp.abs(y)
+  hi, lo = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
+  a = lo / jnp.where(hi > 0, hi, 1.0)                       # [0, 1]
+  big = a > _TAN_PI_8
+  z = jnp.where(big, (a - 1.0) / (a + 1.0), a)
+  z2 = z * z
+  r = ((((8.05374449538e-2 * z2 - 1.38776856032e-1) * z2 + 1.99777106478e-1) * z2
+        - 3.33329491539e-1) * z2 * z + z)
+  r = jnp.where(big, r + 0.25 * jnp.pi, r)
+  r = jnp.where(ay > ax, 0.5 * jnp.pi - r, r)
+  r = jnp.where(x < 0, jnp.pi - r, r)
+  return jnp.where(y < 0, -r, r)
+
+
+def _arcsin(v):
+  v = jnp.clip(v, -1.0, 1.0)
+  return _atan2(v, jnp.sqrt(jnp.maximum(1.0 - v * v, 0.0)))
+
+
+def _arccos(v):
+  v = jnp.clip(v, -1.0, 1.0)
+  return _atan2(jnp.sqrt(jnp.maximum(1.0 - v * v, 0.0)), v)
+
+
+def _smallest_two(values):
+  """Indices [..., 2] of the two smallest of values [..., N] (first on ties).
+
+  Two argmins: a sort of a few values per frame costs microseconds under
+  vmap on CPU, an argmin tens of nanoseconds.
+  """
+  first = jnp.argmin(values, axis=-1)
+  n = values.shape[-1]
+  masked = jnp.where(jnp.arange(n) == first[..., None], jnp.inf, values)
+  return jnp.stack([first, jnp.argmin(masked, axis=-1)], axis=-1)
+
+
+def _rank_order(values):
+  """argsort of a short vector [N] (stable) by counting: order[k] = index of
+  the k-th smallest."""
+  n = values.shape[-1]
+  i = jnp.arange(n)
+  before = (values[None, :] < values[:, None]) | ((values[None, :] == values[:, None])
+                                                  & (i[None, :] < i[:, None]))
+  rank = jnp.sum(before, axis=-1)                           # rank of each value
+  return jnp.argmax(rank[None, :] == i[:, None], axis=-1)
+
+
+def _rotate_vec(axis, c, s, v):
+  """R v for the rotation about body axis 0, 1 or 2 with cosine c and sine s
+  [...] (broadcast against v [..., 3]), without any trigonometry."""
+  shape = jnp.broadcast_shapes(c.shape, v.shape[:-1])
+  x, y, z = (jnp.broadcast_to(v[..., i], shape) for i in range(3))
+  if axis == 0:
+    out = (x, c * y - s * z, s * y + c * z)
+  elif axis == 1:
+    out = (c * x + s * z, y, -s * x + c * z)
+  else:
+    out = (c * x - s * y, s * x + c * y, z)
+  return jnp.stack(out, axis=-1)
+
+
+def _solve2(a, b):
+  """x with a x = b for [..., 2, 2] a and [..., 2] b (Cramer's rule)."""
+  det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+  det = jnp.where(jnp.abs(det) > 1e-12, det, 1e-12)
+  return jnp.stack([a[..., 1, 1] * b[..., 0] - a[..., 0, 1] * b[..., 1],
+                    a[..., 0, 0] * b[..., 1] - a[..., 1, 0] * b[..., 0]], axis=-1) / det[..., None]
+
+
+def _pixel_rays(K, pix):
+  """K^-1 pix for an upper-triangular pinhole K [..., 3, 3] and pix [..., N, 3]."""
+  fx, s, cx = K[..., 0, 0, None], K[..., 0, 1, None], K[..., 0, 2, None]
+  fy, cy = K[..., 1, 1, None], K[..., 1, 2, None]
+  y = (pix[..., 1] - cy * pix[..., 2]) / fy
+  x = (pix[..., 0] - s * y - cx * pix[..., 2]) / fx
+  return jnp.stack([x, y, pix[..., 2]], axis=-1)
+
+
 # The four limbs: (proximal, middle, distal keypoint), angle indices (the
 # legs' fourth is a placeholder), side (+1 left, -1 right), is an arm.
 _LIMB_KEYPOINTS = ((body.LSHOULDER, body.LELBOW, body.LWRIST),
@@ -332,12 +427,12 @@ def initial_guesses(obs: normalize_lib.Observation, bones: body.Bones, fallback,
   sign = jnp.where(seen[body.NOSE] & (yz[body.NOSE, 0] < neck[0]), -1.0, 1.0)
   tz = jnp.clip(jnp.stack([sign * yaw, -sign * yaw]), _LO[body.TRUNK_Z], _HI[body.TRUNK_Z])
   root = _rot(2, tz)                                                   # [2, 3, 3]
-  spine = root @ _rot(0, tx)
+  spine = _mm(root, _rot(0, tx))
 
   # Head: (hd, 0, hh) turned by Rx(X) Ry(Y) in the trunk frame. The nose's
   # depth in that frame is about hd; solve the seen (y, z) for the rest.
   seen_yz = yz[body.NOSE] - neck - b.head_depth * spine[:, 1:, 0]     # [2, 2]
-  head_yz = jnp.linalg.solve(spine[:, 1:, 1:], seen_yz[..., None])[..., 0]
+  head_yz = _solve2(spine[:, 1:, 1:], seen_yz)
   up = jnp.hypot(head_yz[:, 0], head_yz[:, 1])
   nx = jnp.arctan2(-head_yz[:, 0], head_yz[:, 1])
   ny = (jnp.arccos(jnp.clip(up / jnp.hypot(b.head_depth, b.head_height), -1.0, 1.0))
@@ -353,7 +448,7 @@ def initial_guesses(obs: normalize_lib.Observation, bones: body.Bones, fallback,
   target = normalize_lib.normalize(jax.tree.map(lambda x: x[None], obs), hip_m, trunk_m)
   # Camera rays (body frame) through the normalized keypoints.
   pix = jnp.concatenate([target, jnp.ones(target.shape[:-1] + (1,), dt)], axis=-1)
-  rays = _mv(_t(cam.R), _mv(jnp.linalg.inv(cam.K), pix))              # [2, 14, 3]
+  rays = _mv(_t(cam.R), _pixel_rays(cam.K, pix))            # [2, 14, 3]
   centre = camera_lib.camera_centre(cam)
 
   # Limbs, all at once: [tz 2, limb 4, ...].
@@ -370,22 +465,35 @@ def initial_guesses(obs: normalize_lib.Observation, bones: body.Bones, fallback,
   local = _mv(_t(parent)[:, :, None], v)                               # [2, 4, 2vd, 3]
   # Rx(side X) Ry(-Y) (0, 0, -1) = (sin Y, side cos Y sin X, -cos Y cos X):
   # Y and pi - Y.
-  y1 = jnp.arcsin(jnp.clip(local[..., 0], -1.0, 1.0))
-  x1 = jnp.arctan2(side * local[..., 1], -local[..., 2])
-  x2 = jnp.arctan2(-side * local[..., 1], local[..., 2])
+  sin_y = jnp.clip(local[..., 0], -1.0, 1.0)
+  cos_y = jnp.sqrt(jnp.maximum(1.0 - sin_y * sin_y, 0.0))
+  y1 = _atan2(sin_y, cos_y)
+  x1 = _atan2(side * local[..., 1], -local[..., 2])
+  x2 = jnp.where(x1 > 0, x1 - jnp.pi, x1 + jnp.pi)       # atan2 of (-y, -x)
   ax = jnp.stack([x1, x2], axis=-1)                                    # [2, 4, 2vd, 2sol]
   ay = jnp.stack([y1, jnp.pi - y1], axis=-1)
-  frame = (parent[:, :, None, None] @ _rot(0, side[..., None] * ax) @ _rot(1, -ay))
-  # [2, 4, 2vd, 2sol, 2wd, 3]: the forearm / shank in the upper segment's frame.
-  wl = _mv(_t(frame)[..., None, :, :], w[:, :, :, None])
+  # Their cosines and sines, from the same vectors (no trigonometry): X + pi
+  # flips both, pi - Y flips the cosine.
+  norm = jnp.sqrt(local[..., 1] ** 2 + local[..., 2] ** 2)
+  ok = norm > 1e-12
+  cos_x = jnp.where(ok, -local[..., 2] / jnp.where(ok, norm, 1.0), 1.0)
+  sin_x = jnp.where(ok, side * local[..., 1] / jnp.where(ok, norm, 1.0), 0.0)
+  cx, sx = jnp.stack([cos_x, -cos_x], -1), jnp.stack([sin_x, -sin_x], -1)
+  cy, sy = jnp.stack([cos_y, -cos_y], -1), jnp.stack([sin_y, sin_y], -1)
+  # [2, 4, 2vd, 2sol, 2wd, 3]: the forearm / shank in the upper segment's
+  # frame parent Rx(side X) Ry(-Y), i.e. Ry(Y) Rx(-side X) parent^T w.
+  pw = _mv(_t(parent)[:, :, None, None], w)[:, :, :, None]           # [2, 4, 2vd, 1, 2wd, 3]
+  sd = side[..., None, None]
+  wl = _rotate_vec(1, cy[..., None], sy[..., None],
+                   _rotate_vec(0, cx[..., None], -sd * sx[..., None], pw))
   s3 = side[..., None, None]
   # Arms: wl = Rz(Z) (0, side sin E, -cos E).  Legs: wl = (-sin K, 0, -cos K).
-  arm3 = jnp.arctan2(-s3 * wl[..., 0], s3 * wl[..., 1])
-  arm4 = jnp.arccos(jnp.clip(-wl[..., 2], -1.0, 1.0))
-  leg3 = jnp.arctan2(-wl[..., 0], -wl[..., 2])
+  # Limbs 0, 1 are the arms, 2, 3 the legs (_LIMB_KEYPOINTS).
   is_arm = jnp.asarray(_LIMB_IS_ARM)[:, None, None, None]
-  a3 = jnp.where(is_arm, arm3, leg3)
-  a4 = jnp.where(is_arm, arm4, 0.0)
+  wa, wg = wl[:, :2], wl[:, 2:]
+  a3 = jnp.concatenate([_atan2(-s3[:2] * wa[..., 0], s3[:2] * wa[..., 1]),
+                        _atan2(-wg[..., 0], -wg[..., 2])], axis=1)
+  a4 = jnp.concatenate([_arccos(-wa[..., 2]), jnp.zeros_like(wg[..., 2])], axis=1)
   shape = a3.shape                                                     # [2, 4, 2, 2, 2]
   options = jnp.stack([jnp.broadcast_to(ax[..., None], shape),
                        jnp.broadcast_to(ay[..., None], shape), a3, a4], axis=-1)
@@ -393,7 +501,7 @@ def initial_guesses(obs: normalize_lib.Observation, bones: body.Bones, fallback,
   lo, hi = jnp.asarray(_LIMB_LO)[:, None], jnp.asarray(_LIMB_HI)[:, None]
   bad = jnp.sum(jnp.maximum(lo - options, 0.0) + jnp.maximum(options - hi, 0.0), axis=-1)
   bad = bad + jnp.where(is_arm[..., 0, 0], 0.0, jnp.abs(wl[..., 1]).reshape(2, 4, 8))
-  order = jnp.argsort(bad + 1e-6 * jnp.arange(8), axis=-1)[..., :2]    # [2, 4, 2alt]
+  order = _smallest_two(bad)                                           # [2, 4, 2alt]
   picks = jnp.take_along_axis(options, order[..., None], axis=2)       # [2, 4, 2alt, 4]
 
   # Assemble [tz, alt, 19].
@@ -546,7 +654,7 @@ def _ranked_guesses(obs, bones, init, cam, mode):
     r = _residuals(m, obs, cam, bones, spec.keypoints)
     return jnp.sum(r * r)
 
-  order = jnp.argsort(jax.vmap(cost)(starts))
+  order = _rank_order(jax.vmap(cost)(starts))
   return jnp.take(guesses, order, axis=0)
 
 
@@ -685,6 +793,7 @@ def _prepare(bones, camera):
 def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *,
                 camera: camera_lib.Camera | None = None, bones: body.Bones | None = None,
                 max_iterations: int | None = None, multi_start: int = 0,
+                restart_above_px: float | None = None,
                 distance: str = 'observed') -> PoseFit:
   """Fits the body model to every frame independently (thesis ch. 5.5).
 
@@ -710,6 +819,10 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
       shank depths: the trunk-yaw and sagittal-plane local minima of
       ch. 5.7), then START_POSES; the lowest objective wins. Costs about
       `1 + multi_start` times one start. At most MAX_STARTS.
+    restart_above_px: with multi_start, try the extra starts only on the
+      frames whose single-start fit is worse than this reprojection RMSE
+      (pixels; e.g. 1.5x your keypoint noise): the others are at a good
+      minimum already, and most frames are. None: every frame gets them.
 
   Returns:
     PoseFit of NumPy arrays with leading shape [...] (host-side wrapper:
@@ -726,17 +839,43 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
   n = int(np.prod(lead, dtype=np.int64))
   if n == 0:
     return _empty(lead)
+  if restart_above_px is not None:
+    if not float(restart_above_px) >= 0.0:        # NaN too
+      raise ValueError(f'restart_above_px must be >= 0 pixels, got {restart_above_px}')
+    if not multi_start:
+      raise ValueError('restart_above_px needs multi_start > 0 (the starts to restart from)')
+  flat = keypoints.reshape((n, 25, 3))
+  m0 = _init(init, lead).reshape((n, body.NUM_ANGLES))
+  run = functools.partial(_fit_padded, guess=init is None, cam=cam, bones=bones_tree,
+                          budget=_budget(max_iterations, solver), mode=mode, solver=solver,
+                          distance=distance)
+  if restart_above_px is None:
+    out = run(flat, m0, num_starts=1 + int(multi_start))
+  else:
+    out = run(flat, m0, num_starts=1)
+    redo = np.nonzero((out.status != NOT_FITTABLE)
+                      & (out.reprojection_rmse > restart_above_px))[0]
+    if redo.size:
+      again = run(flat[redo], m0[redo], num_starts=1 + int(multi_start))
+      better = again.loss < out.loss[redo]
+      for field, a in zip(PoseFit._fields, again):
+        getattr(out, field)[redo[better]] = a[better]
+  return jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), out)
+
+
+def _fit_padded(keypoints, m0, *, num_starts, guess, cam, bones, budget, mode, solver,
+                distance) -> PoseFit:
+  """`fit_batch` on [n] frames padded to a bucket size; NumPy results [n]."""
+  n = keypoints.shape[0]
   size = _bucket(n)   # padded batch sizes: fewer recompiles
   # Host-side padding: a single frame costs one dispatch, not dozens.
   flat = np.zeros((size, 25, 3), np.float32)
-  flat[:n] = keypoints.reshape((n, 25, 3))
-  m0 = np.broadcast_to(NEUTRAL_ANGLES, (size, body.NUM_ANGLES)).copy()
-  m0[:n] = _init(init, lead).reshape((n, body.NUM_ANGLES))
-  out = fit_batch(flat, m0, np.asarray(init is None), cam, bones_tree,
-                  np.int32(_budget(max_iterations, solver)), mode=mode, solver=solver,
-                  num_starts=1 + int(multi_start), distance=distance)
-  out = jax.device_get(out)
-  return jax.tree.map(lambda a: a[:n].reshape(lead + a.shape[1:]), out)
+  flat[:n] = keypoints
+  init = np.broadcast_to(NEUTRAL_ANGLES, (size, body.NUM_ANGLES)).copy()
+  init[:n] = m0
+  out = fit_batch(flat, init, np.asarray(guess), cam, bones, np.int32(budget), mode=mode,
+                  solver=solver, num_starts=num_starts, distance=distance)
+  return jax.tree.map(lambda a: np.array(a[:n]), jax.device_get(out))
 
 
 def _budget(max_iterations, solver) -> int:

@@ -166,9 +166,13 @@ def test_bad_input_gets_a_status_not_nan():
   # Unfittable frames return the start (the neutral pose).
   np.testing.assert_allclose(np.asarray(r.angles)[bad],
                              np.broadcast_to(fit.NEUTRAL_ANGLES, (int(bad.sum()), 19)))
-  # The NaN-confidence wrist is ignored, the rest still fits exactly.
-  assert float(r.reprojection_rmse[6]) < 0.2 and float(r.reprojection_rmse[4]) < 0.2
-  assert float(r.reprojection_rmse[0]) < 0.2
+  # The NaN-confidence wrist counts as missing: the same fit as without it.
+  without = fit.fit_pose_3d(np.stack([frames[0], _with(good, lwrist=(0, 0, 0))] + [frames[0]] * 6),
+                            mode='full')
+  np.testing.assert_array_equal(r.angles[6], without.angles[1])
+  assert np.isfinite(r.reprojection_rmse[6])
+  # The rest still fits (noiseless input: to a fraction of a pixel).
+  assert float(r.reprojection_rmse[0]) < 0.2 and float(r.reprojection_rmse[4]) < 0.2
 
 
 def test_batch_shapes_and_errors():
@@ -292,3 +296,57 @@ def test_sagittal_flips_mirror_depth_only():
     np.testing.assert_allclose(seg_f[1:], seg[1:], atol=1e-6)
     np.testing.assert_allclose(seg_f[0], -seg[0], atol=1e-6)
     assert abs(seg[0]) > 0.05
+
+
+def test_fast_atan2_and_inverse_trig_match_numpy():
+  rng = np.random.default_rng(0)
+  y = np.concatenate([rng.normal(size=20000), [0.0, 1.0, -1.0, 0.0, 2.0, -3.0, 1e-30, 5.0]])
+  x = np.concatenate([rng.normal(size=20000), [1.0, 0.0, 0.0, -1.0, 2.0, -3.0, -1.0, 5.0]])
+  scale = 10.0 ** rng.uniform(-6, 6, y.shape)   # the ratio matters, not the size
+  got = np.asarray(fit._atan2(jnp.asarray(y * scale, jnp.float32), jnp.asarray(x * scale,
+                                                                              jnp.float32)))
+  want = np.arctan2(y, x)
+  # Away from the branch cut at +-pi (where float32 rounding may pick either side).
+  diff = np.abs(got - want)
+  diff = np.minimum(diff, np.abs(diff - 2 * np.pi))
+  assert diff.max() < 5e-7
+  assert float(fit._atan2(jnp.float32(0.0), jnp.float32(0.0))) == 0.0
+  v = np.linspace(-1.0, 1.0, 4001)
+  np.testing.assert_allclose(fit._arcsin(jnp.asarray(v, jnp.float32)), np.arcsin(v), atol=1e-6)
+  np.testing.assert_allclose(fit._arccos(jnp.asarray(v, jnp.float32)), np.arccos(v), atol=1e-6)
+
+
+def test_sort_free_selection_matches_argsort():
+  rng = np.random.default_rng(1)
+  for _ in range(50):
+    v = rng.integers(0, 4, 8).astype(np.float32)   # with ties
+    np.testing.assert_array_equal(fit._smallest_two(jnp.asarray(v)),
+                                  np.argsort(v, kind='stable')[:2])
+    np.testing.assert_array_equal(fit._rank_order(jnp.asarray(v)), np.argsort(v, kind='stable'))
+  v = rng.normal(size=(3, 5, 8)).astype(np.float32)
+  np.testing.assert_array_equal(fit._smallest_two(jnp.asarray(v)), np.argsort(v, -1)[..., :2])
+
+
+def test_adaptive_restarts_refit_only_the_bad_frames():
+  rng = np.random.default_rng(3)
+  kp = observe(random_poses(24, seed=9))
+  kp[..., :2] += rng.normal(0, 2.0, kp[..., :2].shape).astype(np.float32)
+  single = fit.fit_pose_3d(kp, mode='upper')
+  multi = fit.fit_pose_3d(kp, mode='upper', multi_start=3)
+  never = fit.fit_pose_3d(kp, mode='upper', multi_start=3, restart_above_px=np.inf)
+  for a, b in zip(never, single):
+    np.testing.assert_array_equal(a, b)
+  threshold = float(np.median(single.reprojection_rmse))
+  some = fit.fit_pose_3d(kp, mode='upper', multi_start=3, restart_above_px=threshold)
+  good = single.reprojection_rmse <= threshold
+  assert 0 < good.sum() < len(kp)
+  np.testing.assert_array_equal(some.angles[good], single.angles[good])   # untouched
+  # The rest: never worse than one start, as good as all starts (float slack:
+  # a smaller batch compiles to another program).
+  assert np.all(some.loss <= single.loss * (1 + 1e-4) + 1e-12)
+  np.testing.assert_allclose(some.loss[~good], np.minimum(single.loss, multi.loss)[~good],
+                             rtol=1e-3, atol=1e-10)
+  with pytest.raises(ValueError, match='multi_start'):
+    fit.fit_pose_3d(kp, restart_above_px=3.0)
+  with pytest.raises(ValueError, match='restart_above_px'):
+    fit.fit_pose_3d(kp, multi_start=1, restart_above_px=float('nan'))
