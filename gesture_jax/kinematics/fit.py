@@ -260,7 +260,7 @@ _TAN_PI_8 = 0.41421356237309503
 
 
 def _atan2(y, x):
-  """arctan2 to ~1e-7 rad from adds, multiplies and one division.
+  """arctan2 to within 5e-7 rad from adds, multiplies and one division.
 
   XLA:CPU's arctan2 / arcsin / arccos cost 17-25 ns per element (against
   ~1 ns for a multiply) and were most of the closed-form starts' time. This
@@ -279,11 +279,6 @@ def _atan2(y, x):
   r = jnp.where(ay > ax, 0.5 * jnp.pi - r, r)
   r = jnp.where(x < 0, jnp.pi - r, r)
   return jnp.where(y < 0, -r, r)
-
-
-def _arcsin(v):
-  v = jnp.clip(v, -1.0, 1.0)
-  return _atan2(v, jnp.sqrt(jnp.maximum(1.0 - v * v, 0.0)))
 
 
 def _arccos(v):

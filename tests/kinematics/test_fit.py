@@ -298,7 +298,7 @@ def test_sagittal_flips_mirror_depth_only():
     assert abs(seg[0]) > 0.05
 
 
-def test_fast_atan2_and_inverse_trig_match_numpy():
+def test_fast_atan2_and_arccos_match_numpy():
   rng = np.random.default_rng(0)
   y = np.concatenate([rng.normal(size=20000), [0.0, 1.0, -1.0, 0.0, 2.0, -3.0, 1e-30, 5.0]])
   x = np.concatenate([rng.normal(size=20000), [1.0, 0.0, 0.0, -1.0, 2.0, -3.0, -1.0, 5.0]])
@@ -312,7 +312,6 @@ def test_fast_atan2_and_inverse_trig_match_numpy():
   assert diff.max() < 5e-7
   assert float(fit._atan2(jnp.float32(0.0), jnp.float32(0.0))) == 0.0
   v = np.linspace(-1.0, 1.0, 4001)
-  np.testing.assert_allclose(fit._arcsin(jnp.asarray(v, jnp.float32)), np.arcsin(v), atol=1e-6)
   np.testing.assert_allclose(fit._arccos(jnp.asarray(v, jnp.float32)), np.arccos(v), atol=1e-6)
 
 
