@@ -220,8 +220,8 @@ class OpenSign(tfds.core.GeneratorBasedBuilder):
     focal = read_focal(manual_dir)
     return {k: self._generate_examples(v, focal, k, manual_dir) for k, v in splits.items()}
 
-  def _generate_examples(self, frames: Sequence[Frame], focal_px: float = 0.0,
-                         split: str = '', root: str = '') -> Iterator[tuple[str, dict]]:
+  def _generate_examples(self, frames: Sequence[Frame], focal_px: float, split: str,
+                         root: str) -> Iterator[tuple[str, dict]]:
     size = self.builder_config.crop_size
     for frame in frames:
       try:
@@ -236,8 +236,7 @@ class OpenSign(tfds.core.GeneratorBasedBuilder):
       for h in found:
         # TFDS orders examples by a hash of the key: relative to the data
         # root, so the same data gives the same order wherever it lies.
-        rel = os.path.relpath(frame.bin_path, root) if root else frame.bin_path
-        key = f'{rel}:{h["side"]}'
+        key = f'{os.path.relpath(frame.bin_path, root)}:{h["side"]}'
         # Pre-encoded PNG: TFDS encodes arrays with TensorFlow, which we avoid.
         png = cv2.imencode('.png', np.ascontiguousarray(h['image'][..., ::-1]))[1].tobytes()
         yield key, {'image': png,
