@@ -12,10 +12,11 @@ every coordinate and 5 % of the keypoints dropped (confidence 0):
     after a similarity Procrustes alignment), the fraction of fittable
     frames that end OK, the fraction within 1.5x the noise (RMSE <= 3 px),
     single-frame latency (ms, after compile) and batched throughput; rows:
-    LM (default budget), LM with a 10-iteration budget, LM with 3 extra
-    starts on every frame, the same only on the frames whose first fit is
-    worse than 3 px (``restart_above_px``), all MAX_STARTS starts on those
-    frames (default and 10-iteration budget), then BFGS;
+    LM (default budget of 20 iterations), LM with 10 and 5 iterations, LM
+    refitting the frames whose first fit is worse than 3 px from their
+    limb alternatives (``restart_above_px``; default and 5-iteration
+    budget), LM with 3 extra starts on every frame, the 5-iteration restart
+    with 3 extra starts, then BFGS;
   * the same objective (a NumPy re-implementation of FK, projection and the
     ch. 5.4 normalization, checked against the JAX one) solved by
     scipy.optimize L-BFGS-B with its finite-difference gradient, from the
@@ -46,6 +47,7 @@ from gesture_jax.pose import skeleton
 NOISE_PX = 2.0
 RESTART_PX = 1.5 * NOISE_PX   # adaptive multi-start: restart frames fitting worse than this
 DROP = 0.05
+GOAL_BATCHED_MS, GOAL_SINGLE_MS, GOAL_WITHIN = 0.1, 2.0, 0.95
 LO, HI = body.JOINT_LIMITS[:, 0].astype(np.float64), body.JOINT_LIMITS[:, 1].astype(np.float64)
 
 
@@ -271,7 +273,7 @@ def main():
   parser.add_argument('--modes', nargs='+', default=['upper', 'lower', 'full'])
   parser.add_argument('--multi-start', type=int, default=3,
                       help='extra starts for the "lm+ms" row (0 to skip it)')
-  parser.add_argument('--fast-budget', type=int, default=10,
+  parser.add_argument('--fast-budget', type=int, default=5,
                       help='LM iteration budget of the "fast" rows')
   parser.add_argument('--seed', type=int, default=0)
   args = parser.parse_args()
@@ -295,18 +297,16 @@ def main():
   rows = {}
   for mode in args.modes:
     # (row name, fit_pose_3d keyword arguments)
+    fb, ms, rp = args.fast_budget, args.multi_start, RESTART_PX
     configs = [('lm', dict(solver='lm')),
-               (f'lm {args.fast_budget}it', dict(solver='lm', max_iterations=args.fast_budget))]
-    if args.multi_start:
-      ms, rs = args.multi_start, fit.MAX_STARTS
+               ('lm 10it', dict(solver='lm', max_iterations=10)),
+               (f'lm {fb}it', dict(solver='lm', max_iterations=fb)),
+               (f'lm>{rp:g}', dict(solver='lm', restart_above_px=rp)),
+               (f'lm{fb}>{rp:g}', dict(solver='lm', max_iterations=fb, restart_above_px=rp))]
+    if ms:
       configs += [(f'lm+ms{ms}', dict(solver='lm', multi_start=ms)),
-                  (f'lm+ms{ms}>{RESTART_PX:g}', dict(solver='lm', multi_start=ms,
-                                                    restart_above_px=RESTART_PX)),
-                  (f'lm+ms{rs}>{RESTART_PX:g}', dict(solver='lm', multi_start=rs,
-                                                    restart_above_px=RESTART_PX)),
-                  (f'lm{args.fast_budget}+ms{rs}>{RESTART_PX:g}',
-                   dict(solver='lm', multi_start=rs, restart_above_px=RESTART_PX,
-                        max_iterations=args.fast_budget))]
+                  (f'lm{fb}+ms{ms}>{rp:g}', dict(solver='lm', max_iterations=fb, multi_start=ms,
+                                                 restart_above_px=rp))]
     configs.append(('bfgs', dict(solver='bfgs')))
     for name, kw in configs:
       n = args.num if kw['solver'] == 'lm' else min(args.bfgs_num or args.num, args.num)
@@ -331,6 +331,13 @@ def main():
         '(noise alone: 2.00); "vs clean": against the noiseless projection. MPJPE / PA-MPJPE: '
         'medians. OK: status OK. <=1.5sd: RMSE <= 3 px. 1 frame: median latency of one-frame '
         'calls after compile.')
+  print(f'\nGoals (issue 3): batched <= {GOAL_BATCHED_MS} ms/frame with >= {GOAL_WITHIN:.0%} of '
+        f'fittable frames within 1.5x the noise, and single-frame <= {GOAL_SINGLE_MS} ms:')
+  for mode in args.modes:
+    met = [name for (md, name), (m, per_frame, lat) in rows.items()
+           if md == mode and per_frame * 1e3 <= GOAL_BATCHED_MS and m['within'] >= GOAL_WITHIN
+           and lat * 1e3 <= GOAL_SINGLE_MS]
+    print(f'  {mode:6s} rows meeting all three: {", ".join(met) if met else "none"}')
 
   # ----------------------------------------------------- SciPy baseline --
   print(f'\nSciPy L-BFGS-B (NumPy float64 objective, finite-difference gradient, Table 5.1 '

@@ -32,12 +32,20 @@ Starts. Without `init`, each frame starts from a closed-form guess
 ch. 5.7 notes that "a pose-initialization step may be required to initiate
 convergence". `multi_start` adds the guess's alternatives (the trunk turned
 the other way, the other limb depths: the sagittal-plane minima of ch. 5.7)
-and fixed START_POSES; the lowest objective wins.
+and fixed START_POSES; the lowest objective wins. `restart_above_px` fits
+the frames that came out badly again, from their fitted trunk with every
+limb re-solved on both depth branches (`limb_alternatives`): with a short
+budget (e.g. `max_iterations=5, restart_above_px=1.5 * noise`) this is both
+the fastest and the most reliable setting measured
+(benchmarks/pose3d_fit.py).
 
-Joint limits hold exactly in every result: the solvers work on u with
-m = mid + half * sin(u) (the bounded-parameter transform of MINUIT, James &
-Roos 1975), which maps every u onto [lo, hi] and reaches the limits at finite
-u; the result is clipped to Table 5.1 at the end against rounding.
+Joint limits hold exactly in every result: LM works on the angles inside
+their Table 5.1 box (projected Newton steps, `solvers.levenberg_marquardt`);
+BFGS, which has no bounds, on u with m = mid + half * sin(u) (the
+bounded-parameter transform of MINUIT, James & Roos 1975), which maps every
+u onto [lo, hi] and reaches the limits at finite u (measured: the box needs
+fewer LM iterations, as the sine's gradient vanishes near the limits). The
+result is clipped to Table 5.1 at the end against rounding.
 
 Status per frame (int32): OK (0); NOT_FITTABLE (1): neck or hip centre
 missing (see `normalize`): the angles are the start (`init`, or the last
@@ -391,11 +399,11 @@ def initial_guesses(obs: normalize_lib.Observation, bones: body.Bones, fallback,
   Inverting the FK of `fk` joint by joint gives each limb 8 solutions (two
   middle points x two Euler solutions x two end points), ranked by how far
   they break the joint limits (legs: also how far the shank leaves the
-  knee's plane).
+  knee's plane); see `_limb_solutions`.
   0: the best guess (trunk yaw sign from the nose, each limb's best);
   1: the trunk turned the other way; 2 and 3: 0 and 1 with each limb's
-  second-best solution (typically the other depth: the sagittal-plane
-  alternatives of ch. 5.7).
+  best solution of another depth (the sagittal-plane alternatives of
+  ch. 5.7).
   Keypoints that are missing leave the corresponding angles at `fallback`.
 
   Args:
@@ -421,8 +429,7 @@ def initial_guesses(obs: normalize_lib.Observation, bones: body.Bones, fallback,
   yaw = jnp.arccos(jnp.clip(ratio, 0.0, 1.0))
   sign = jnp.where(seen[body.NOSE] & (yz[body.NOSE, 0] < neck[0]), -1.0, 1.0)
   tz = jnp.clip(jnp.stack([sign * yaw, -sign * yaw]), _LO[body.TRUNK_Z], _HI[body.TRUNK_Z])
-  root = _rot(2, tz)                                                   # [2, 3, 3]
-  spine = _mm(root, _rot(0, tx))
+  spine = _mm(_rot(2, tz), _rot(0, tx))                               # [2, 3, 3]
 
   # Head: (hd, 0, hh) turned by Rx(X) Ry(Y) in the trunk frame. The nose's
   # depth in that frame is about hd; solve the seen (y, z) for the rest.
@@ -432,32 +439,60 @@ def initial_guesses(obs: normalize_lib.Observation, bones: body.Bones, fallback,
   nx = jnp.arctan2(-head_yz[:, 0], head_yz[:, 1])
   ny = (jnp.arccos(jnp.clip(up / jnp.hypot(b.head_depth, b.head_height), -1.0, 1.0))
         - jnp.arctan2(b.head_depth, b.head_height))
+  nx = jnp.where(seen[body.NOSE], nx, fallback[body.NECK_X])
+  ny = jnp.where(seen[body.NOSE], ny, fallback[body.NECK_Y])
 
+  trunk_pose = _with_free(fallback, body.TRUNK_ANGLES + body.NECK_ANGLES,
+                          jnp.stack([jnp.broadcast_to(tx, (2,)), jnp.zeros((2,), dt), tz,
+                                     nx, ny], axis=-1))                 # [2, 19]
+  picks = _limb_solutions(obs, bones, trunk_pose, cam)                # [2, 4, 2alt, 4]
+  # [tz, alt, 19]: every limb's best (alt 0) or every limb's other depth (1).
+  m = _with_limbs(trunk_pose[:, None], jnp.swapaxes(picks, 1, 2), seen)
+  return clip_to_limits(jnp.stack([m[0, 0], m[1, 0], m[0, 1], m[1, 1]]))
+
+
+def _limb_solutions(obs, bones, trunk_pose, cam):
+  """[T, 4 limbs, 2, 4 angles]: each limb's two best closed-form solutions.
+
+  For trunk poses [T, 19] (their trunk angles place the shoulders and hips;
+  the other angles do not matter). Each elbow / knee lies where its camera
+  ray meets the sphere of the upper segment's length around the shoulder /
+  hip, each wrist / ankle where its ray meets the sphere around that point:
+  four geometries (near / far middle point x near / far end point), each
+  with two Euler solutions of the upper segment. A geometry scores by its
+  better Euler solution's break of the joint limits (legs: plus how far the
+  shank leaves the knee's plane); returned are the best geometry's angles
+  and the second best's (a real depth alternative, not the same limb
+  written with other angles). Legs' fourth angle is 0.
+  """
+  b = bones
+  dt = trunk_pose.dtype
+  t = trunk_pose.shape[0]
+  root = _rot(2, trunk_pose[:, body.TRUNK_Z])                          # [T, 3, 3]
+  spine = _mm(_mm(root, _rot(0, trunk_pose[:, body.TRUNK_X])),
+              _rot(1, trunk_pose[:, body.TRUNK_Y]))
   # The trunk's model projection, and the observation normalized onto it.
-  trunk_pose = jnp.broadcast_to(fallback, (2, body.NUM_ANGLES))
-  trunk_pose = _with_free(trunk_pose, body.TRUNK_ANGLES,
-                          jnp.stack([jnp.broadcast_to(tx, (2,)), jnp.zeros((2,), dt), tz], -1))
-  joints = fk.forward_kinematics(trunk_pose, bones)                    # [2, 14, 3]
+  joints = fk.forward_kinematics(trunk_pose, bones)                    # [T, 14, 3]
   model2d = camera_lib.project(joints, cam.K, cam.R, cam.t)
   hip_m, trunk_m = normalize_lib.model_frame(model2d)
   target = normalize_lib.normalize(jax.tree.map(lambda x: x[None], obs), hip_m, trunk_m)
   # Camera rays (body frame) through the normalized keypoints.
   pix = jnp.concatenate([target, jnp.ones(target.shape[:-1] + (1,), dt)], axis=-1)
-  rays = _mv(_t(cam.R), _pixel_rays(cam.K, pix))            # [2, 14, 3]
+  rays = _mv(_t(cam.R), _pixel_rays(cam.K, pix))            # [T, 14, 3]
   centre = camera_lib.camera_centre(cam)
 
-  # Limbs, all at once: [tz 2, limb 4, ...].
+  # Limbs, all at once: [T, limb 4, ...].
   kps = np.array(_LIMB_KEYPOINTS)
   upper_len = jnp.stack([b.upper_arm, b.upper_arm, b.thigh, b.thigh]).astype(dt)
   lower_len = jnp.stack([b.forearm, b.forearm, b.shank, b.shank]).astype(dt)
-  p0 = joints[:, kps[:, 0]]                                            # [2, 4, 3]
-  p1 = _sphere_points(p0, centre, rays[:, kps[:, 1]], upper_len)       # [2, 4, 2, 3]
+  p0 = joints[:, kps[:, 0]]                                            # [T, 4, 3]
+  p1 = _sphere_points(p0, centre, rays[:, kps[:, 1]], upper_len)       # [T, 4, 2, 3]
   p2 = _sphere_points(p1, centre, rays[:, kps[:, 2]][:, :, None], lower_len[:, None])
-  v = _unit(p1 - p0[:, :, None])                                       # [2, 4, 2vd, 3]
-  w = _unit(p2 - p1[..., None, :])                                     # [2, 4, 2vd, 2wd, 3]
-  parent = jnp.stack([spine, spine, root, root], axis=1)               # [2, 4, 3, 3]
+  v = _unit(p1 - p0[:, :, None])                                       # [T, 4, 2vd, 3]
+  w = _unit(p2 - p1[..., None, :])                                     # [T, 4, 2vd, 2wd, 3]
+  parent = jnp.stack([spine, spine, root, root], axis=1)               # [T, 4, 3, 3]
   side = jnp.asarray(_LIMB_SIDE, dt)[:, None]                          # [4, 1]
-  local = _mv(_t(parent)[:, :, None], v)                               # [2, 4, 2vd, 3]
+  local = _mv(_t(parent)[:, :, None], v)                               # [T, 4, 2vd, 3]
   # Rx(side X) Ry(-Y) (0, 0, -1) = (sin Y, side cos Y sin X, -cos Y cos X):
   # Y and pi - Y.
   sin_y = jnp.clip(local[..., 0], -1.0, 1.0)
@@ -465,7 +500,7 @@ def initial_guesses(obs: normalize_lib.Observation, bones: body.Bones, fallback,
   y1 = _atan2(sin_y, cos_y)
   x1 = _atan2(side * local[..., 1], -local[..., 2])
   x2 = jnp.where(x1 > 0, x1 - jnp.pi, x1 + jnp.pi)       # atan2 of (-y, -x)
-  ax = jnp.stack([x1, x2], axis=-1)                                    # [2, 4, 2vd, 2sol]
+  ax = jnp.stack([x1, x2], axis=-1)                                    # [T, 4, 2vd, 2sol]
   ay = jnp.stack([y1, jnp.pi - y1], axis=-1)
   # Their cosines and sines, from the same vectors (no trigonometry): X + pi
   # flips both, pi - Y flips the cosine.
@@ -475,9 +510,9 @@ def initial_guesses(obs: normalize_lib.Observation, bones: body.Bones, fallback,
   sin_x = jnp.where(ok, side * local[..., 1] / jnp.where(ok, norm, 1.0), 0.0)
   cx, sx = jnp.stack([cos_x, -cos_x], -1), jnp.stack([sin_x, -sin_x], -1)
   cy, sy = jnp.stack([cos_y, -cos_y], -1), jnp.stack([sin_y, sin_y], -1)
-  # [2, 4, 2vd, 2sol, 2wd, 3]: the forearm / shank in the upper segment's
+  # [T, 4, 2vd, 2sol, 2wd, 3]: the forearm / shank in the upper segment's
   # frame parent Rx(side X) Ry(-Y), i.e. Ry(Y) Rx(-side X) parent^T w.
-  pw = _mv(_t(parent)[:, :, None, None], w)[:, :, :, None]           # [2, 4, 2vd, 1, 2wd, 3]
+  pw = _mv(_t(parent)[:, :, None, None], w)[:, :, :, None]           # [T, 4, 2vd, 1, 2wd, 3]
   sd = side[..., None, None]
   wl = _rotate_vec(1, cy[..., None], sy[..., None],
                    _rotate_vec(0, cx[..., None], -sd * sx[..., None], pw))
@@ -489,35 +524,68 @@ def initial_guesses(obs: normalize_lib.Observation, bones: body.Bones, fallback,
   a3 = jnp.concatenate([_atan2(-s3[:2] * wa[..., 0], s3[:2] * wa[..., 1]),
                         _atan2(-wg[..., 0], -wg[..., 2])], axis=1)
   a4 = jnp.concatenate([_arccos(-wa[..., 2]), jnp.zeros_like(wg[..., 2])], axis=1)
-  shape = a3.shape                                                     # [2, 4, 2, 2, 2]
+  shape = a3.shape                                                     # [T, 4, 2, 2, 2]
   options = jnp.stack([jnp.broadcast_to(ax[..., None], shape),
                        jnp.broadcast_to(ay[..., None], shape), a3, a4], axis=-1)
-  options = options.reshape(2, 4, 8, 4)
+  options = options.reshape(t, 4, 8, 4)
   lo, hi = jnp.asarray(_LIMB_LO)[:, None], jnp.asarray(_LIMB_HI)[:, None]
   bad = jnp.sum(jnp.maximum(lo - options, 0.0) + jnp.maximum(options - hi, 0.0), axis=-1)
-  bad = bad + jnp.where(is_arm[..., 0, 0], 0.0, jnp.abs(wl[..., 1]).reshape(2, 4, 8))
-  order = _smallest_two(bad)                                           # [2, 4, 2alt]
-  picks = jnp.take_along_axis(options, order[..., None], axis=2)       # [2, 4, 2alt, 4]
+  bad = bad + jnp.where(is_arm[..., 0, 0], 0.0, jnp.abs(wl[..., 1]).reshape(t, 4, 8))
+  # Per geometry (middle depth vd, end depth wd) its better Euler solution.
+  bad = bad.reshape(t, 4, 2, 2, 2)                                     # [T, 4, vd, sol, wd]
+  second = bad[:, :, :, 1] < bad[:, :, :, 0]                           # [T, 4, 2vd, 2wd]
+  options = options.reshape(t, 4, 2, 2, 2, 4)
+  options = jnp.where(second[..., None], options[:, :, :, 1], options[:, :, :, 0])
+  options = options.reshape(t, 4, 4, 4)
+  bad = jnp.minimum(bad[:, :, :, 0], bad[:, :, :, 1]).reshape(t, 4, 4)
+  order = _smallest_two(bad)                                           # [T, 4, 2alt]
+  return jnp.take_along_axis(options, order[..., None], axis=2)        # [T, 4, 2alt, 4]
 
-  # Assemble [tz, alt, 19].
-  m = jnp.broadcast_to(fallback, (2, 2, body.NUM_ANGLES))
-  cols = {body.TRUNK_X: jnp.broadcast_to(tx, (2, 2)), body.TRUNK_Y: jnp.zeros((2, 2), dt),
-          body.TRUNK_Z: jnp.broadcast_to(tz[:, None], (2, 2)),
-          body.NECK_X: jnp.where(seen[body.NOSE], nx, fallback[body.NECK_X])[:, None]
-          + jnp.zeros((2, 2), dt),
-          body.NECK_Y: jnp.where(seen[body.NOSE], ny, fallback[body.NECK_Y])[:, None]
-          + jnp.zeros((2, 2), dt)}
+
+def _with_limbs(pose, limbs, seen):
+  """pose [..., 19] with each limb's angles from limbs [..., 4, 4] (order
+  _LIMB_ANGLES) where its keypoints are seen (the shoulder / hip comes from
+  the model: only the elbow / knee and wrist / ankle need to be)."""
+  shape = jnp.broadcast_shapes(pose.shape[:-1], limbs.shape[:-2])
+  pose = jnp.broadcast_to(pose, shape + pose.shape[-1:])
+  cols = {}
   for limb, (_, k1, k2) in enumerate(_LIMB_KEYPOINTS):
-    # The shoulder / hip comes from the model: only the elbow / knee and
-    # wrist / ankle need to be seen.
     has_mid = seen[k1]
     has_end = has_mid & seen[k2]
     for n, i in enumerate(_LIMB_ANGLES[limb]):
       if i is not None:
-        cols[i] = jnp.where(has_mid if n < 2 else has_end, picks[:, limb, :, n], fallback[i])
-  m = jnp.stack([cols.get(k, m[..., k]) for k in range(body.NUM_ANGLES)], axis=-1)
-  order = jnp.stack([m[0, 0], m[1, 0], m[0, 1], m[1, 1]])
-  return clip_to_limits(order)
+        cols[i] = jnp.where(has_mid if n < 2 else has_end, limbs[..., limb, n], pose[..., i])
+  return jnp.stack([cols[k] if k in cols else pose[..., k] for k in range(body.NUM_ANGLES)],
+                   axis=-1)
+
+
+# Which solution (0 best, 1 other depth) each limb (_LIMB_KEYPOINTS order)
+# takes in `limb_alternatives`: all best, the left limbs' other depth, the
+# right limbs', both.
+_ALTERNATIVES = np.array([[0, 0, 0, 0], [1, 0, 1, 0], [0, 1, 0, 1], [1, 1, 1, 1]])
+NUM_ALTERNATIVES = len(_ALTERNATIVES)
+
+
+def limb_alternatives(obs: normalize_lib.Observation, bones: body.Bones, angles,
+                      cam: camera_lib.Camera):
+  """[4, 19] restarts for one frame's fit: its limbs re-solved in closed form.
+
+  A fit in a wrong local minimum usually has a limb on the wrong depth
+  branch, bent to make up for a trunk that the first guess got slightly
+  wrong (the first guess assumes no forward bend). With the fitted trunk
+  the closed-form limb solutions are far more accurate. 0: `angles` with
+  every limb's best solution; 1: the left arm and leg on their other depth;
+  2: the right ones; 3: both.
+
+  Args:
+    obs: Observation of one frame.
+    bones: bone lengths.
+    angles: [19] the frame's fit (its trunk and neck are kept).
+    cam: the frame's virtual camera.
+  """
+  picks = _limb_solutions(obs, bones, angles[None], cam)[0]           # [4, 2alt, 4]
+  chosen = picks[np.arange(4)[None, :], _ALTERNATIVES]                # [4 alternatives, 4, 4]
+  return clip_to_limits(_with_limbs(angles, chosen, obs.weight > 0))
 
 
 # ------------------------------------------------------------- objective --
@@ -590,31 +658,36 @@ def _solve(obs, init, starts, prior, smooth, cam, bones, *, mode, solver, max_it
   half = 0.5 * (_HI[free] - _LO[free])
   prior_free = _take(prior, free_t, -1)
 
+  # LM works on the angles within their box (projected Newton steps); BFGS,
+  # which has no bounds, on the sine transform (module docstring).
+  box = solver == 'lm'
+
   def angles_of(u):
-    return _with_free(init, free_t, mid + half * jnp.sin(u))
+    return _with_free(init, free_t, u if box else mid + half * jnp.sin(u))
 
   def residual(u):
     angles = angles_of(u)
     r = _residuals(angles, obs, cam, bones, spec.keypoints)
     if smooth is None:
       return r
-    return jnp.concatenate([r, (smooth / cam.focal) * (mid + half * jnp.sin(u) - prior_free)])
+    return jnp.concatenate([r, (smooth / cam.focal) * (_take(angles, free_t, -1) - prior_free)])
 
   def value_and_jacobian(u):
     angles = angles_of(u)
     r, jac = _residuals_and_jacobian(angles, obs, cam, bones, spec.keypoints, free_t)
-    dm_du = half * jnp.cos(u)
+    dm_du = jnp.ones_like(u) if box else half * jnp.cos(u)
     jac = jac * dm_du
     if smooth is None:
       return r, jac
     k = smooth / cam.focal
-    return (jnp.concatenate([r, k * (mid + half * jnp.sin(u) - prior_free)]),
+    return (jnp.concatenate([r, k * (_take(angles, free_t, -1) - prior_free)]),
             jnp.concatenate([jac, jnp.diag(k * dm_du)], axis=0))
 
-  u0 = to_unbounded(starts, free)                  # [S, P]
+  u0 = _take(starts, free_t, -1) if box else to_unbounded(starts, free)   # [S, P]
   atol = _exact_fit_cost(2 * len(spec.keypoints), cam.focal)
   if solver == 'lm':
-    run = functools.partial(solvers.levenberg_marquardt, residual,
+    bounds = dict(lower=_LO[free], upper=_HI[free]) if box else {}
+    run = functools.partial(solvers.levenberg_marquardt, residual, **bounds,
                             max_iterations=max_iterations, atol=atol, ftol=LM_FTOL,
                             value_and_jacobian=value_and_jacobian)
     tau = jnp.full(u0.shape[:1], LM_INITIAL_DAMPING, u0.dtype)
@@ -690,21 +763,23 @@ def _frame_cameras(cam, obs, bones, distance):
                            jnp.broadcast_to(cam.t, lead + (3,)))
 
 
-@functools.partial(jax.jit, static_argnames=('mode', 'solver', 'num_starts', 'distance'))
-def fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solver, num_starts,
-              distance):
+def _fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solver, num_starts,
+               distance, refit=False):
   """The jitted core of `fit_pose_3d`: pure, for use inside other JAX code.
 
   Args:
     keypoints: [B, 25, 3] BODY_25 keypoints.
     init: [B, 19] start angles (within the limits) and values of the angles
-      the mode does not fit.
+      the mode does not fit; with `refit`, each frame's earlier fit.
     guess: [] bool: start from the closed-form guess instead of `init`.
     cam: the virtual camera (`camera.Camera`).
     bones: `body.Bones` of arrays.
     max_iterations: [] int, per start (traced: no recompile per budget).
     mode, solver, distance: as in `fit_pose_3d` (static).
     num_starts: 1 + multi_start (static).
+    refit: (static) fit again from the `limb_alternatives` of `init`
+      (NUM_ALTERNATIVES starts) and then `num_starts - 1` of the closed-form
+      guesses and START_POSES; `guess` is not used.
 
   Returns:
     PoseFit of [B] arrays. The starts of a frame are its `init` (guess
@@ -713,16 +788,22 @@ def fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solve
   """
   obs = normalize_lib.observe(keypoints)
   cams = _frame_cameras(cam, obs, bones, distance)
+  fixed = jnp.asarray(START_POSES, init.dtype)
 
   def one(args):
     o, m0, c = args
-    guesses = _ranked_guesses(o, bones, m0, c, mode)
-    # `guess` is traced (one compiled program with and without `init`).
-    first = jnp.where(guess, guesses[0], m0)
-    fixed = jnp.asarray(START_POSES, m0.dtype)
-    pool = jnp.where(guess, jnp.concatenate([guesses[1:], fixed], axis=0),
-                     jnp.concatenate([guesses, fixed[:-1]], axis=0))    # [MAX_STARTS, 19]
-    starts = jnp.concatenate([first[None], pool[:num_starts - 1]], axis=0)
+    if refit:
+      starts = limb_alternatives(o, bones, m0, c)
+      if num_starts > 1:
+        pool = jnp.concatenate([_ranked_guesses(o, bones, m0, c, mode), fixed], axis=0)
+        starts = jnp.concatenate([starts, pool[:num_starts - 1]], axis=0)
+    else:
+      guesses = _ranked_guesses(o, bones, m0, c, mode)
+      # `guess` is traced (one compiled program with and without `init`).
+      first = jnp.where(guess, guesses[0], m0)
+      pool = jnp.where(guess, jnp.concatenate([guesses[1:], fixed], axis=0),
+                       jnp.concatenate([guesses, fixed[:-1]], axis=0))    # [MAX_STARTS, 19]
+      starts = jnp.concatenate([first[None], pool[:num_starts - 1]], axis=0)
     angles, cost, its, conv = _solve(o, m0, starts, m0, None, c, bones, mode=mode,
                                      solver=solver, max_iterations=max_iterations)
     return jnp.where(o.fittable, angles, m0), cost, its, conv
@@ -732,6 +813,31 @@ def fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solve
   else:
     angles, cost, its, conv = jax.lax.map(one, (obs, init, cams))
   return _finish(angles, cost, its, conv, obs, cams, bones, mode)
+
+
+_STATIC = ('mode', 'solver', 'num_starts', 'distance', 'refit')
+fit_batch = jax.jit(_fit_batch, static_argnames=_STATIC)
+
+
+# XLA:CPU hands small reductions to YNNPACK, which costs microseconds per
+# call on these [frames, few] shapes (~10 us per frame of the closed-form
+# starts, measured): `fit_pose_3d` compiles without that (an option of its
+# own compilation, not a global flag), where this jaxlib knows the option.
+_CPU_OPTIONS = {'xla_cpu_experimental_ynn_fusion_type': 'LIBRARY_FUSION_TYPE_DOT'}
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled_fit_batch():
+  """`fit_batch` jitted with _CPU_OPTIONS on CPU (plain `fit_batch` elsewhere,
+  or where the option is unknown)."""
+  if jax.default_backend() != 'cpu':
+    return fit_batch
+  try:
+    jax.jit(lambda x: jnp.sum(x, -1), compiler_options=_CPU_OPTIONS).lower(
+        jnp.zeros((2, 2))).compile()
+  except Exception:  # noqa: BLE001  (an unknown option: any XLA error type)
+    return fit_batch
+  return jax.jit(_fit_batch, static_argnames=_STATIC, compiler_options=_CPU_OPTIONS)
 
 
 DISTANCES = ('observed', 'fixed')
@@ -813,11 +919,15 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
       closed-form guesses (trunk turned the other way, the other forearm /
       shank depths: the trunk-yaw and sagittal-plane local minima of
       ch. 5.7), then START_POSES; the lowest objective wins. Costs about
-      `1 + multi_start` times one start. At most MAX_STARTS.
-    restart_above_px: with multi_start, try the extra starts only on the
-      frames whose single-start fit is worse than this reprojection RMSE
-      (pixels; e.g. 1.5x your keypoint noise): the others are at a good
-      minimum already, and most frames are. None: every frame gets them.
+      `1 + multi_start` times one start. At most MAX_STARTS. With
+      `restart_above_px`, used only on the frames that are fitted again.
+    restart_above_px: fit the frames whose first fit is worse than this
+      reprojection RMSE (pixels; e.g. 1.5x your keypoint noise) again, from
+      their fit's `limb_alternatives` (its trunk, each limb re-solved on
+      both depth branches: NUM_ALTERNATIVES starts) and `multi_start` more
+      starts, keeping whichever result has the lower objective. Most frames
+      fit well at once, so this costs a fraction of multi-starting them all.
+      None: no second pass.
 
   Returns:
     PoseFit of NumPy arrays with leading shape [...] (host-side wrapper:
@@ -834,11 +944,8 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
   n = int(np.prod(lead, dtype=np.int64))
   if n == 0:
     return _empty(lead)
-  if restart_above_px is not None:
-    if not float(restart_above_px) >= 0.0:        # NaN too
-      raise ValueError(f'restart_above_px must be >= 0 pixels, got {restart_above_px}')
-    if not multi_start:
-      raise ValueError('restart_above_px needs multi_start > 0 (the starts to restart from)')
+  if restart_above_px is not None and not float(restart_above_px) >= 0.0:   # NaN too
+    raise ValueError(f'restart_above_px must be >= 0 pixels, got {restart_above_px}')
   flat = keypoints.reshape((n, 25, 3))
   m0 = _init(init, lead).reshape((n, body.NUM_ANGLES))
   run = functools.partial(_fit_padded, guess=init is None, cam=cam, bones=bones_tree,
@@ -851,7 +958,7 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
     redo = np.nonzero((out.status != NOT_FITTABLE)
                       & (out.reprojection_rmse > restart_above_px))[0]
     if redo.size:
-      again = run(flat[redo], m0[redo], num_starts=1 + int(multi_start))
+      again = run(flat[redo], out.angles[redo], num_starts=1 + int(multi_start), refit=True)
       better = again.loss < out.loss[redo]
       for field, a in zip(PoseFit._fields, again):
         getattr(out, field)[redo[better]] = a[better]
@@ -859,7 +966,7 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
 
 
 def _fit_padded(keypoints, m0, *, num_starts, guess, cam, bones, budget, mode, solver,
-                distance) -> PoseFit:
+                distance, refit=False) -> PoseFit:
   """`fit_batch` on [n] frames padded to a bucket size; NumPy results [n]."""
   n = keypoints.shape[0]
   size = _bucket(n)   # padded batch sizes: fewer recompiles
@@ -868,8 +975,9 @@ def _fit_padded(keypoints, m0, *, num_starts, guess, cam, bones, budget, mode, s
   flat[:n] = keypoints
   init = np.broadcast_to(NEUTRAL_ANGLES, (size, body.NUM_ANGLES)).copy()
   init[:n] = m0
-  out = fit_batch(flat, init, np.asarray(guess), cam, bones, np.int32(budget), mode=mode,
-                  solver=solver, num_starts=num_starts, distance=distance)
+  out = _compiled_fit_batch()(flat, init, np.asarray(guess), cam, bones, np.int32(budget),
+                              mode=mode, solver=solver, num_starts=num_starts,
+                              distance=distance, refit=refit)
   return jax.tree.map(lambda a: np.array(a[:n]), jax.device_get(out))
 
 
@@ -928,13 +1036,15 @@ def _empty(lead) -> PoseFit:
 
 
 def _bucket(n: int) -> int:
-  """Batch size n rounded up to 1 (single frames: latency), 8, 16, ... 1024,
-  then to a multiple of 1024. Each size compiles once; the padded frames are
-  empty and stop at once."""
+  """Batch size n rounded up to 1 (single frames: latency), 8, 12, 16, 24,
+  32, 48, ... 1024 (powers of two and 1.5 times them: at most a third of a
+  batch is padding), then to a multiple of 1024. Each size compiles once;
+  the padded frames are empty (unfittable) and their results dropped."""
   if n <= 1:
     return 1
   if n <= 1024:
-    return max(8, 1 << (n - 1).bit_length())
+    power = max(8, 1 << (n - 1).bit_length())
+    return power * 3 // 4 if n <= power * 3 // 4 and power > 8 else power
   return -(-n // 1024) * 1024
 
 

@@ -10,8 +10,9 @@ minimize cost(x) = 0.5 * sum(r(x)**2); batch them with `jax.vmap`
 
 `levenberg_marquardt` is Gauss-Newton with adaptive damping (Nielsen's
 update, Madsen, Nielsen & Tingleff, "Methods for non-linear least squares
-problems", 2004, alg. 3.16); the Jacobian comes from forward-mode autodiff
-(P is small) or from the caller. The loop is a
+problems", 2004, alg. 3.16), optionally within box bounds (projected
+Newton steps); the Jacobian comes from forward-mode autodiff (P is small)
+or from the caller. The loop is a
 `lax.while_loop` with a fixed iteration budget, so it traces once and vmaps
 (under vmap every problem runs until the slowest stops; finished ones keep
 their state).
@@ -77,6 +78,7 @@ def levenberg_marquardt(residual_fn: Callable, x0, *, max_iterations=50,
                         atol: float = 0.0, initial_damping: float = 1e-2,
                         scaling: str = 'levenberg',
                         max_step: float | None = None,
+                        lower=None, upper=None,
                         value_and_jacobian: Callable | None = None) -> SolverResult:
   """Minimizes 0.5 ||r(x)||^2 by Levenberg-Marquardt.
 
@@ -98,6 +100,13 @@ def levenberg_marquardt(residual_fn: Callable, x0, *, max_iterations=50,
       'marquardt' (mu diag(J^T J)).
     max_step: optional cap on max |step| (a crude trust region: keeps
       periodic parametrizations from jumping across periods).
+    lower, upper: optional box bounds [P] (or scalars; +-inf for none). The
+      start is clipped into the box, and each step is a projected Newton
+      step (Bertsekas, "Projected Newton methods for optimization problems
+      with simple constraints", 1982): parameters on a bound whose gradient
+      points out of the box are held there, the damped system is solved
+      for the rest, and the step is clipped to the box. Results lie in the
+      box exactly.
     value_and_jacobian: optional x -> (r [M], J [M, P]) (an analytic
       Jacobian); default forward-mode autodiff of `residual_fn`.
 
@@ -115,6 +124,11 @@ def levenberg_marquardt(residual_fn: Callable, x0, *, max_iterations=50,
     r, jac = value_and_jacobian(x)
     return (r,) + _normal_equations(jac, r)
 
+  bounded = lower is not None or upper is not None
+  if bounded:
+    lo = jnp.broadcast_to(-jnp.inf if lower is None else jnp.asarray(lower, x0.dtype), x0.shape)
+    hi = jnp.broadcast_to(jnp.inf if upper is None else jnp.asarray(upper, x0.dtype), x0.shape)
+    x0 = jnp.clip(x0, lo, hi)
   r0, jtj0, g0 = evaluate(x0)
   cost0 = 0.5 * jnp.sum(r0 * r0)
   damping0 = initial_damping * jnp.maximum(jnp.max(jnp.diag(jtj0)), 1e-12)
@@ -136,11 +150,24 @@ def levenberg_marquardt(residual_fn: Callable, x0, *, max_iterations=50,
     else:
       scale = jnp.ones_like(diag)
     a = jtj + s.damping * jnp.diag(scale)
-    step = -jax.scipy.linalg.solve(a, g, assume_a='pos')
+    if bounded:
+      # Projected Newton (Bertsekas 1982): a parameter on its bound whose
+      # gradient pushes outwards is held there (its row and column of the
+      # system become the identity's); the rest of the step is clipped.
+      held = ((s.x <= lo) & (g > 0)) | ((s.x >= hi) & (g < 0))
+      free = ~held
+      a = jnp.where(free[:, None] & free[None, :], a, jnp.diag(held.astype(a.dtype)))
+      g_solve = jnp.where(held, 0.0, g)
+    else:
+      g_solve = g
+    step = -jax.scipy.linalg.solve(a, g_solve, assume_a='pos')
     step = jnp.where(jnp.all(jnp.isfinite(step)), step, jnp.zeros_like(step))
     if max_step is not None:
       step = step * jnp.minimum(1.0, max_step / jnp.maximum(jnp.max(jnp.abs(step)), 1e-30))
     x_new = s.x + step
+    if bounded:
+      x_new = jnp.clip(x_new, lo, hi)
+      step = x_new - s.x
     r_new, jtj_new, g_new = evaluate(x_new)
     cost_new = 0.5 * jnp.sum(r_new * r_new)
     cost_new = jnp.where(jnp.isfinite(cost_new), cost_new, jnp.inf)

@@ -327,25 +327,74 @@ def test_sort_free_selection_matches_argsort():
 
 
 def test_adaptive_restarts_refit_only_the_bad_frames():
+  import jax
+  from gesture_jax.kinematics import normalize
   rng = np.random.default_rng(3)
   kp = observe(random_poses(24, seed=9))
   kp[..., :2] += rng.normal(0, 2.0, kp[..., :2].shape).astype(np.float32)
   single = fit.fit_pose_3d(kp, mode='upper')
-  multi = fit.fit_pose_3d(kp, mode='upper', multi_start=3)
   never = fit.fit_pose_3d(kp, mode='upper', multi_start=3, restart_above_px=np.inf)
   for a, b in zip(never, single):
     np.testing.assert_array_equal(a, b)
   threshold = float(np.median(single.reprojection_rmse))
-  some = fit.fit_pose_3d(kp, mode='upper', multi_start=3, restart_above_px=threshold)
+  some = fit.fit_pose_3d(kp, mode='upper', multi_start=2, restart_above_px=threshold)
   good = single.reprojection_rmse <= threshold
   assert 0 < good.sum() < len(kp)
   np.testing.assert_array_equal(some.angles[good], single.angles[good])   # untouched
-  # The rest: never worse than one start, as good as all starts (float slack:
-  # a smaller batch compiles to another program).
-  assert np.all(some.loss <= single.loss * (1 + 1e-4) + 1e-12)
-  np.testing.assert_allclose(some.loss[~good], np.minimum(single.loss, multi.loss)[~good],
-                             rtol=1e-3, atol=1e-10)
-  with pytest.raises(ValueError, match='multi_start'):
-    fit.fit_pose_3d(kp, restart_above_px=3.0)
+  assert np.all(some.loss <= single.loss * (1 + 1e-4) + 1e-12)            # never worse
+  # The restarted frames: the best of the first fit, one fit from each of
+  # its limb_alternatives, and the first multi_start=2 closed-form guesses,
+  # each run here as a separate fit_pose_3d call on all frames (the same
+  # batch size as above: no new compiles; float slack: the restart's batch
+  # compiles to another program).
+  bad = np.nonzero(~good)[0]
+  obs = normalize.observe(kp)
+  bones, cam = fit._prepare(None, None)
+  cams = camera.at_observed_distance(cam, obs.trunk)
+  alternatives = np.asarray(jax.vmap(lambda o, a, c: fit.limb_alternatives(o, bones, a, c))(
+      obs, jnp.asarray(single.angles), cams))
+  assert alternatives.shape == (len(kp), fit.NUM_ALTERNATIVES, 19)
+  assert_within_limits(alternatives)
+  losses = [single.loss, fit.fit_pose_3d(kp, mode='upper', multi_start=2).loss]
+  losses += [fit.fit_pose_3d(kp, mode='upper', init=alternatives[:, k]).loss
+             for k in range(fit.NUM_ALTERNATIVES)]
+  best = np.min(losses, axis=0)
+  np.testing.assert_allclose(some.loss[bad], best[bad], rtol=1e-3, atol=1e-10)
+  assert np.sum(some.loss[bad] < 0.99 * single.loss[bad]) >= 1       # restarts help
   with pytest.raises(ValueError, match='restart_above_px'):
     fit.fit_pose_3d(kp, multi_start=1, restart_above_px=float('nan'))
+
+
+def test_limb_alternatives_re_solve_the_limbs_on_both_branches():
+  """Given the true trunk, alternative 0 re-solves every limb in closed form
+  onto its (noiseless) keypoints; 1 and 2 move the left / right limbs to
+  their other depth branch and leave the other side as in 0; 3 moves both;
+  the trunk and neck stay as given."""
+  import jax
+  from gesture_jax.kinematics import normalize
+  truth = random_poses(6, seed=21, spread=0.5)
+  kp = observe(truth)
+  obs = normalize.observe(kp)
+  bones, cam = fit._prepare(None, None)
+  cams = camera.at_observed_distance(cam, obs.trunk)
+  alts = np.asarray(jax.jit(jax.vmap(lambda o, a, c: fit.limb_alternatives(o, bones, a, c)))(
+      obs, jnp.asarray(truth), cams))                                   # [6, 4, 19]
+  assert alts.shape == (6, fit.NUM_ALTERNATIVES, 19)
+  assert_within_limits(alts)
+  keep = list(body.TRUNK_ANGLES + body.NECK_ANGLES)
+  np.testing.assert_allclose(alts[..., keep], np.repeat(truth[:, None, keep], 4, axis=1),
+                             atol=1e-6)
+  left = [body.LELBOW, body.LWRIST, body.LKNEE, body.LANKLE]
+  right = [body.RELBOW, body.RWRIST, body.RKNEE, body.RANKLE]
+  # The model's projection mapped into the input image (as the fit reports it).
+  uv = fit.evaluate_pose(np.broadcast_to(kp[:, None], (6, 4, 25, 3)), alts, mode='full').projected
+  err = np.linalg.norm(uv - kp[:, None, list(body.BODY25_INDEX), :2], axis=-1)   # [6, 4, 14]
+  assert err[:, 0][:, left + right].max() < 0.5                    # pixels, of ~200 px limbs
+  joints = np.asarray(fk.forward_kinematics(jnp.asarray(alts)))           # [6, 4, 14, 3]
+  np.testing.assert_allclose(joints[:, 1][:, right], joints[:, 0][:, right], atol=1e-5)
+  np.testing.assert_allclose(joints[:, 2][:, left], joints[:, 0][:, left], atol=1e-5)
+  np.testing.assert_allclose(joints[:, 3][:, left], joints[:, 1][:, left], atol=1e-5)
+  np.testing.assert_allclose(joints[:, 3][:, right], joints[:, 2][:, right], atol=1e-5)
+  # The other branch is another limb: some joint of each side moves.
+  moved = np.abs(joints[:, 3] - joints[:, 0]).max(axis=-1)                # [6, 14]
+  assert np.all(moved[:, left].max(-1) > 0.02) and np.all(moved[:, right].max(-1) > 0.02)
