@@ -193,7 +193,8 @@ class PoseFit(NamedTuple):
 
 def _take(x, indices, axis=0):
   """x at static `indices` along `axis`, as slices + stack: inside the
-  vmapped solver loop this is much cheaper on CPU than a gather."""
+  vmapped solver loop this is much cheaper on CPU than a gather (and, measured,
+  than slicing runs of consecutive indices at once)."""
   axis = axis % x.ndim
   return jnp.stack([jax.lax.index_in_dim(x, i, axis, keepdims=False) for i in indices],
                    axis=axis)
@@ -707,6 +708,17 @@ def _solve(obs, init, starts, prior, smooth, cam, bones, *, mode, solver, max_it
   return angles, jnp.where(ok, sol.cost, 0.0), sol.iterations, sol.converged & ok
 
 
+def _ranked(starts, obs, bones, cam, mode):
+  """starts [S, 19] sorted by their objective value (best first)."""
+  spec = MODES[mode]
+
+  def cost(m):
+    r = _residuals(m, obs, cam, bones, spec.keypoints)
+    return jnp.sum(r * r)
+
+  return jnp.take(starts, _rank_order(jax.vmap(cost)(starts)), axis=0)
+
+
 def _ranked_guesses(obs, bones, init, cam, mode):
   """`initial_guesses` sorted by their objective value (best first).
 
@@ -716,14 +728,8 @@ def _ranked_guesses(obs, bones, init, cam, mode):
   """
   spec = MODES[mode]
   guesses = initial_guesses(obs, bones, init, cam)
-  starts = _with_free(init, spec.angles, _take(guesses, spec.angles, -1))
-
-  def cost(m):
-    r = _residuals(m, obs, cam, bones, spec.keypoints)
-    return jnp.sum(r * r)
-
-  order = _rank_order(jax.vmap(cost)(starts))
-  return jnp.take(guesses, order, axis=0)
+  return _ranked(_with_free(init, spec.angles, _take(guesses, spec.angles, -1)), obs, bones,
+                 cam, mode)
 
 
 def _finish(angles, cost, iterations, converged, obs, cam, bones, mode):
@@ -777,9 +783,9 @@ def _fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solv
     max_iterations: [] int, per start (traced: no recompile per budget).
     mode, solver, distance: as in `fit_pose_3d` (static).
     num_starts: 1 + multi_start (static).
-    refit: (static) fit again from the `limb_alternatives` of `init`
-      (NUM_ALTERNATIVES starts) and then `num_starts - 1` of the closed-form
-      guesses and START_POSES; `guess` is not used.
+    refit: (static) fit again from the best (lowest objective) of the
+      `limb_alternatives` of `init`, then `num_starts - 1` of: the other
+      alternatives, the closed-form guesses, START_POSES; `guess` is not used.
 
   Returns:
     PoseFit of [B] arrays. The starts of a frame are its `init` (guess
@@ -793,10 +799,12 @@ def _fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solv
   def one(args):
     o, m0, c = args
     if refit:
-      starts = limb_alternatives(o, bones, m0, c)
+      # The best alternative, then the next `num_starts - 1` of: the other
+      # alternatives, the closed-form guesses, START_POSES.
+      starts = _ranked(limb_alternatives(o, bones, m0, c), o, bones, c, mode)
       if num_starts > 1:
-        pool = jnp.concatenate([_ranked_guesses(o, bones, m0, c, mode), fixed], axis=0)
-        starts = jnp.concatenate([starts, pool[:num_starts - 1]], axis=0)
+        starts = jnp.concatenate([starts, _ranked_guesses(o, bones, m0, c, mode), fixed])
+      starts = starts[:num_starts]
     else:
       guesses = _ranked_guesses(o, bones, m0, c, mode)
       # `guess` is traced (one compiled program with and without `init`).
@@ -923,11 +931,11 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
       `restart_above_px`, used only on the frames that are fitted again.
     restart_above_px: fit the frames whose first fit is worse than this
       reprojection RMSE (pixels; e.g. 1.5x your keypoint noise) again, from
-      their fit's `limb_alternatives` (its trunk, each limb re-solved on
-      both depth branches: NUM_ALTERNATIVES starts) and `multi_start` more
-      starts, keeping whichever result has the lower objective. Most frames
-      fit well at once, so this costs a fraction of multi-starting them all.
-      None: no second pass.
+      the best of their fit's `limb_alternatives` (its trunk, each limb
+      re-solved on both depth branches), plus `multi_start` more starts (the
+      other alternatives, then as above), keeping whichever result has the
+      lower objective. Most frames fit well at once, so this costs a
+      fraction of multi-starting them all. None: no second pass.
 
   Returns:
     PoseFit of NumPy arrays with leading shape [...] (host-side wrapper:

@@ -337,16 +337,16 @@ def test_adaptive_restarts_refit_only_the_bad_frames():
   for a, b in zip(never, single):
     np.testing.assert_array_equal(a, b)
   threshold = float(np.median(single.reprojection_rmse))
-  some = fit.fit_pose_3d(kp, mode='upper', multi_start=2, restart_above_px=threshold)
+  # multi_start=3 with the restart: all four limb alternatives.
+  some = fit.fit_pose_3d(kp, mode='upper', multi_start=3, restart_above_px=threshold)
   good = single.reprojection_rmse <= threshold
   assert 0 < good.sum() < len(kp)
   np.testing.assert_array_equal(some.angles[good], single.angles[good])   # untouched
   assert np.all(some.loss <= single.loss * (1 + 1e-4) + 1e-12)            # never worse
-  # The restarted frames: the best of the first fit, one fit from each of
-  # its limb_alternatives, and the first multi_start=2 closed-form guesses,
-  # each run here as a separate fit_pose_3d call on all frames (the same
-  # batch size as above: no new compiles; float slack: the restart's batch
-  # compiles to another program).
+  # The restarted frames: the best of the first fit and one fit from each
+  # of its limb_alternatives, each run here as a separate fit_pose_3d call
+  # on all frames (the same batch size as above: no new compile; float
+  # slack: the restart's batch compiles to another program).
   bad = np.nonzero(~good)[0]
   obs = normalize.observe(kp)
   bones, cam = fit._prepare(None, None)
@@ -355,7 +355,7 @@ def test_adaptive_restarts_refit_only_the_bad_frames():
       obs, jnp.asarray(single.angles), cams))
   assert alternatives.shape == (len(kp), fit.NUM_ALTERNATIVES, 19)
   assert_within_limits(alternatives)
-  losses = [single.loss, fit.fit_pose_3d(kp, mode='upper', multi_start=2).loss]
+  losses = [single.loss]
   losses += [fit.fit_pose_3d(kp, mode='upper', init=alternatives[:, k]).loss
              for k in range(fit.NUM_ALTERNATIVES)]
   best = np.min(losses, axis=0)
