@@ -316,8 +316,8 @@ def main():
       res, batch_s = timed(run, repeats=2)
       block(fit.fit_pose_3d(kp[0], mode=mode, **kw))
       lat = []
-      for i in range(10):
-        frame = kp[i]
+      for i in range(30):          # 10 frames, 3 times each: this machine's timing jitter
+        frame = kp[i % 10]
         t0 = time.perf_counter()
         block(fit.fit_pose_3d(frame, mode=mode, **kw))
         lat.append(time.perf_counter() - t0)
@@ -329,8 +329,8 @@ def main():
             f'{n / batch_s:8.0f} fr/s ({1e3 * batch_s / n:.3f} ms/fr; compile {compile_s:.0f} s)')
   print('2D RMSE: median/mean over fittable frames, RMS over x and y against the noisy input '
         '(noise alone: 2.00); "vs clean": against the noiseless projection. MPJPE / PA-MPJPE: '
-        'medians. OK: status OK. <=1.5sd: RMSE <= 3 px. 1 frame: median latency of one-frame '
-        'calls after compile.')
+        'medians. OK: status OK. <=1.5sd: RMSE <= 3 px. 1 frame: median latency of 30 one-frame '
+        'calls (10 frames) after compile.')
   print(f'\nGoals (issue 3): batched <= {GOAL_BATCHED_MS} ms/frame with >= {GOAL_WITHIN:.0%} of '
         f'fittable frames within 1.5x the noise, and single-frame <= {GOAL_SINGLE_MS} ms:')
   for mode in args.modes:

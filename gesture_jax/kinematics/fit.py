@@ -834,18 +834,49 @@ fit_batch = jax.jit(_fit_batch, static_argnames=_STATIC)
 _CPU_OPTIONS = {'xla_cpu_experimental_ynn_fusion_type': 'LIBRARY_FUSION_TYPE_DOT'}
 
 
+# Per-frame shapes of the PoseFit fields; `iterations` and `status` are int32.
+_FIELD_SHAPES = dict(angles=(body.NUM_ANGLES,), joints3d=(body.NUM_KEYPOINTS, 3),
+                     projected=(body.NUM_KEYPOINTS, 2), loss=(), iterations=(), status=(),
+                     reprojection_rmse=(), normalized=(body.NUM_KEYPOINTS, 2),
+                     model2d=(body.NUM_KEYPOINTS, 2))
+_INT_FIELDS = ('iterations', 'status')
+_FLOAT_FIELDS = tuple(f for f in PoseFit._fields if f not in _INT_FIELDS)
+
+
+def _fit_batch_packed(*args, **kwargs):
+  """`_fit_batch` with its results packed into one float32 [B, F] and one
+  int32 [B, 2] array: two device-to-host copies instead of nine (~25 us
+  each, a sizeable part of a single frame's latency)."""
+  out = _fit_batch(*args, **kwargs)
+  b = out.loss.shape[0]
+  floats = jnp.concatenate([getattr(out, f).reshape(b, -1) for f in _FLOAT_FIELDS], axis=1)
+  return floats, jnp.stack([getattr(out, f) for f in _INT_FIELDS], axis=1)
+
+
+def _unpack(floats, ints) -> PoseFit:
+  fields, start = {}, 0
+  for f in _FLOAT_FIELDS:
+    size = int(np.prod(_FIELD_SHAPES[f], dtype=np.int64))
+    fields[f] = floats[:, start:start + size].reshape((-1,) + _FIELD_SHAPES[f])
+    start += size
+  for k, f in enumerate(_INT_FIELDS):
+    fields[f] = ints[:, k]
+  return PoseFit(**fields)
+
+
 @functools.lru_cache(maxsize=None)
 def _compiled_fit_batch():
-  """`fit_batch` jitted with _CPU_OPTIONS on CPU (plain `fit_batch` elsewhere,
-  or where the option is unknown)."""
-  if jax.default_backend() != 'cpu':
-    return fit_batch
-  try:
-    jax.jit(lambda x: jnp.sum(x, -1), compiler_options=_CPU_OPTIONS).lower(
-        jnp.zeros((2, 2))).compile()
-  except Exception:  # noqa: BLE001  (an unknown option: any XLA error type)
-    return fit_batch
-  return jax.jit(_fit_batch, static_argnames=_STATIC, compiler_options=_CPU_OPTIONS)
+  """`_fit_batch_packed` jitted, with _CPU_OPTIONS on CPU (where this jaxlib
+  knows them)."""
+  options = {}
+  if jax.default_backend() == 'cpu':
+    try:
+      jax.jit(lambda x: jnp.sum(x, -1), compiler_options=_CPU_OPTIONS).lower(
+          jnp.zeros((2, 2))).compile()
+      options = _CPU_OPTIONS
+    except Exception:  # noqa: BLE001  (an unknown option: any XLA error type)
+      pass
+  return jax.jit(_fit_batch_packed, static_argnames=_STATIC, compiler_options=options)
 
 
 DISTANCES = ('observed', 'fixed')
@@ -983,10 +1014,10 @@ def _fit_padded(keypoints, m0, *, num_starts, guess, cam, bones, budget, mode, s
   flat[:n] = keypoints
   init = np.broadcast_to(NEUTRAL_ANGLES, (size, body.NUM_ANGLES)).copy()
   init[:n] = m0
-  out = _compiled_fit_batch()(flat, init, np.asarray(guess), cam, bones, np.int32(budget),
-                              mode=mode, solver=solver, num_starts=num_starts,
-                              distance=distance, refit=refit)
-  return jax.tree.map(lambda a: np.array(a[:n]), jax.device_get(out))
+  floats, ints = jax.device_get(_compiled_fit_batch()(
+      flat, init, np.asarray(guess), cam, bones, np.int32(budget), mode=mode, solver=solver,
+      num_starts=num_starts, distance=distance, refit=refit))
+  return _unpack(np.array(floats[:n]), np.array(ints[:n]))
 
 
 def _budget(max_iterations, solver) -> int:
@@ -1035,11 +1066,8 @@ def evaluate_pose(keypoints, angles, mode: str = 'upper', *,
 
 
 def _empty(lead) -> PoseFit:
-  shapes = dict(angles=(body.NUM_ANGLES,), joints3d=(body.NUM_KEYPOINTS, 3),
-                projected=(body.NUM_KEYPOINTS, 2), normalized=(body.NUM_KEYPOINTS, 2),
-                model2d=(body.NUM_KEYPOINTS, 2))
-  ints = ('iterations', 'status')
-  return PoseFit(**{f: np.zeros(lead + shapes.get(f, ()), np.int32 if f in ints else np.float32)
+  return PoseFit(**{f: np.zeros(lead + _FIELD_SHAPES[f],
+                                np.int32 if f in _INT_FIELDS else np.float32)
                     for f in PoseFit._fields})
 
 
