@@ -15,8 +15,9 @@ every coordinate and 5 % of the keypoints dropped (confidence 0):
     LM (default budget of 20 iterations), LM with 10 and 5 iterations, LM
     refitting the frames whose first fit is worse than 3 px from their
     limb alternatives (``restart_above_px``; default and 5-iteration
-    budget), LM with 3 extra starts on every frame, the 5-iteration restart
-    with 3 extra starts, then BFGS;
+    budget; then the 5-iteration first pass with a 12-iteration second one,
+    ``restart_iterations``), LM with 3 extra starts on every frame, the
+    5-iteration restart with 3 extra starts, then BFGS;
   * the same objective (a NumPy re-implementation of FK, projection and the
     ch. 5.4 normalization, checked against the JAX one) solved by
     scipy.optimize L-BFGS-B with its finite-difference gradient, from the
@@ -275,6 +276,8 @@ def main():
                       help='extra starts for the "lm+ms" row (0 to skip it)')
   parser.add_argument('--fast-budget', type=int, default=5,
                       help='LM iteration budget of the "fast" rows')
+  parser.add_argument('--restart-budget', type=int, default=12,
+                      help='restart_iterations of the "r" row (the second pass\'s budget)')
   parser.add_argument('--seed', type=int, default=0)
   args = parser.parse_args()
 
@@ -297,12 +300,14 @@ def main():
   rows = {}
   for mode in args.modes:
     # (row name, fit_pose_3d keyword arguments)
-    fb, ms, rp = args.fast_budget, args.multi_start, RESTART_PX
+    fb, ms, rp, rb = args.fast_budget, args.multi_start, RESTART_PX, args.restart_budget
     configs = [('lm', dict(solver='lm')),
                ('lm 10it', dict(solver='lm', max_iterations=10)),
                (f'lm {fb}it', dict(solver='lm', max_iterations=fb)),
                (f'lm>{rp:g}', dict(solver='lm', restart_above_px=rp)),
-               (f'lm{fb}>{rp:g}', dict(solver='lm', max_iterations=fb, restart_above_px=rp))]
+               (f'lm{fb}>{rp:g}', dict(solver='lm', max_iterations=fb, restart_above_px=rp)),
+               (f'lm{fb}>{rp:g} r{rb}', dict(solver='lm', max_iterations=fb, restart_above_px=rp,
+                                            restart_iterations=rb))]
     if ms:
       configs += [(f'lm+ms{ms}', dict(solver='lm', multi_start=ms)),
                   (f'lm{fb}+ms{ms}>{rp:g}', dict(solver='lm', max_iterations=fb, multi_start=ms,

@@ -934,6 +934,7 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
                 camera: camera_lib.Camera | None = None, bones: body.Bones | None = None,
                 max_iterations: int | None = None, multi_start: int = 0,
                 restart_above_px: float | None = None,
+                restart_iterations: int | None = None,
                 distance: str = 'observed') -> PoseFit:
   """Fits the body model to every frame independently (thesis ch. 5.5).
 
@@ -967,6 +968,10 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
       other alternatives, then as above), keeping whichever result has the
       lower objective. Most frames fit well at once, so this costs a
       fraction of multi-starting them all. None: no second pass.
+    restart_iterations: the second pass's budget per start (default
+      `max_iterations`): the frames it refits are the hard ones, and a
+      short first pass (e.g. 4-5 iterations) with a longer second one
+      (e.g. 12) spends the iterations where they are needed.
 
   Returns:
     PoseFit of NumPy arrays with leading shape [...] (host-side wrapper:
@@ -985,19 +990,25 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
     return _empty(lead)
   if restart_above_px is not None and not float(restart_above_px) >= 0.0:   # NaN too
     raise ValueError(f'restart_above_px must be >= 0 pixels, got {restart_above_px}')
+  if restart_iterations is not None:
+    if restart_above_px is None:
+      raise ValueError('restart_iterations needs restart_above_px (the frames to refit)')
+    _budget(restart_iterations, solver, 'restart_iterations')      # validates
   flat = keypoints.reshape((n, 25, 3))
   m0 = _init(init, lead).reshape((n, body.NUM_ANGLES))
+  budget = _budget(max_iterations, solver)
   run = functools.partial(_fit_padded, guess=init is None, cam=cam, bones=bones_tree,
-                          budget=_budget(max_iterations, solver), mode=mode, solver=solver,
-                          distance=distance)
+                          mode=mode, solver=solver, distance=distance)
   if restart_above_px is None:
-    out = run(flat, m0, num_starts=1 + int(multi_start))
+    out = run(flat, m0, num_starts=1 + int(multi_start), budget=budget)
   else:
-    out = run(flat, m0, num_starts=1)
+    out = run(flat, m0, num_starts=1, budget=budget)
     redo = np.nonzero((out.status != NOT_FITTABLE)
                       & (out.reprojection_rmse > restart_above_px))[0]
     if redo.size:
-      again = run(flat[redo], out.angles[redo], num_starts=1 + int(multi_start), refit=True)
+      again = run(flat[redo], out.angles[redo], num_starts=1 + int(multi_start), refit=True,
+                  budget=budget if restart_iterations is None
+                  else _budget(restart_iterations, solver, 'restart_iterations'))
       better = again.loss < out.loss[redo]
       for field, a in zip(PoseFit._fields, again):
         getattr(out, field)[redo[better]] = a[better]
@@ -1020,11 +1031,11 @@ def _fit_padded(keypoints, m0, *, num_starts, guess, cam, bones, budget, mode, s
   return _unpack(np.array(floats[:n]), np.array(ints[:n]))
 
 
-def _budget(max_iterations, solver) -> int:
+def _budget(max_iterations, solver, name='max_iterations') -> int:
   if max_iterations is None:
     return DEFAULT_MAX_ITERATIONS[solver]
   if int(max_iterations) < 0:
-    raise ValueError(f'max_iterations must be >= 0, got {max_iterations}')
+    raise ValueError(f'{name} must be >= 0, got {max_iterations}')
   return int(max_iterations)
 
 

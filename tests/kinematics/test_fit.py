@@ -361,6 +361,18 @@ def test_adaptive_restarts_refit_only_the_bad_frames():
   best = np.min(losses, axis=0)
   np.testing.assert_allclose(some.loss[bad], best[bad], rtol=1e-3, atol=1e-10)
   assert np.sum(some.loss[bad] < 0.99 * single.loss[bad]) >= 1       # restarts help
+  # The second pass's own budget: with 0 iterations the restart can only
+  # take an alternative as it is (and reports 0 iterations where it did).
+  start_only = fit.fit_pose_3d(kp, mode='upper', multi_start=3, restart_above_px=threshold,
+                               restart_iterations=0)
+  taken = start_only.loss < single.loss
+  np.testing.assert_array_equal(start_only.iterations[taken], 0)
+  np.testing.assert_array_equal(start_only.iterations[~taken], single.iterations[~taken])
+  assert np.all(start_only.loss[bad] >= some.loss[bad] * (1 - 1e-4) - 1e-12)
+  with pytest.raises(ValueError, match='restart_iterations needs'):
+    fit.fit_pose_3d(kp, restart_iterations=5)
+  with pytest.raises(ValueError, match='restart_iterations must be >= 0'):
+    fit.fit_pose_3d(kp, restart_above_px=3.0, restart_iterations=-1)
   with pytest.raises(ValueError, match='restart_above_px'):
     fit.fit_pose_3d(kp, multi_start=1, restart_above_px=float('nan'))
 
