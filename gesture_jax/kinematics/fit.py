@@ -677,7 +677,8 @@ def _solve(obs, init, starts, prior, smooth, cam, bones, *, mode, solver, max_it
     angles = angles_of(u)
     r, jac = _residuals_and_jacobian(angles, obs, cam, bones, spec.keypoints, free_t)
     dm_du = jnp.ones_like(u) if box else half * jnp.cos(u)
-    jac = jac * dm_du
+    if not box:
+      jac = jac * dm_du
     if smooth is None:
       return r, jac
     k = smooth / cam.focal
@@ -687,9 +688,9 @@ def _solve(obs, init, starts, prior, smooth, cam, bones, *, mode, solver, max_it
   u0 = _take(starts, free_t, -1) if box else to_unbounded(starts, free)   # [S, P]
   atol = _exact_fit_cost(2 * len(spec.keypoints), cam.focal)
   if solver == 'lm':
-    bounds = dict(lower=_LO[free], upper=_HI[free]) if box else {}
-    run = functools.partial(solvers.levenberg_marquardt, residual, **bounds,
-                            max_iterations=max_iterations, atol=atol, ftol=LM_FTOL,
+    run = functools.partial(solvers.levenberg_marquardt, residual,
+                            lower=_LO[free], upper=_HI[free], max_iterations=max_iterations,
+                            atol=atol, ftol=LM_FTOL,
                             value_and_jacobian=value_and_jacobian)
     tau = jnp.full(u0.shape[:1], LM_INITIAL_DAMPING, u0.dtype)
     if first_damping is not None:
@@ -827,13 +828,6 @@ _STATIC = ('mode', 'solver', 'num_starts', 'distance', 'refit')
 fit_batch = jax.jit(_fit_batch, static_argnames=_STATIC)
 
 
-# XLA:CPU hands small reductions to YNNPACK, which costs microseconds per
-# call on these [frames, few] shapes (~10 us per frame of the closed-form
-# starts, measured): `fit_pose_3d` compiles without that (an option of its
-# own compilation, not a global flag), where this jaxlib knows the option.
-_CPU_OPTIONS = {'xla_cpu_experimental_ynn_fusion_type': 'LIBRARY_FUSION_TYPE_DOT'}
-
-
 # Per-frame shapes of the PoseFit fields; `iterations` and `status` are int32.
 _FIELD_SHAPES = dict(angles=(body.NUM_ANGLES,), joints3d=(body.NUM_KEYPOINTS, 3),
                      projected=(body.NUM_KEYPOINTS, 2), loss=(), iterations=(), status=(),
@@ -862,6 +856,13 @@ def _unpack(floats, ints) -> PoseFit:
   for k, f in enumerate(_INT_FIELDS):
     fields[f] = ints[:, k]
   return PoseFit(**fields)
+
+
+# XLA:CPU hands small reductions to YNNPACK, which costs microseconds per
+# call on these [frames, few] shapes (~10 us per frame of the closed-form
+# starts, measured): `fit_pose_3d` compiles without that (an option of its
+# own compilation, not a global flag), where this jaxlib knows the option.
+_CPU_OPTIONS = {'xla_cpu_experimental_ynn_fusion_type': 'LIBRARY_FUSION_TYPE_DOT'}
 
 
 @functools.lru_cache(maxsize=None)
@@ -990,13 +991,13 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
     return _empty(lead)
   if restart_above_px is not None and not float(restart_above_px) >= 0.0:   # NaN too
     raise ValueError(f'restart_above_px must be >= 0 pixels, got {restart_above_px}')
-  if restart_iterations is not None:
-    if restart_above_px is None:
-      raise ValueError('restart_iterations needs restart_above_px (the frames to refit)')
-    _budget(restart_iterations, solver, 'restart_iterations')      # validates
+  if restart_iterations is not None and restart_above_px is None:
+    raise ValueError('restart_iterations needs restart_above_px (the frames to refit)')
+  budget = _budget(max_iterations, solver)
+  restart_budget = (budget if restart_iterations is None
+                    else _budget(restart_iterations, solver, 'restart_iterations'))
   flat = keypoints.reshape((n, 25, 3))
   m0 = _init(init, lead).reshape((n, body.NUM_ANGLES))
-  budget = _budget(max_iterations, solver)
   run = functools.partial(_fit_padded, guess=init is None, cam=cam, bones=bones_tree,
                           mode=mode, solver=solver, distance=distance)
   if restart_above_px is None:
@@ -1007,8 +1008,7 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
                       & (out.reprojection_rmse > restart_above_px))[0]
     if redo.size:
       again = run(flat[redo], out.angles[redo], num_starts=1 + int(multi_start), refit=True,
-                  budget=budget if restart_iterations is None
-                  else _budget(restart_iterations, solver, 'restart_iterations'))
+                  budget=restart_budget)
       better = again.loss < out.loss[redo]
       for field, a in zip(PoseFit._fields, again):
         getattr(out, field)[redo[better]] = a[better]

@@ -410,3 +410,15 @@ def test_limb_alternatives_re_solve_the_limbs_on_both_branches():
   # The other branch is another limb: some joint of each side moves.
   moved = np.abs(joints[:, 3] - joints[:, 0]).max(axis=-1)                # [6, 14]
   assert np.all(moved[:, left].max(-1) > 0.02) and np.all(moved[:, right].max(-1) > 0.02)
+
+
+def test_batch_buckets_pad_by_at_most_a_third():
+  sizes = [fit._bucket(n) for n in range(1, 3000)]
+  assert fit._bucket(1) == 1 and fit._bucket(2) == 8 and fit._bucket(9) == 12
+  assert fit._bucket(13) == 16 and fit._bucket(17) == 24 and fit._bucket(1025) == 2048
+  for n, size in zip(range(1, 3000), sizes):
+    assert size >= n
+    if 8 < n <= 1024:
+      assert size - n < size / 3, (n, size)      # the padding is under a third of the batch
+  assert sorted(set(s for s in sizes if 8 <= s <= 1024)) == [
+      8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, 1024]
