@@ -12,12 +12,13 @@ every coordinate and 5 % of the keypoints dropped (confidence 0):
     after a similarity Procrustes alignment), the fraction of fittable
     frames that end OK, the fraction within 1.5x the noise (RMSE <= 3 px),
     single-frame latency (ms, after compile) and batched throughput; rows:
-    LM (default budget of 20 iterations), LM with 10 and 5 iterations, LM
-    refitting the frames whose first fit is worse than 3 px from their
-    limb alternatives (``restart_above_px``; default and 5-iteration
-    budget; then the 5-iteration first pass with a 12-iteration second one,
-    ``restart_iterations``), LM with 3 extra starts on every frame, the
-    5-iteration restart with 3 extra starts, then BFGS;
+    LM (default budget of 20 iterations), LM with 10 and 3 iterations, LM
+    refitting the frames whose fit is worse than 3 px (``restart_above_px``:
+    round 1 from their limb alternatives, round 2 from the mirrored trunk)
+    with the default budget, then with a 3-iteration first pass and
+    8-iteration restarts (``restart_iterations``; round 1 only, then both
+    rounds), LM with 3 extra starts on every frame, the short restart
+    setting with 3 extra starts per restart, then BFGS;
   * the same objective (a NumPy re-implementation of FK, projection and the
     ch. 5.4 normalization, checked against the JAX one) solved by
     scipy.optimize L-BFGS-B with its finite-difference gradient, from the
@@ -274,10 +275,10 @@ def main():
   parser.add_argument('--modes', nargs='+', default=['upper', 'lower', 'full'])
   parser.add_argument('--multi-start', type=int, default=3,
                       help='extra starts for the "lm+ms" row (0 to skip it)')
-  parser.add_argument('--fast-budget', type=int, default=5,
-                      help='LM iteration budget of the "fast" rows')
-  parser.add_argument('--restart-budget', type=int, default=12,
-                      help='restart_iterations of the "r" row (the second pass\'s budget)')
+  parser.add_argument('--fast-budget', type=int, default=3,
+                      help='LM iteration budget of the "fast" rows (their first pass)')
+  parser.add_argument('--restart-budget', type=int, default=8,
+                      help='restart_iterations of the "r" rows (each restart round\'s budget)')
   parser.add_argument('--seed', type=int, default=0)
   args = parser.parse_args()
 
@@ -293,7 +294,7 @@ def main():
         f'noise {NOISE_PX} px, {DROP:.0%} keypoints dropped -> {fittable.mean():.1%} fittable '
         f'(neck and hip centre seen)')
 
-  header = (f'{"mode":6s} {"solver":13s} {"2D RMSE px":>11s} {"vs clean":>8s} {"MPJPE":>7s} '
+  header = (f'{"mode":6s} {"solver":14s} {"2D RMSE px":>11s} {"vs clean":>8s} {"MPJPE":>7s} '
             f'{"PA-MPJPE":>8s} {"OK":>6s} {"<=1.5sd":>7s} {"iters":>6s} {"1 frame":>9s} '
             f'{"batched":>14s}')
   print('\n' + header + '\n' + '-' * len(header))
@@ -301,17 +302,16 @@ def main():
   for mode in args.modes:
     # (row name, fit_pose_3d keyword arguments)
     fb, ms, rp, rb = args.fast_budget, args.multi_start, RESTART_PX, args.restart_budget
+    short = dict(solver='lm', max_iterations=fb, restart_above_px=rp, restart_iterations=rb)
     configs = [('lm', dict(solver='lm')),
                ('lm 10it', dict(solver='lm', max_iterations=10)),
                (f'lm {fb}it', dict(solver='lm', max_iterations=fb)),
                (f'lm>{rp:g}', dict(solver='lm', restart_above_px=rp)),
-               (f'lm{fb}>{rp:g}', dict(solver='lm', max_iterations=fb, restart_above_px=rp)),
-               (f'lm{fb}>{rp:g} r{rb}', dict(solver='lm', max_iterations=fb, restart_above_px=rp,
-                                            restart_iterations=rb))]
+               (f'lm{fb}>{rp:g} r{rb} 1rd', dict(short, restart_rounds=1)),
+               (f'lm{fb}>{rp:g} r{rb}', short)]
     if ms:
       configs += [(f'lm+ms{ms}', dict(solver='lm', multi_start=ms)),
-                  (f'lm{fb}+ms{ms}>{rp:g}', dict(solver='lm', max_iterations=fb, multi_start=ms,
-                                                 restart_above_px=rp))]
+                  (f'lm{fb}+ms{ms}>{rp:g} r{rb}', dict(short, multi_start=ms))]
     configs.append(('bfgs', dict(solver='bfgs')))
     for name, kw in configs:
       n = args.num if kw['solver'] == 'lm' else min(args.bfgs_num or args.num, args.num)
@@ -328,14 +328,16 @@ def main():
         lat.append(time.perf_counter() - t0)
       m = metrics(res, x, clean[:n], gt3d[:n], mode)
       rows[(mode, name)] = (m, batch_s / n, np.median(lat))
-      print(f'{mode:6s} {name:13s} {m["rmse_med"]:5.2f}/{m["rmse_mean"]:5.2f} '
+      print(f'{mode:6s} {name:14s} {m["rmse_med"]:5.2f}/{m["rmse_mean"]:5.2f} '
             f'{m["rmse_clean_med"]:8.2f} {m["mpjpe"]:6.0f}mm {m["pa_mpjpe"]:6.0f}mm '
             f'{m["ok"]:6.1%} {m["within"]:7.1%} {m["iters"]:6.1f} {1e3 * np.median(lat):7.2f}ms '
             f'{n / batch_s:8.0f} fr/s ({1e3 * batch_s / n:.3f} ms/fr; compile {compile_s:.0f} s)')
   print('2D RMSE: median/mean over fittable frames, RMS over x and y against the noisy input '
         '(noise alone: 2.00); "vs clean": against the noiseless projection. MPJPE / PA-MPJPE: '
         'medians. OK: status OK. <=1.5sd: RMSE <= 3 px. 1 frame: median latency of 30 one-frame '
-        'calls (10 frames) after compile.')
+        'calls (10 frames) after compile. Rows: lmK>3 rN = K iterations, then the frames worse '
+        'than 3 px refitted with N iterations per restart round (1rd: round 1 only); +msS: S '
+        'extra starts.')
   print(f'\nGoals (issue 3): batched <= {GOAL_BATCHED_MS} ms/frame with >= {GOAL_WITHIN:.0%} of '
         f'fittable frames within 1.5x the noise, and single-frame <= {GOAL_SINGLE_MS} ms:')
   for mode in args.modes:

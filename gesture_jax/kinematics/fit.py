@@ -34,10 +34,11 @@ convergence". `multi_start` adds the guess's alternatives (the trunk turned
 the other way, the other limb depths: the sagittal-plane minima of ch. 5.7)
 and fixed START_POSES; the lowest objective wins. `restart_above_px` fits
 the frames that came out badly again, from their fitted trunk with every
-limb re-solved on both depth branches (`limb_alternatives`): with a short
-budget (e.g. `max_iterations=5, restart_above_px=1.5 * noise`) this is both
-the fastest and the most reliable setting measured
-(benchmarks/pose3d_fit.py).
+limb re-solved on both depth branches (`limb_alternatives`), and those still
+bad from the trunk mirrored in depth (`mirrored_trunk`), its limbs re-solved
+too: with a short first budget and longer restarts (e.g. `max_iterations=3,
+restart_above_px=1.5 * noise, restart_iterations=8`) this is both the
+fastest and the most reliable setting measured (benchmarks/pose3d_fit.py).
 
 Joint limits hold exactly in every result: LM works on the angles inside
 their Table 5.1 box (projected Newton steps, `solvers.levenberg_marquardt`);
@@ -59,6 +60,7 @@ frames) or 'bfgs' (jax.scipy.optimize.minimize, lax.map over frames).
 
 from __future__ import annotations
 
+import collections
 import functools
 from typing import NamedTuple
 
@@ -589,6 +591,23 @@ def limb_alternatives(obs: normalize_lib.Observation, bones: body.Bones, angles,
   return clip_to_limits(_with_limbs(angles, chosen, obs.weight > 0))
 
 
+def mirrored_trunk(angles):
+  """`angles` [..., 19] with the trunk mirrored in depth, clipped to the limits.
+
+  Mirroring the body through a plane facing the camera (body x, the depth
+  axis of a frontal view, -> -x) keeps a rotation about that axis (Trunk X,
+  the sideways lean) and reverses the two about the other axes: the forward
+  bend (Trunk Y) and the turn (Trunk Z). In a near-orthographic view both
+  trunks project alike, so a fit can settle on the wrong one with its limbs
+  bent to make up for it: `fit_pose_3d`'s second restart round starts from
+  this trunk with its limbs re-solved (`limb_alternatives`). The other
+  angles are kept as they are.
+  """
+  a = jnp.asarray(angles)
+  return clip_to_limits(a.at[..., body.TRUNK_Y].multiply(-1.0)
+                        .at[..., body.TRUNK_Z].multiply(-1.0))
+
+
 # ------------------------------------------------------------- objective --
 
 
@@ -771,7 +790,7 @@ def _frame_cameras(cam, obs, bones, distance):
 
 
 def _fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solver, num_starts,
-               distance, refit=False):
+               distance, refit=0):
   """The jitted core of `fit_pose_3d`: pure, for use inside other JAX code.
 
   Args:
@@ -784,15 +803,21 @@ def _fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solv
     max_iterations: [] int, per start (traced: no recompile per budget).
     mode, solver, distance: as in `fit_pose_3d` (static).
     num_starts: 1 + multi_start (static).
-    refit: (static) fit again from the best (lowest objective) of the
-      `limb_alternatives` of `init`, then `num_starts - 1` of: the other
-      alternatives, the closed-form guesses, START_POSES; `guess` is not used.
+    refit: (static) 0: a first fit (below). 1: fit again from the best
+      (lowest objective) of the `limb_alternatives` of `init`, then
+      `num_starts - 1` of: the other alternatives, the closed-form guesses,
+      START_POSES. 2: the same from the `limb_alternatives` of
+      `mirrored_trunk(init)`, every limb's best solution first (measured on
+      the benchmark's hard frames, three seeds: 31 fixed, against 28 when
+      the lowest objective goes first). `guess` is not used.
 
   Returns:
     PoseFit of [B] arrays. The starts of a frame are its `init` (guess
     False) or its best closed-form guess (guess True), then the next
     `num_starts - 1` of: the (other) closed-form guesses, START_POSES.
   """
+  if refit not in REFIT_ROUNDS:
+    raise ValueError(f'refit must be one of {REFIT_ROUNDS}, got {refit!r}')
   obs = normalize_lib.observe(keypoints)
   cams = _frame_cameras(cam, obs, bones, distance)
   fixed = jnp.asarray(START_POSES, init.dtype)
@@ -800,9 +825,10 @@ def _fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solv
   def one(args):
     o, m0, c = args
     if refit:
-      # The best alternative, then the next `num_starts - 1` of: the other
-      # alternatives, the closed-form guesses, START_POSES.
-      starts = _ranked(limb_alternatives(o, bones, m0, c), o, bones, c, mode)
+      if refit == 1:
+        starts = _ranked(limb_alternatives(o, bones, m0, c), o, bones, c, mode)
+      else:
+        starts = limb_alternatives(o, bones, mirrored_trunk(m0), c)
       if num_starts > 1:
         starts = jnp.concatenate([starts, _ranked_guesses(o, bones, m0, c, mode), fixed])
       starts = starts[:num_starts]
@@ -824,6 +850,10 @@ def _fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solv
   return _finish(angles, cost, its, conv, obs, cams, bones, mode)
 
 
+# `_fit_batch(refit=...)`: a first fit, then the restart rounds of
+# `fit_pose_3d(restart_above_px=...)`.
+REFIT_ROUNDS = (0, 1, 2)
+MAX_RESTART_ROUNDS = len(REFIT_ROUNDS) - 1
 _STATIC = ('mode', 'solver', 'num_starts', 'distance', 'refit')
 fit_batch = jax.jit(_fit_batch, static_argnames=_STATIC)
 
@@ -866,18 +896,52 @@ _CPU_OPTIONS = {'xla_cpu_experimental_ynn_fusion_type': 'LIBRARY_FUSION_TYPE_DOT
 
 
 @functools.lru_cache(maxsize=None)
-def _compiled_fit_batch():
-  """`_fit_batch_packed` jitted, with _CPU_OPTIONS on CPU (where this jaxlib
-  knows them)."""
-  options = {}
+def _compiler_options():
+  """_CPU_OPTIONS on CPU where this jaxlib knows them, else none."""
   if jax.default_backend() == 'cpu':
     try:
       jax.jit(lambda x: jnp.sum(x, -1), compiler_options=_CPU_OPTIONS).lower(
           jnp.zeros((2, 2))).compile()
-      options = _CPU_OPTIONS
+      return _CPU_OPTIONS
     except Exception:  # noqa: BLE001  (an unknown option: any XLA error type)
       pass
-  return jax.jit(_fit_batch_packed, static_argnames=_STATIC, compiler_options=options)
+  return {}
+
+
+# Compiled programs kept at once by the host-side wrappers (`fit_pose_3d`,
+# `fit_sequence`, `evaluate_pose`), least recently used dropped first. On
+# CPU each fit program holds ~1,500 memory mappings (XLA's JIT maps each of
+# its ~500 kernels' code and data apart), and Linux allows 65,530 per
+# process by default (vm.max_map_count): kept without bound, a long job that
+# meets many batch sizes, modes and restart rounds dies inside LLVM with
+# "Cannot allocate memory" after ~40 programs (it happened to
+# benchmarks/pose3d_fit.py). A dropped program compiles again (~15 s) when
+# it is needed again.
+MAX_COMPILED = 24
+_PROGRAMS: collections.OrderedDict = collections.OrderedDict()
+
+
+def _call(name, *args, **static):
+  """One of the jitted cores on `args` (static options as keywords), compiled
+  ahead of time and kept in an LRU of at most MAX_COMPILED programs.
+
+  Each program is compiled from a fresh wrapper of the function: JAX's own
+  caches hold a compiled program only while that wrapper lives, so the
+  programs this drops are freed (a plain `jax.jit` keeps every one).
+  """
+  leaves, treedef = jax.tree.flatten(args)
+  key = (name, treedef, tuple((tuple(x.shape), np.dtype(x.dtype)) for x in leaves),
+         tuple(sorted(static.items())))
+  program = _PROGRAMS.pop(key, None)
+  if program is None:
+    fn = {'fit': _fit_batch_packed, 'track': _fit_track, 'evaluate': _evaluate}[name]
+    jitted = jax.jit(functools.partial(fn), static_argnames=tuple(static),
+                     compiler_options=_compiler_options())
+    program = jitted.lower(*args, **static).compile()
+  _PROGRAMS[key] = program                     # most recently used last
+  while len(_PROGRAMS) > max(int(MAX_COMPILED), 1):
+    _PROGRAMS.popitem(last=False)
+  return program(*args)
 
 
 DISTANCES = ('observed', 'fixed')
@@ -936,6 +1000,7 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
                 max_iterations: int | None = None, multi_start: int = 0,
                 restart_above_px: float | None = None,
                 restart_iterations: int | None = None,
+                restart_rounds: int = MAX_RESTART_ROUNDS,
                 distance: str = 'observed') -> PoseFit:
   """Fits the body model to every frame independently (thesis ch. 5.5).
 
@@ -962,17 +1027,22 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
       ch. 5.7), then START_POSES; the lowest objective wins. Costs about
       `1 + multi_start` times one start. At most MAX_STARTS. With
       `restart_above_px`, used only on the frames that are fitted again.
-    restart_above_px: fit the frames whose first fit is worse than this
-      reprojection RMSE (pixels; e.g. 1.5x your keypoint noise) again, from
-      the best of their fit's `limb_alternatives` (its trunk, each limb
-      re-solved on both depth branches), plus `multi_start` more starts (the
-      other alternatives, then as above), keeping whichever result has the
-      lower objective. Most frames fit well at once, so this costs a
-      fraction of multi-starting them all. None: no second pass.
-    restart_iterations: the second pass's budget per start (default
+    restart_above_px: fit the frames whose fit is worse than this
+      reprojection RMSE (pixels; e.g. 1.5x your keypoint noise) again, in
+      up to `restart_rounds` rounds, each on the frames still worse than
+      this, keeping whichever result has the lower objective. Round 1
+      starts from the best of the fit's `limb_alternatives` (its trunk,
+      each limb re-solved on both depth branches), round 2 from its
+      `mirrored_trunk` with the limbs re-solved; each plus `multi_start`
+      more starts (the other alternatives, then as above). Most frames fit
+      well at once, so this costs a fraction of multi-starting them all.
+      None: no restarts.
+    restart_iterations: each restart round's budget per start (default
       `max_iterations`): the frames it refits are the hard ones, and a
-      short first pass (e.g. 4-5 iterations) with a longer second one
-      (e.g. 12) spends the iterations where they are needed.
+      short first pass (e.g. 3 iterations) with longer restarts (e.g. 8)
+      spends the iterations where they are needed.
+    restart_rounds: 1 (limb alternatives only) or 2 (default: then the
+      mirrored trunk).
 
   Returns:
     PoseFit of NumPy arrays with leading shape [...] (host-side wrapper:
@@ -996,6 +1066,11 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
   budget = _budget(max_iterations, solver)
   restart_budget = (budget if restart_iterations is None
                     else _budget(restart_iterations, solver, 'restart_iterations'))
+  if not (isinstance(restart_rounds, (int, np.integer))
+          and 1 <= restart_rounds <= MAX_RESTART_ROUNDS):
+    raise ValueError(f'restart_rounds must be an int in [1, {MAX_RESTART_ROUNDS}], '
+                     f'got {restart_rounds!r}')
+  rounds = int(restart_rounds)
   flat = keypoints.reshape((n, 25, 3))
   m0 = _init(init, lead).reshape((n, body.NUM_ANGLES))
   run = functools.partial(_fit_padded, guess=init is None, cam=cam, bones=bones_tree,
@@ -1004,10 +1079,12 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
     out = run(flat, m0, num_starts=1 + int(multi_start), budget=budget)
   else:
     out = run(flat, m0, num_starts=1, budget=budget)
-    redo = np.nonzero((out.status != NOT_FITTABLE)
-                      & (out.reprojection_rmse > restart_above_px))[0]
-    if redo.size:
-      again = run(flat[redo], out.angles[redo], num_starts=1 + int(multi_start), refit=True,
+    for refit in range(1, rounds + 1):
+      redo = np.nonzero((out.status != NOT_FITTABLE)
+                        & (out.reprojection_rmse > restart_above_px))[0]
+      if not redo.size:
+        break
+      again = run(flat[redo], out.angles[redo], num_starts=1 + int(multi_start), refit=refit,
                   budget=restart_budget)
       better = again.loss < out.loss[redo]
       for field, a in zip(PoseFit._fields, again):
@@ -1016,7 +1093,7 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
 
 
 def _fit_padded(keypoints, m0, *, num_starts, guess, cam, bones, budget, mode, solver,
-                distance, refit=False) -> PoseFit:
+                distance, refit=0) -> PoseFit:
   """`fit_batch` on [n] frames padded to a bucket size; NumPy results [n]."""
   n = keypoints.shape[0]
   size = _bucket(n)   # padded batch sizes: fewer recompiles
@@ -1025,9 +1102,9 @@ def _fit_padded(keypoints, m0, *, num_starts, guess, cam, bones, budget, mode, s
   flat[:n] = keypoints
   init = np.broadcast_to(NEUTRAL_ANGLES, (size, body.NUM_ANGLES)).copy()
   init[:n] = m0
-  floats, ints = jax.device_get(_compiled_fit_batch()(
-      flat, init, np.asarray(guess), cam, bones, np.int32(budget), mode=mode, solver=solver,
-      num_starts=num_starts, distance=distance, refit=refit))
+  floats, ints = jax.device_get(_call(
+      'fit', flat, init, np.asarray(guess), cam, bones, np.int32(budget), mode=mode,
+      solver=solver, num_starts=num_starts, distance=distance, refit=refit))
   return _unpack(np.array(floats[:n]), np.array(ints[:n]))
 
 
@@ -1039,7 +1116,6 @@ def _budget(max_iterations, solver, name='max_iterations') -> int:
   return int(max_iterations)
 
 
-@functools.partial(jax.jit, static_argnames=('mode', 'distance'))
 def _evaluate(keypoints, angles, cam, bones, *, mode, distance):
   obs = normalize_lib.observe(keypoints)
   cams = _frame_cameras(cam, obs, bones, distance)
@@ -1071,9 +1147,16 @@ def evaluate_pose(keypoints, angles, mode: str = 'upper', *,
   lead = keypoints.shape[:-2]
   n = int(np.prod(lead, dtype=np.int64))
   m = np.broadcast_to(np.asarray(angles, np.float32), lead + (body.NUM_ANGLES,))
-  out = _evaluate(keypoints.reshape((n, 25, 3)), m.reshape((n, body.NUM_ANGLES)), cam,
-                  bones_tree, mode=mode, distance=distance)
-  return jax.tree.map(lambda a: np.asarray(a).reshape(lead + a.shape[1:]), out)
+  if n == 0:
+    return _empty(lead)
+  size = _bucket(n)                      # padded with empty frames: fewer programs
+  flat = np.zeros((size, 25, 3), np.float32)
+  flat[:n] = keypoints.reshape((n, 25, 3))
+  padded = np.zeros((size, body.NUM_ANGLES), np.float32)
+  padded[:n] = m.reshape((n, body.NUM_ANGLES))
+  out = jax.device_get(_call('evaluate', flat, padded, cam, bones_tree, mode=mode,
+                             distance=distance))
+  return jax.tree.map(lambda a: np.asarray(a)[:n].reshape(lead + a.shape[1:]), out)
 
 
 def _empty(lead) -> PoseFit:
@@ -1117,7 +1200,6 @@ def sagittal_flips(angles):
   return clip_to_limits(jnp.stack([flip_trunk, flip_arms, flip_legs], axis=-2))
 
 
-@functools.partial(jax.jit, static_argnames=('mode', 'solver', 'multi_start', 'distance'))
 def _fit_track(keypoints, init, guess_first, smoothness, cam, bones, max_iterations, *, mode,
                solver, multi_start, distance):
   """keypoints [T, 25, 3], init [19] -> PoseFit [T] (warm-started scan)."""
@@ -1192,10 +1274,10 @@ def fit_sequence(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', 
   size = _bucket(t)   # padded with empty (unfittable) frames at the end: fewer recompiles
   flat = np.zeros((n, size, 25, 3), np.float32)
   flat[:, :t] = keypoints.reshape((n, t, 25, 3))
-  run = functools.partial(
-      _fit_track, init=m0, smoothness=np.float32(smoothness), cam=cam, bones=bones_tree,
-      max_iterations=np.int32(_budget(max_iterations, solver)), mode=mode, solver=solver,
-      multi_start=bool(multi_start), distance=distance, guess_first=np.asarray(init is None))
-  outs = jax.device_get([run(flat[i]) for i in range(n)])
+  dynamic = (m0, np.asarray(init is None), np.float32(smoothness), cam, bones_tree,
+             np.int32(_budget(max_iterations, solver)))
+  outs = jax.device_get([_call('track', flat[i], *dynamic, mode=mode, solver=solver,
+                               multi_start=bool(multi_start), distance=distance)
+                         for i in range(n)])
   out = jax.tree.map(lambda *xs: np.stack(xs)[:, :t], *outs)
   return jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), out)

@@ -5,6 +5,11 @@ tests share three: LM 'full' and BFGS 'upper' on batches of 2..8 frames, and
 fit_sequence 'full' on clips of 17..32 frames (the CLI test reuses it).
 """
 
+import collections
+import functools
+import gc
+import os
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -337,8 +342,9 @@ def test_adaptive_restarts_refit_only_the_bad_frames():
   for a, b in zip(never, single):
     np.testing.assert_array_equal(a, b)
   threshold = float(np.median(single.reprojection_rmse))
-  # multi_start=3 with the restart: all four limb alternatives.
-  some = fit.fit_pose_3d(kp, mode='upper', multi_start=3, restart_above_px=threshold)
+  # multi_start=3 with the restart: all four limb alternatives (round 1).
+  some = fit.fit_pose_3d(kp, mode='upper', multi_start=3, restart_above_px=threshold,
+                         restart_rounds=1)
   good = single.reprojection_rmse <= threshold
   assert 0 < good.sum() < len(kp)
   np.testing.assert_array_equal(some.angles[good], single.angles[good])   # untouched
@@ -364,7 +370,7 @@ def test_adaptive_restarts_refit_only_the_bad_frames():
   # The second pass's own budget: with 0 iterations the restart can only
   # take an alternative as it is (and reports 0 iterations where it did).
   start_only = fit.fit_pose_3d(kp, mode='upper', multi_start=3, restart_above_px=threshold,
-                               restart_iterations=0)
+                               restart_iterations=0, restart_rounds=1)
   taken = start_only.loss < single.loss
   np.testing.assert_array_equal(start_only.iterations[taken], 0)
   np.testing.assert_array_equal(start_only.iterations[~taken], single.iterations[~taken])
@@ -375,6 +381,53 @@ def test_adaptive_restarts_refit_only_the_bad_frames():
     fit.fit_pose_3d(kp, restart_above_px=3.0, restart_iterations=-1)
   with pytest.raises(ValueError, match='restart_above_px'):
     fit.fit_pose_3d(kp, multi_start=1, restart_above_px=float('nan'))
+  for rounds in (0, 3, 1.5):
+    with pytest.raises(ValueError, match='restart_rounds must be an int in'):
+      fit.fit_pose_3d(kp, restart_above_px=3.0, restart_rounds=rounds)
+
+
+def test_second_restart_round_recovers_a_fit_stuck_on_the_mirrored_trunk():
+  # Fits stuck on the depth-mirrored trunk (the start, kept with 0
+  # iterations): round 1 re-solves the limbs on that wrong trunk and stays
+  # far off; round 2 mirrors it back and lands on the noiseless keypoints.
+  rng = np.random.default_rng(0)
+  truth = random_poses(8, seed=5)
+  truth[:, body.TRUNK_Z] = rng.choice([-1, 1], 8) * rng.uniform(0.4, 1.2, 8)
+  truth[:, body.TRUNK_Y] = rng.uniform(-0.17, 0.17, 8)
+  kp = observe(truth)
+  stuck = np.asarray(fit.mirrored_trunk(truth))
+  run = functools.partial(fit.fit_pose_3d, kp, mode='full', init=stuck, max_iterations=0,
+                          restart_above_px=1.0, restart_iterations=0)
+  one, two = run(restart_rounds=1), run()
+  assert np.all(one.reprojection_rmse > 5.0)
+  assert np.all(two.reprojection_rmse < 1.0)
+  np.testing.assert_allclose(two.angles[:, body.TRUNK_ANGLES], truth[:, body.TRUNK_ANGLES],
+                             atol=1e-5)
+  assert np.all(two.loss < one.loss)
+
+
+def test_mirrored_trunk_reflects_the_body_through_the_frontal_plane():
+  # With the neck and limbs at 0 every joint but the nose lies in the trunk's
+  # frontal plane, so the mirrored trunk (X, -Y, -Z) puts each of them at
+  # its reflection x -> -x (body x: forward, the depth of a frontal view).
+  rng = np.random.default_rng(4)
+  angles = np.zeros((32, 19), np.float32)
+  angles[:, body.TRUNK_X] = rng.uniform(-0.3, 0.3, 32)
+  angles[:, body.TRUNK_Y] = rng.uniform(-0.17, 0.17, 32)     # both signs within the limits
+  angles[:, body.TRUNK_Z] = rng.uniform(-1.5, 1.5, 32)
+  mirrored = np.asarray(fit.mirrored_trunk(angles))
+  np.testing.assert_allclose(mirrored[:, body.TRUNK_ANGLES],
+                             angles[:, body.TRUNK_ANGLES] * np.array([1, -1, -1]), atol=1e-7)
+  a, b = (np.asarray(fk.forward_kinematics(m)) for m in (angles, mirrored))
+  others = [k for k in range(body.NUM_KEYPOINTS) if k != body.NOSE]
+  np.testing.assert_allclose(b[:, others], a[:, others] * np.array([-1.0, 1.0, 1.0]),
+                             atol=1e-5)
+  assert np.abs(a[:, others, 0]).max() > 0.05         # the trunks do lean in depth
+  # Outside the limits' symmetric part it clips: Trunk Y 20 deg -> -10 deg.
+  bent = np.zeros(19, np.float32)
+  bent[body.TRUNK_Y] = body.JOINT_LIMITS[body.TRUNK_Y, 1]
+  assert np.isclose(fit.mirrored_trunk(bent)[body.TRUNK_Y], body.JOINT_LIMITS[body.TRUNK_Y, 0])
+  assert_within_limits(np.asarray(fit.mirrored_trunk(rng.uniform(-4, 4, (64, 19)))))
 
 
 def test_limb_alternatives_re_solve_the_limbs_on_both_branches():
@@ -422,3 +475,29 @@ def test_batch_buckets_pad_by_at_most_a_third():
       assert size - n < size / 3, (n, size)      # the padding is under a third of the batch
   assert sorted(set(s for s in sizes if 8 <= s <= 1024)) == [
       8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, 1024]
+
+
+@pytest.mark.skipif(not os.path.exists('/proc/self/maps'), reason='counts Linux memory mappings')
+def test_compiled_programs_are_bounded_and_freed(monkeypatch):
+  # XLA:CPU maps every kernel of a program apart; a process that kept every
+  # program would run out of mappings (vm.max_map_count). With room for one
+  # program, four batch buckets leave about one program's mappings behind.
+  def mappings():
+    with open('/proc/self/maps') as f:
+      return sum(1 for _ in f)
+
+  monkeypatch.setattr(fit, 'MAX_COMPILED', 1)
+  monkeypatch.setattr(fit, '_PROGRAMS', collections.OrderedDict())
+  truth = random_poses(16, seed=2)
+  kp = observe(truth)
+  before = mappings()
+  first = fit.evaluate_pose(kp[:1], truth[:1], mode='upper')           # bucket 1
+  one_program = mappings() - before
+  assert one_program > 50
+  for n in (2, 12, 16):                                                  # buckets 8, 12, 16
+    out = fit.evaluate_pose(kp[:n], truth[:n], mode='upper')
+    np.testing.assert_allclose(out.reprojection_rmse, 0.0, atol=0.05)    # still right
+  gc.collect()
+  assert len(fit._PROGRAMS) == 1
+  assert mappings() - before < 2 * one_program
+  np.testing.assert_allclose(first.loss, out.loss[:1], rtol=1e-5, atol=1e-12)
