@@ -1098,14 +1098,23 @@ def _fit_padded(keypoints, m0, *, num_starts, guess, cam, bones, budget, mode, s
   n = keypoints.shape[0]
   size = _bucket(n)   # padded batch sizes: fewer recompiles
   # Host-side padding: a single frame costs one dispatch, not dozens.
-  flat = np.zeros((size, 25, 3), np.float32)
-  flat[:n] = keypoints
-  init = np.broadcast_to(NEUTRAL_ANGLES, (size, body.NUM_ANGLES)).copy()
-  init[:n] = m0
   floats, ints = jax.device_get(_call(
-      'fit', flat, init, np.asarray(guess), cam, bones, np.int32(budget), mode=mode,
+      'fit', _padded(keypoints, size), _padded(m0, size, NEUTRAL_ANGLES), np.asarray(guess),
+      cam, bones, np.int32(budget), mode=mode,
       solver=solver, num_starts=num_starts, distance=distance, refit=refit))
   return _unpack(np.array(floats[:n]), np.array(ints[:n]))
+
+
+def _padded(x, size, fill=0.0, axis=0):
+  """float32 `x` padded with `fill` (broadcast) to `size` along `axis`: the
+  padded frames of a batch bucket (empty keypoints: unfittable)."""
+  x = np.asarray(x, np.float32)
+  shape = list(x.shape)
+  shape[axis] = size
+  out = np.empty(shape, np.float32)
+  out[...] = fill
+  out[(slice(None),) * axis + (slice(0, x.shape[axis]),)] = x
+  return out
 
 
 def _budget(max_iterations, solver, name='max_iterations') -> int:
@@ -1150,12 +1159,9 @@ def evaluate_pose(keypoints, angles, mode: str = 'upper', *,
   if n == 0:
     return _empty(lead)
   size = _bucket(n)                      # padded with empty frames: fewer programs
-  flat = np.zeros((size, 25, 3), np.float32)
-  flat[:n] = keypoints.reshape((n, 25, 3))
-  padded = np.zeros((size, body.NUM_ANGLES), np.float32)
-  padded[:n] = m.reshape((n, body.NUM_ANGLES))
-  out = jax.device_get(_call('evaluate', flat, padded, cam, bones_tree, mode=mode,
-                             distance=distance))
+  out = jax.device_get(_call('evaluate', _padded(keypoints.reshape((n, 25, 3)), size),
+                             _padded(m.reshape((n, body.NUM_ANGLES)), size), cam, bones_tree,
+                             mode=mode, distance=distance))
   return jax.tree.map(lambda a: np.asarray(a)[:n].reshape(lead + a.shape[1:]), out)
 
 
@@ -1272,8 +1278,7 @@ def fit_sequence(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', 
     raise ValueError(f'init must be [{body.NUM_ANGLES}] angles, got {np.shape(init)}')
   n = int(np.prod(lead, dtype=np.int64))
   size = _bucket(t)   # padded with empty (unfittable) frames at the end: fewer recompiles
-  flat = np.zeros((n, size, 25, 3), np.float32)
-  flat[:, :t] = keypoints.reshape((n, t, 25, 3))
+  flat = _padded(keypoints.reshape((n, t, 25, 3)), size, axis=1)
   dynamic = (m0, np.asarray(init is None), np.float32(smoothness), cam, bones_tree,
              np.int32(_budget(max_iterations, solver)))
   outs = jax.device_get([_call('track', flat[i], *dynamic, mode=mode, solver=solver,
