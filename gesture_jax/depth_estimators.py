@@ -70,6 +70,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from gesture_jax import plots as plots_lib
 from gesture_jax.data import pipeline
 from gesture_jax.models import depth_mlp
 from gesture_jax.pose import features, filtering, focus, hands, openpose, skeleton
@@ -893,7 +894,7 @@ def evaluate_tables(predict, tables: Mapping[str, Mapping[str, np.ndarray]], run
       ious.append(iou)
       ious_true.append(iou_true)
     if plots:
-      save_depth_plots(pred, true, name, run_dir, split)
+      plots_lib.save_depth_plots(pred, true, name, run_dir, split)
   rel_wrist = np.concatenate(rel_wrist)
   out['wrist_mean_relative_error'] = float(rel_wrist.mean()) if rel_wrist.size else math.nan
   iou, iou_true = np.concatenate(ious), np.concatenate(ious_true)
@@ -906,47 +907,6 @@ def evaluate_tables(predict, tables: Mapping[str, Mapping[str, np.ndarray]], run
       'median_with_true_depth': float(np.median(iou_true)) if iou.size else math.nan,
       'num_boxes': int(iou.size)}
   return out
-
-
-def _pyplot():
-  import matplotlib
-  matplotlib.use('Agg')
-  import matplotlib.pyplot as plt
-  return plt
-
-
-def save_depth_plots(pred, true, name: str, run_dir: str, split: str = 'test') -> None:
-  """``depth_scatter_<name>.png`` (predicted vs true) and ``depth_error_hist_<name>.png``."""
-  plt = _pyplot()
-  pred, true = np.asarray(pred, np.float64), np.asarray(true, np.float64)
-  ok = np.isfinite(pred)
-  pred, true = pred[ok], true[ok]
-  label = {'neck': 'neck (f_n)', 'left': 'left wrist (f_l)', 'right': 'right wrist (f_r)'}[name]
-  fig, ax = plt.subplots(figsize=(5, 5))
-  ax.scatter(true, pred, s=3, alpha=0.3)
-  if true.size:
-    lo, hi = float(min(true.min(), pred.min())), float(max(true.max(), pred.max()))
-    ax.plot([lo, hi], [lo, hi], 'k--', linewidth=1, label='y = x')
-    ax.legend(loc='upper left')
-  ax.set_xlabel('true depth (m)')
-  ax.set_ylabel('predicted depth (m)')
-  ax.set_title(f'{label}, {split}: predicted vs true')
-  ax.grid(alpha=0.3)
-  fig.tight_layout()
-  fig.savefig(os.path.join(run_dir, f'depth_scatter_{name}.png'), dpi=110)
-  plt.close(fig)
-  fig, ax = plt.subplots(figsize=(6, 4))
-  rel = 100.0 * (pred - true) / true if true.size else np.zeros(0)
-  ax.hist(rel, bins=60, color='tab:blue', alpha=0.8)
-  ax.axvline(0.0, color='k', linewidth=1)
-  ax.set_xlabel('relative error (predicted - true) / true, %')
-  ax.set_ylabel('frames')
-  mre = float(np.mean(np.abs(rel))) if rel.size else math.nan
-  ax.set_title(f'{label}, {split}: mean |error| {mre:.2f} %')
-  ax.grid(alpha=0.3)
-  fig.tight_layout()
-  fig.savefig(os.path.join(run_dir, f'depth_error_hist_{name}.png'), dpi=110)
-  plt.close(fig)
 
 
 def acceptance(summary: Mapping) -> dict:

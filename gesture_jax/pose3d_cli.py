@@ -23,6 +23,8 @@ the end. A thin layer: `add_parser` for `gesture_jax.cli`, `run` does the work.
 from __future__ import annotations
 
 import json
+
+from gesture_jax import plots
 import os
 
 DESCRIPTION = """\
@@ -109,55 +111,6 @@ def fit_clip(keypoints, *, mode, solver='lm', smoothness=0.0, multi_start=True,
   return jax.tree.map(lambda *xs: np.concatenate(xs), *pieces)
 
 
-def plot_frame(path, result, index, frame_number, mode, status_name):
-  """One Fig. 5.3-style PNG: 2D normalized observation vs projection, 3D skeleton."""
-  import matplotlib
-  matplotlib.use('Agg')
-  import matplotlib.pyplot as plt
-  import numpy as np
-
-  from gesture_jax.kinematics import body
-
-  model2d = result.model2d[index]
-  observed = result.normalized[index]
-  joints = result.joints3d[index]
-  fig = plt.figure(figsize=(10, 5))
-  ax = fig.add_subplot(1, 2, 1)
-  hip = 0.5 * (model2d[body.RHIP] + model2d[body.LHIP])
-  trunk = np.stack([model2d[body.NECK], hip])
-  ax.plot(trunk[:, 0], trunk[:, 1], color='tab:green', lw=2)
-  for a, b in body.SKELETON_EDGES:
-    ax.plot(model2d[[a, b], 0], model2d[[a, b], 1], color='tab:green', lw=2)
-  ax.scatter(model2d[:, 0], model2d[:, 1], color='tab:red', s=18, zorder=3,
-             label='model projection')
-  seen = np.linalg.norm(observed - hip, axis=-1) > 1e-6   # missing ones sit on the hip
-  ax.scatter(observed[seen, 0], observed[seen, 1], color='gold', edgecolor='k', s=28, zorder=4,
-             label='OpenPose (normalized)')
-  ax.invert_yaxis()
-  ax.set_aspect('equal')
-  ax.set_title(f'frame {frame_number}: {status_name}, '
-               f'{result.reprojection_rmse[index]:.2f} px RMSE')
-  ax.legend(loc='lower right', fontsize=8)
-  ax3 = fig.add_subplot(1, 2, 2, projection='3d')
-  spine = np.stack([joints[body.NECK], 0.5 * (joints[body.RHIP] + joints[body.LHIP])])
-  ax3.plot(spine[:, 0], spine[:, 1], spine[:, 2], color='tab:blue', lw=2)
-  for a, b in body.SKELETON_EDGES:
-    ax3.plot(joints[[a, b], 0], joints[[a, b], 1], joints[[a, b], 2], color='tab:blue', lw=2)
-  ax3.scatter(joints[:, 0], joints[:, 1], joints[:, 2], color='tab:red', s=12)
-  r = 1.0
-  ax3.set_xlim(-r, r)
-  ax3.set_ylim(-r, r)
-  ax3.set_zlim(-r, r)
-  ax3.set_xlabel('x forward (m)')
-  ax3.set_ylabel('y left (m)')
-  ax3.set_zlabel('z up (m)')
-  ax3.view_init(elev=15, azim=25)
-  ax3.set_title(f'3D pose ({mode} body)')
-  fig.tight_layout()
-  _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80, format='png'))
-  plt.close(fig)
-
-
 def run(args, overrides=()) -> dict:
   """Runs `gesture-jax pose3d` (see the module docstring); returns the summary."""
   del overrides
@@ -231,7 +184,7 @@ def run(args, overrides=()) -> dict:
     os.makedirs(plot_dir, exist_ok=True)
   for i in chosen:
     number = int(seq.frame_index[i])
-    plot_frame(os.path.join(plot_dir, f'frame_{number:012d}.png'), res, i, number, args.mode,
+    plots.save_pose3d_frame_png(os.path.join(plot_dir, f'frame_{number:012d}.png'), res, i, number, args.mode,
                names[i])
 
   summary = {'frames': len(frames), 'status_counts': counts, 'bad_files': len(seq.bad_files),

@@ -39,6 +39,7 @@ import optax
 from jax.sharding import NamedSharding, PartitionSpec as P
 from tqdm.auto import tqdm
 
+from gesture_jax import plots
 from gesture_jax.data import pipeline
 from gesture_jax.train import checkpoint as ckpt_lib
 from gesture_jax.train import freeze
@@ -360,7 +361,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
              'classes': list(task.class_names), 'num_devices': len(devices),
              'phase_starts': list(schedule.phase_starts), 'phases': list(phase_names)}
   summary.update(evaluate_splits(config, workdir, task, final, devices=devices))
-  metrics_lib.save_curves_png(metrics_lib.read_metrics(writer.path),
+  plots.save_curves_png(metrics_lib.read_metrics(writer.path),
                               os.path.join(workdir, 'curves.png'), schedule.phase_starts)
   with open(os.path.join(workdir, 'summary.json'), 'w') as f:
     json.dump(summary, f, indent=2)
@@ -397,7 +398,7 @@ def evaluate_splits(config: ml_collections.ConfigDict, workdir: str, task: Task,
     out[split] = {'accuracy': report['accuracy'], 'num_examples': report['num_examples'],
                   'loss': float(res['loss'].mean()), 'per_class': report['per_class'],
                   'confusion_matrix': cm.tolist()}
-    metrics_lib.save_confusion_png(cm, task.class_names,
+    plots.save_confusion_png(cm, task.class_names,
                                    os.path.join(workdir, f'confusion_matrix_{split}.png'),
                                    title=f'Normalized confusion matrix ({split})')
   return out

@@ -1,9 +1,9 @@
-"""Metric writing (TensorBoard events + metrics.jsonl), classification metrics, plots.
+"""Metric writing (TensorBoard events + metrics.jsonl) and classification metrics.
 
     >>> writer = MetricWriter(workdir)          # resumable: drops records > step
     >>> writer.write(step, {'train/loss': 0.3})
     >>> cm = confusion_matrix(labels, preds, num_classes=10)
-    >>> save_confusion_png(cm, class_names, workdir / 'confusion_matrix.png')
+    >>> report = classification_report(cm, class_names)   # PNGs: gesture_jax.plots
 """
 
 from __future__ import annotations
@@ -95,59 +95,3 @@ def classification_report(cm: np.ndarray, class_names: Sequence[str]) -> dict:
                        'support': support}
   return {'accuracy': float(np.trace(cm)) / total if total else math.nan,
           'num_examples': total, 'per_class': per_class}
-
-
-def _pyplot():
-  import matplotlib
-  matplotlib.use('Agg')
-  import matplotlib.pyplot as plt
-  return plt
-
-
-def save_confusion_png(cm: np.ndarray, class_names: Sequence[str], path: str,
-                       title: str = 'Normalized confusion matrix') -> None:
-  """Heat map of the row-normalized confusion matrix with values (Fig. 3.11)."""
-  plt = _pyplot()
-  norm = normalize_rows(cm)
-  n = len(class_names)
-  fig, ax = plt.subplots(figsize=(max(4, 0.6 * n + 2), max(4, 0.6 * n + 1.5)))
-  im = ax.imshow(norm, cmap='Blues', vmin=0.0, vmax=1.0)
-  ax.set_xticks(range(n), class_names, rotation=45, ha='right')
-  ax.set_yticks(range(n), class_names)
-  ax.set_xlabel('predicted')
-  ax.set_ylabel('true')
-  ax.set_title(title)
-  if n <= 30:
-    for i in range(n):
-      for j in range(n):
-        ax.text(j, i, f'{norm[i, j]:.2f}', ha='center', va='center', fontsize=7,
-                color='white' if norm[i, j] > 0.5 else 'black')
-  fig.colorbar(im, ax=ax, fraction=0.046)
-  fig.tight_layout()
-  fig.savefig(path, dpi=120)
-  plt.close(fig)
-
-
-def save_curves_png(records: Sequence[Mapping], path: str, phase_starts: Sequence[int] = (),
-                    title: str = 'Training and validation curves') -> None:
-  """Loss and accuracy against step (Fig. 3.10), phase changes as vertical lines."""
-  plt = _pyplot()
-  fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-  for ax, metric in zip(axes, ('loss', 'accuracy')):
-    for split, style in (('train', '-'), ('val', 'o-')):
-      key = f'{split}/{metric}'
-      pts = [(r['step'], r[key]) for r in records if key in r]
-      if pts:
-        xs, ys = zip(*pts)
-        ax.plot(xs, ys, style, label=split, markersize=3)
-    for s in phase_starts[1:]:
-      ax.axvline(s, color='gray', linestyle='--', linewidth=0.8)
-    ax.set_xlabel('step')
-    ax.set_ylabel(metric)
-    ax.grid(alpha=0.3)
-    if ax.get_legend_handles_labels()[0]:  # Regression runs have no accuracy curve.
-      ax.legend()
-  fig.suptitle(title)
-  fig.tight_layout()
-  fig.savefig(path, dpi=120)
-  plt.close(fig)
