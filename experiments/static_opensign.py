@@ -14,7 +14,7 @@ one epoch per phase).
 Sweeps: ``for lr in 1e-3 3e-4 1e-4; do gesture-jax train ... --config.optim.learning_rate=$lr; done``.
 """
 
-from gesture_jax import static_gestures
+from gesture_jax.tasks import static_gestures
 
 
 def get_config(arg=None):

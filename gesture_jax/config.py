@@ -1,4 +1,4 @@
-"""Experiment configs: `experiments/<name>.py:get_config(arg)` plus overrides.
+"""Experiment configs: `<file>.py:get_config(arg)` plus overrides.
 
 An experiment is a Python file with ``get_config(arg: str | None) ->
 ml_collections.ConfigDict``. The part after ``:`` in the spec is passed as
@@ -6,7 +6,7 @@ ml_collections.ConfigDict``. The part after ``:`` in the spec is passed as
 ``--config.train.batch_size=32`` replace existing values; an unknown key is an
 error that names it (and suggests the closest existing key).
 
-    >>> cfg = load_config('experiments/static_synthetic.py:quick',
+    >>> cfg = load_config('static_synthetic:quick',      # built in (gesture_jax/configs)
     ...                   ['--config.train.batch_size=32'])
     >>> cfg.train.batch_size
     32
@@ -22,6 +22,8 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 import ml_collections
+
+from gesture_jax import configs
 
 
 class ConfigError(ValueError):
@@ -43,16 +45,34 @@ def _import_file(path: str):
   return module
 
 
+def packaged_experiments() -> list[str]:
+  """Names of the experiment configs that ship inside the package (``gesture_jax/configs``)."""
+  folder = os.path.dirname(configs.__file__)
+  return sorted(os.path.splitext(f)[0] for f in os.listdir(folder)
+                if f.endswith('.py') and not f.startswith('_'))
+
+
 def resolve_experiment(spec: str) -> tuple[str, str | None]:
-  """Splits 'path.py:arg' and resolves bare names against experiments/."""
+  """Splits 'path.py:arg'; a bare name (no folder) that is not a file is a packaged config.
+
+  Returns:
+    (path of the config file, arg or None).
+
+  Raises:
+    ConfigError: neither a file nor a packaged config (the message lists the
+      packaged ones).
+  """
   path, _, arg = spec.partition(':')
+  if not path:
+    raise ConfigError(f'empty config name in {spec!r}')
   if not path.endswith('.py'):
     path = path + '.py'
-  if not os.path.isfile(path):
-    here = os.path.join(os.path.dirname(os.path.dirname(__file__)),
-                        'experiments', os.path.basename(path))
-    if os.path.isfile(here):
-      path = here
+  if not os.path.isfile(path) and os.path.dirname(path) == '':
+    packaged = os.path.join(os.path.dirname(configs.__file__), path)
+    if os.path.isfile(packaged):
+      return packaged, (arg or None)
+    raise ConfigError(f'config file not found: {path} (built-in configs: '
+                      f'{", ".join(packaged_experiments())}; or give a path to a .py file)')
   return path, (arg or None)
 
 
@@ -60,8 +80,9 @@ def load_config(spec: str, overrides: Sequence[str] = ()) -> ml_collections.Conf
   """Loads `path.py[:arg]`, applies `--config.key=value` overrides, locks it.
 
   Args:
-    spec: 'experiments/static_synthetic.py:quick' (path may omit '.py' or be
-      a bare experiment name found in the repository's experiments/ folder).
+    spec: 'experiments/static_opensign.py:quick' (a path; '.py' may be
+      omitted), or a bare built-in name such as 'static_synthetic:quick'
+      (``gesture_jax/configs``).
     overrides: strings 'config.a.b=value' or '--config.a.b=value'.
 
   Returns:
@@ -69,7 +90,10 @@ def load_config(spec: str, overrides: Sequence[str] = ()) -> ml_collections.Conf
   """
   path, arg = resolve_experiment(spec)
   module = _import_file(path)
-  config = module.get_config(arg)
+  try:
+    config = module.get_config(arg)
+  except (ValueError, KeyError, TypeError) as e:  # e.g. an unknown variant after ':'.
+    raise ConfigError(f'{path}: get_config({arg!r}): {e}') from e
   if not isinstance(config, ml_collections.ConfigDict):
     raise ConfigError(f'{path}: get_config({arg!r}) must return a ConfigDict, '
                       f'got {type(config).__name__}')

@@ -13,21 +13,22 @@ import json
 import math
 import os
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from gesture_jax import config as config_lib
-from gesture_jax import depth_cli, inference
-from gesture_jax import depth_estimators as de
+from gesture_jax import inference
+from gesture_jax.cli import depth as depth_cli
+from gesture_jax.data import frame_tables, scalers
+from gesture_jax.tasks import depth_estimators as de
 from gesture_jax.kinematics import body, camera, fk
-from gesture_jax.pose import features, filtering, hands, openpose
+from gesture_jax.pose import depth_features, features, filtering, focus, hands, openpose
 from gesture_jax.train import checkpoint as ckpt_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-EXPERIMENT = os.path.join(ROOT, 'experiments', 'depth_estimators.py')
+EXPERIMENT = 'depth_estimators'
 FOCAL = camera.KINECT_V2_FOCAL_PX
 
 
@@ -114,22 +115,22 @@ def write_world(root, subjects=(('train', 4), ('valid', 1), ('test', 1)), videos
 
 def test_standardizer_hand_computed_and_json_round_trip(tmp_path):
   x = np.array([[1.0, 10.0, 5.0], [3.0, 10.0, 7.0]], np.float32)
-  s = de.Standardizer.fit(x)
+  s = scalers.Standardizer.fit(x)
   np.testing.assert_allclose(s.mean, [2.0, 10.0, 6.0])
   np.testing.assert_allclose(s.std, [1.0, 1.0, 1.0])      # the constant column keeps std 1
   np.testing.assert_allclose(s.transform(x), [[-1.0, 0.0, -1.0], [1.0, 0.0, 1.0]])
   np.testing.assert_allclose(s.inverse(s.transform(x)), x)
-  y = de.Standardizer.fit(np.array([[0.0], [4.0]])).transform(np.array([[6.0]]))
+  y = scalers.Standardizer.fit(np.array([[0.0], [4.0]])).transform(np.array([[6.0]]))
   np.testing.assert_allclose(y, [[2.0]])                   # mean 2, std 2
-  t = de.TargetScaler.fit(np.array([1.0, math.e ** 2]), 'log_depth')   # log: 0, 2
+  t = scalers.TargetScaler.fit(np.array([1.0, math.e ** 2]), 'log_depth')   # log: 0, 2
   assert (t.mean, t.std) == pytest.approx((1.0, 1.0))
   np.testing.assert_allclose(t.encode(np.array([1.0, math.e ** 2])), [-1.0, 1.0], atol=1e-12)
   np.testing.assert_allclose(t.decode(jnp.asarray([-1.0, 1.0])), [1.0, math.e ** 2], rtol=1e-6)
-  lin = de.TargetScaler.fit(np.array([2.0, 4.0]), 'depth')
+  lin = scalers.TargetScaler.fit(np.array([2.0, 4.0]), 'depth')
   np.testing.assert_allclose(lin.encode(np.array([2.0, 4.0, 5.0])), [-1.0, 1.0, 2.0])
   path = str(tmp_path / 'scalers.json')
-  de.save_scalers(path, s, t, 'neck')
-  s2, t2 = de.load_scalers(path)
+  scalers.save_scalers(path, s, t, estimator='neck')
+  s2, t2 = scalers.load_scalers(path)
   np.testing.assert_array_equal(s2.mean, s.mean)
   np.testing.assert_array_equal(s2.std, s.std)
   assert t2 == t
@@ -137,10 +138,10 @@ def test_standardizer_hand_computed_and_json_round_trip(tmp_path):
 
 
 @pytest.mark.parametrize('bad, match', [
-    (lambda: de.Standardizer.fit(np.array([[np.nan]])), 'NaN'),
-    (lambda: de.TargetScaler.fit(np.array([1.0, 0.0])), 'positive'),
-    (lambda: de.TargetScaler.fit(np.array([1.0]), 'inverse'), 'transform'),
-    (lambda: de.Standardizer.from_json({'mean': [0.0], 'std': [0.0]}), 'std > 0'),
+    (lambda: scalers.Standardizer.fit(np.array([[np.nan]])), 'NaN'),
+    (lambda: scalers.TargetScaler.fit(np.array([1.0, 0.0])), 'positive'),
+    (lambda: scalers.TargetScaler.fit(np.array([1.0]), 'inverse'), 'transform'),
+    (lambda: scalers.Standardizer.from_json({'mean': [0.0], 'std': [0.0]}), 'std > 0'),
 ])
 def test_scaler_errors(bad, match):
   with pytest.raises(ValueError, match=match):
@@ -161,24 +162,53 @@ def test_scaler_errors(bad, match):
     ((np.nan, 0, 2, 0.0), (0, 0, 2, 0.0), 0.0),                 # invalid (NaN)
 ])
 def test_rotated_box_iou_hand_computed(a, b, expected):
-  assert de.rotated_box_iou(np.array(a, float), np.array(b, float)) == pytest.approx(expected,
+  assert focus.rotated_box_iou(np.array(a, float), np.array(b, float)) == pytest.approx(expected,
                                                                                     abs=1e-9)
 
 
-def test_rotated_box_iou_matches_opencv():
+def _corners(box):
+  c, s = math.cos(box[3]), math.sin(box[3])
+  u, v = np.array([c, s]) * box[2] / 2, np.array([-s, c]) * box[2] / 2
+  centre = np.asarray(box[:2], float)
+  return np.stack([centre - u - v, centre + u - v, centre + u + v, centre - u + v])
+
+
+def _area(poly):
+  x, y = poly[:, 0], poly[:, 1]
+  return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def _clip(subject, clipper):
+  """Sutherland-Hodgman: the part of convex ``subject`` inside convex ``clipper``."""
+  out = subject
+  for i in range(len(clipper)):
+    if len(out) == 0:
+      break
+    a, b = clipper[i], clipper[(i + 1) % len(clipper)]
+    side = (b - a)[0] * (out[:, 1] - a[1]) - (b - a)[1] * (out[:, 0] - a[0])
+    new = []
+    for k in range(len(out)):
+      p, q, sp, sq = out[k], out[(k + 1) % len(out)], side[k], side[(k + 1) % len(out)]
+      if sp >= 0:
+        new.append(p)
+      if (sp >= 0) != (sq >= 0):
+        new.append(p + (q - p) * (sp / (sp - sq)))
+    out = np.asarray(new).reshape(-1, 2)
+  return out
+
+
+def test_rotated_box_iou_matches_polygon_clipping():
+  # Independent reference: exact convex-polygon clipping in plain numpy.
   rng = np.random.default_rng(0)
   a = np.stack([rng.uniform(0, 20, 200), rng.uniform(0, 20, 200), rng.uniform(3, 15, 200),
                 rng.uniform(-3, 3, 200)], -1)
   b = a + np.stack([rng.normal(0, 3, 200), rng.normal(0, 3, 200), rng.normal(0, 2, 200),
                     rng.normal(0, 0.5, 200)], -1)
   b[:, 2] = np.abs(b[:, 2]) + 1.0
-  ours = de.rotated_box_iou(a, b)
+  ours = focus.rotated_box_iou(a, b)
   assert ours.shape == (200,)
   for i in range(200):
-    ra = ((a[i, 0], a[i, 1]), (a[i, 2], a[i, 2]), math.degrees(a[i, 3]))
-    rb = ((b[i, 0], b[i, 1]), (b[i, 2], b[i, 2]), math.degrees(b[i, 3]))
-    _, pts = cv2.rotatedRectangleIntersection(ra, rb)
-    inter = 0.0 if pts is None else cv2.contourArea(cv2.convexHull(pts))
+    inter = _area(_clip(_corners(a[i]), _corners(b[i])))
     ref = inter / (a[i, 2] ** 2 + b[i, 2] ** 2 - inter)
     assert ours[i] == pytest.approx(ref, abs=1e-4), i
 
@@ -190,13 +220,13 @@ def test_patch_median_depth():
   depth = np.zeros((6, 8))
   depth[1:4, 2:5] = [[1.0, 2.0, np.nan], [3.0, 0.0, 4.0], [np.inf, 5.0, 9.0]]
   # 3x3 at (3, 2): valid 1, 2, 3, 4, 5, 9 -> median 3.5 (0, NaN, inf dropped).
-  assert de.patch_median_depth(depth, np.array([3.0, 2.0]), 3) == pytest.approx(3.5)
-  assert de.patch_median_depth(depth, np.array([3.4, 1.6]), 3) == pytest.approx(3.5)  # rounded
-  out = de.patch_median_depth(depth, np.array([[7.0, 5.0], [np.nan, 1.0], [0.0, 0.0]]), 3)
+  assert frame_tables.patch_median_depth(depth, np.array([3.0, 2.0]), 3) == pytest.approx(3.5)
+  assert frame_tables.patch_median_depth(depth, np.array([3.4, 1.6]), 3) == pytest.approx(3.5)  # rounded
+  out = frame_tables.patch_median_depth(depth, np.array([[7.0, 5.0], [np.nan, 1.0], [0.0, 0.0]]), 3)
   assert np.isnan(out[0]) and np.isnan(out[1])               # no valid values / NaN joint
   assert np.isnan(out[2])                                     # clipped corner: zeros only
   with pytest.raises(ValueError, match='odd'):
-    de.patch_median_depth(depth, np.zeros(2), 4)
+    frame_tables.patch_median_depth(depth, np.zeros(2), 4)
 
 
 # --------------------------------------------------- readers, bad input --
@@ -226,7 +256,7 @@ def test_read_opensign_depth_at_joints_and_counted_skips(tmp_path):
     f.truncate(100)
   os.remove(root / 's3' / 'A' / 'f0_keypoints.json')
   skips = collections.Counter()
-  table = de.read_opensign(str(root), skips=skips)
+  table = frame_tables.read_opensign(str(root), skips=skips)
   assert skips == {'no_valid_depth': 1, 'bad_bin': 1, 'missing_keypoints': 1}
   assert list(table['subject']) == ['s1', 's2']
   np.testing.assert_allclose(table['neck_depth'], [2.0, 2.0])
@@ -247,7 +277,7 @@ def small_world(tmp_path_factory):
 
 def test_read_synthetic_rows_match_the_ground_truth(small_world):
   skips = collections.Counter()
-  table = de.read_synthetic(small_world, 'test', filter_window=1, skips=skips)
+  table = frame_tables.read_synthetic(small_world, 'test', filter_window=1, skips=skips)
   assert not skips
   assert table['pose'].shape == (18, 25, 3) and table['wrist_depth'].shape == (18, 2)
   assert set(table['subject']) == {'s03'}
@@ -255,7 +285,7 @@ def test_read_synthetic_rows_match_the_ground_truth(small_world):
     np.testing.assert_allclose(table['neck_depth'][:9], z['neck_depth'], rtol=1e-6)
     np.testing.assert_allclose(table['pose'][:9, :8, :2], z['joints2d'][:, :8], atol=1e-3)
   # With filtering, each video is filtered on its own (eqs. 4.1-4.2).
-  filtered = de.read_synthetic(small_world, 'test', filter_window=7)
+  filtered = frame_tables.read_synthetic(small_world, 'test', filter_window=7)
   for v in (slice(0, 9), slice(9, 18)):
     np.testing.assert_allclose(filtered['pose'][v],
                                filtering.filter_sequence(table['pose'][v], 7), atol=1e-4)
@@ -273,15 +303,15 @@ def test_missing_and_corrupt_ground_truth_are_skipped_and_counted(small_world, t
     arrays = {k: z[k] for k in z.files if k != 'wrist_depth'}
   np.savez(os.path.join(root, 'ground_truth', 'train', '001', 'M_00003.npz'), **arrays)
   skips = collections.Counter()
-  table = de.read_synthetic(root, 'train', filter_window=1, skips=skips)
+  table = frame_tables.read_synthetic(root, 'train', filter_window=1, skips=skips)
   assert skips == {'missing_ground_truth': 1, 'bad_ground_truth': 2}
   assert len(table['pose']) == 9                             # the one intact video
   with pytest.raises(FileNotFoundError, match='no list file'):
-    de.read_synthetic(str(tmp_path), 'train')
+    frame_tables.read_synthetic(str(tmp_path), 'train')
 
 
 def test_frames_without_depth_or_joints_are_skipped_and_counted(small_world):
-  table = de.read_synthetic(small_world, 'valid', filter_window=1)
+  table = frame_tables.read_synthetic(small_world, 'valid', filter_window=1)
   table['neck_depth'][[0, 1]] = [np.nan, 0.0]
   table['wrist_depth'][2, 0] = np.inf
   table['pose'][3, 1] = np.nan                                # NaN neck: not estimable
@@ -312,7 +342,7 @@ def test_scale_augmentation_keeps_size_times_depth():
   pose = jnp.asarray(_body25(uv.reshape(8, 14, 2))[:, :8])
   pose = pose.at[0, 7].set(0.0)                               # an undetected wrist
   depth = jnp.asarray(cam_joints.reshape(8, 14, 3)[:, body.NECK, 2])
-  aug, aug_depth = de.augment_pose(jax.random.PRNGKey(0), pose, depth, 0.25, 0.0)
+  aug, aug_depth = depth_features.augment_pose(jax.random.PRNGKey(0), pose, depth, 0.25, 0.0)
   shoulders = lambda p: np.linalg.norm(np.asarray(p[:, 2, :2] - p[:, 5, :2]), axis=-1)
   s = np.asarray(depth / aug_depth)
   assert np.all((s >= 1 / 1.25 - 1e-6) & (s <= 1.25 + 1e-6)) and np.ptp(s) > 0.05
@@ -336,13 +366,13 @@ def test_scale_augmentation_keeps_size_times_depth():
 def test_mirroring_swaps_the_hands():
   uv, cam_joints, _ = _fk_videos(1, 5, seed=4)
   pose = _body25(uv[0])
-  np.testing.assert_allclose(features.hand_54(de.mirror_pose(pose), 'left'),
+  np.testing.assert_allclose(features.hand_54(depth_features.mirror_pose(pose), 'left'),
                              features.hand_54(pose, 'right') * features.MIRROR_SIGN_54,
                              rtol=1e-4, atol=1e-3)
   # The 28 pair lengths of the upper body are only permuted (left <-> right).
   lengths = lambda p: np.sort(np.asarray(features.upper_body_97(p))[:, 56:84], axis=-1)
-  np.testing.assert_allclose(lengths(de.mirror_pose(pose[:, :8])), lengths(pose), atol=1e-3)
-  np.testing.assert_allclose(de.mirror_pose(de.mirror_pose(pose)), pose)
+  np.testing.assert_allclose(lengths(depth_features.mirror_pose(pose[:, :8])), lengths(pose), atol=1e-3)
+  np.testing.assert_allclose(depth_features.mirror_pose(depth_features.mirror_pose(pose)), pose)
   depth = cam_joints[0, :, :, 2]
   table = {'pose': pose, 'neck_depth': depth[:, body.NECK],
            'wrist_depth': depth[:, [body.LWRIST, body.RWRIST]]}
@@ -397,7 +427,7 @@ def test_loader_is_one_jitted_function_equal_to_the_pieces(trained):
   run_dir, data, _ = trained
   predict = inference.load_depth_estimators(run_dir)
   assert hasattr(predict.jitted, 'lower')                     # a jax.jit function
-  pose = de.read_synthetic(data, 'test', filter_window=1)['pose'][:20]
+  pose = frame_tables.read_synthetic(data, 'test', filter_window=1)['pose'][:20]
   out = predict(pose)
   assert len(out) == 3 and all(o.shape == (20,) for o in out)
   for name, got in zip(('neck', 'left', 'right'), out):

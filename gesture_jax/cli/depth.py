@@ -1,6 +1,6 @@
 """`gesture-jax train-depth`: train and evaluate the depth estimators f_n, f_l, f_r.
 
-    gesture-jax train-depth --config experiments/depth_estimators.py:quick \\
+    gesture-jax train-depth --config depth_estimators:quick \\
         --workdir checkpoints/depth [--config.data.dir=data/upper_body]
 
 A thin layer over ``gesture_jax.depth_estimators.train_depth_estimators``:
@@ -11,12 +11,10 @@ held-out subjects and prints the acceptance numbers.
 
 from __future__ import annotations
 
-import sys
-
 DESCRIPTION = """\
 Trains the three 9-layer depth MLPs of thesis ch. 4.3 (97-d upper-body pose ->
 neck depth; 54-d per-hand pose -> left / right wrist depth) from
-experiments/<name>.py:get_config(arg), on the synthetic upper-body world
+<file>.py:get_config(arg) or a built-in config, on the synthetic upper-body world
 (generated into the run directory when config.data.dir is empty) or on
 OpenSign RGB-D frames (--config.data.source=opensign --config.data.dir=...).
 Writes <workdir>/{neck,left,right}/ checkpoints, summary.json (mean relative
@@ -25,15 +23,14 @@ PNGs. Any number of --config.key=value overrides may follow.
 """
 
 
-def add_parser(subparsers):
+def add_parser(sub) -> None:
   """Adds the ``train-depth`` subcommand to an argparse subparsers object."""
-  p = subparsers.add_parser('train-depth', help='train the depth estimators f_n, f_l, f_r',
+  p = sub.add_parser('train-depth', help='train the depth estimators f_n, f_l, f_r',
                             description=DESCRIPTION)
-  p.add_argument('--config', default='experiments/depth_estimators.py:quick',
+  p.add_argument('--config', default='depth_estimators:quick',
                  help='experiment file and optional arg (default: %(default)s)')
   p.add_argument('--workdir', required=True, help='run directory (checkpoints, summary, plots)')
   p.set_defaults(func=run)
-  return p
 
 
 def format_summary(summary: dict) -> str:
@@ -63,18 +60,9 @@ def format_summary(summary: dict) -> str:
 
 def run(args, overrides=()) -> dict:
   from gesture_jax import config as config_lib
-  from gesture_jax import depth_estimators
+  from gesture_jax.tasks import depth_estimators
   config = config_lib.load_config(args.config, overrides)
+  depth_estimators.validate(config, args.workdir)
   summary = depth_estimators.train_depth_estimators(config, args.workdir)
   print(format_summary(summary))
   return summary
-
-
-def main(argv=None) -> int:
-  """Standalone entry point: ``python -m gesture_jax.depth_cli train-depth ...``."""
-  from gesture_jax import cli
-  return cli.main(list(sys.argv[1:] if argv is None else argv))
-
-
-if __name__ == '__main__':
-  sys.exit(main())

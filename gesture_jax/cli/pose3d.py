@@ -23,9 +23,9 @@ the end. A thin layer: `add_parser` for `gesture_jax.cli`, `run` does the work.
 from __future__ import annotations
 
 import json
-
-from gesture_jax import plots
 import os
+
+from gesture_jax import batching, files, plots
 
 DESCRIPTION = """\
 Fits the 19-angle kinematic body model (thesis ch. 5) to OpenPose BODY_25
@@ -38,9 +38,9 @@ status NOT_FITTABLE; the run goes on.
 CHUNK_FRAMES = 32   # frames per jitted call (one compile; the progress bar's step)
 
 
-def add_parser(subparsers):
+def add_parser(sub) -> None:
   """Adds the `pose3d` subcommand to an argparse subparsers object."""
-  p = subparsers.add_parser('pose3d', help='3D body pose from OpenPose JSON (thesis ch. 5)',
+  p = sub.add_parser('pose3d', help='3D body pose from OpenPose JSON (thesis ch. 5)',
                             description=DESCRIPTION)
   p.add_argument('--keypoints', required=True,
                  help='folder of OpenPose <video>_<12 digits>_keypoints.json files')
@@ -61,18 +61,6 @@ def add_parser(subparsers):
   p.add_argument('--max-plots', type=int, default=20,
                  help='PNGs for at most this many frames, evenly spaced (0 = none, -1 = all)')
   p.set_defaults(func=run)
-  return p
-
-
-def _atomic_write(path: str, write) -> None:
-  tmp = f'{path}.tmp{os.getpid()}'
-  try:
-    write(tmp)
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.unlink(tmp)
-    raise
 
 
 def fit_clip(keypoints, *, mode, solver='lm', smoothness=0.0, multi_start=True,
@@ -97,9 +85,7 @@ def fit_clip(keypoints, *, mode, solver='lm', smoothness=0.0, multi_start=True,
       n = chunk.shape[0]
       # Pad to a full chunk with empty frames (they come last, so they change
       # nothing before them) to reuse one compiled program.
-      padded = np.zeros((CHUNK_FRAMES, 25, 3), np.float32)
-      padded[:n] = chunk
-      res = fit.fit_sequence(padded, mode=mode, init=init, solver=solver,
+      res = fit.fit_sequence(batching.pad_to(chunk, CHUNK_FRAMES), mode=mode, init=init, solver=solver,
                              smoothness=smoothness, multi_start=multi_start, camera=camera,
                              bones=bones, distance=distance)
       res = jax.tree.map(lambda a: np.asarray(a)[:n], res)
@@ -119,9 +105,13 @@ def run(args, overrides=()) -> dict:
   from gesture_jax.kinematics import body, camera, fit
   from gesture_jax.pose import openpose
 
-  seq = openpose.read_sequence(args.keypoints, video=args.video, strict=False)
+  # Everything a user can get wrong is checked before the (long) fit.
   if not np.isfinite(args.height_m) or args.height_m <= 0:
     raise ValueError(f'--height-m must be a positive height in metres, got {args.height_m}')
+  if not os.path.isdir(args.keypoints):
+    raise FileNotFoundError(f'--keypoints {args.keypoints}: no such folder')
+  files.check_writable_dir(args.out, '--out')
+  seq = openpose.read_sequence(args.keypoints, video=args.video, strict=False)
   bones = body.bone_lengths(args.height_m)
   cam = None
   if args.focal_px is not None:
@@ -131,7 +121,6 @@ def run(args, overrides=()) -> dict:
   res = fit_clip(seq.pose, mode=args.mode, solver=args.solver, smoothness=args.smoothness,
                  multi_start=args.multi_start, distance=args.distance, camera=cam, bones=bones)
 
-  os.makedirs(args.out, exist_ok=True)
   names = [fit.STATUS_NAMES[s] for s in res.status]
   frames = []
   for i, frame_number in enumerate(seq.frame_index):
@@ -154,23 +143,15 @@ def run(args, overrides=()) -> dict:
       'status_counts': counts, 'bad_files': list(seq.bad_files), 'frames': frames,
   }
   json_path = os.path.join(args.out, 'pose3d.json')
-
-  def write_json(tmp):
-    with open(tmp, 'w') as f:
-      json.dump(document, f, indent=1, allow_nan=False)
-
-  _atomic_write(json_path, write_json)
+  with files.atomic_write(json_path) as f:
+    json.dump(document, f, indent=1, allow_nan=False)
   npz_path = os.path.join(args.out, 'pose3d.npz')
-
-  def write_npz(tmp):
-    with open(tmp, 'wb') as f:
-      np.savez(f, angles=res.angles, joints3d=res.joints3d, projected=res.projected,
-               status=res.status, loss=res.loss, iterations=res.iterations,
-               reprojection_rmse=res.reprojection_rmse, frame_index=seq.frame_index,
-               keypoints=seq.pose, angle_names=np.array(body.ANGLE_NAMES),
-               keypoint_names=np.array(body.KEYPOINT_NAMES))
-
-  _atomic_write(npz_path, write_npz)
+  with files.atomic_write(npz_path, 'wb') as f:
+    np.savez(f, angles=res.angles, joints3d=res.joints3d, projected=res.projected,
+             status=res.status, loss=res.loss, iterations=res.iterations,
+             reprojection_rmse=res.reprojection_rmse, frame_index=seq.frame_index,
+             keypoints=seq.pose, angle_names=np.array(body.ANGLE_NAMES),
+             keypoint_names=np.array(body.KEYPOINT_NAMES))
 
   fitted = np.nonzero(res.status != fit.NOT_FITTABLE)[0]
   if args.max_plots < 0 or args.max_plots >= fitted.size:

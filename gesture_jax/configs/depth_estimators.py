@@ -1,10 +1,10 @@
 """Depth estimators f_n, f_l, f_r (thesis ch. 4.3.1-4.3.2) on synthetic or OpenSign data.
 
-    gesture-jax train-depth --config experiments/depth_estimators.py:quick \
+    gesture-jax train-depth --config depth_estimators:quick \
         --workdir checkpoints/depth
-    gesture-jax train-depth --config experiments/depth_estimators.py:quick \
+    gesture-jax train-depth --config depth_estimators:quick \
         --config.data.dir=data/upper_body --workdir checkpoints/depth
-    gesture-jax train-depth --config experiments/depth_estimators.py:full \
+    gesture-jax train-depth --config depth_estimators:full \
         --config.data.source=opensign --config.data.dir=/data/opensign --workdir ...
 
 Three 9-layer MLPs (97 -> neck depth, 54 -> each wrist depth) trained with
@@ -18,7 +18,7 @@ Args: ``quick`` (default; 40 synthetic subjects, ~15 min on 2 cores), ``tiny`` (
 epochs).
 """
 
-from gesture_jax import depth_estimators
+from gesture_jax.tasks import depth_estimators
 
 
 def get_config(arg=None):

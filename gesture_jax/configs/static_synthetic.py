@@ -1,7 +1,7 @@
 """Static hand gestures on the built-in synthetic OpenSign-format data (CPU minutes).
 
     gesture-jax generate static --out data/static --subjects 20 --frames-per-class 12
-    gesture-jax train --config experiments/static_synthetic.py:quick \
+    gesture-jax train --config static_synthetic:quick \
         --config.data.manual_dir=data/static --workdir checkpoints/static_synth
 
 SmallCNN (the thesis's earlier LeNet-style model) on 64x64 crops, trained from
@@ -11,7 +11,7 @@ This is what `gesture-jax demo` runs. Arg ``quick`` (default) is the demo;
 ``tiny`` is the unit-test size; ``inception`` swaps in Inception V3 at 224.
 """
 
-from gesture_jax import static_gestures
+from gesture_jax.tasks import static_gestures
 
 
 def get_config(arg=None):

@@ -12,10 +12,11 @@ Two steps of the spatial attention module (SPEC 4):
   depth (f_l / f_r) through the same ``forearm_box``; the box is tilted by
   the forearm angle (fingers up in the crop), or kept upright when the elbow
   or wrist is missing.
+- ``rotated_box_iou``: host-side IoU of two rotated boxes (evaluation).
 - ``crop_hands``: host-side rotated crops (``hands.crop_rotated``), the left
   one optionally mirrored so that both look like right hands.
 
-All but ``crop_hands`` are pure ``jnp`` (jit/vmap-able). Pose arrays are
+All but ``crop_hands`` and ``rotated_box_iou`` are pure ``jnp`` (jit/vmap-able). Pose arrays are
 UPPER_8 [..., 8, C] or BODY_25 [..., 25, C]: both have RElbow, RWrist,
 LElbow, LWrist at indices 3, 4, 6, 7. Missing joints follow
 ``skeleton.present_mask`` ((0, 0), NaN/inf, negative confidence).
@@ -41,6 +42,7 @@ import functools
 import math
 from typing import NamedTuple
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -231,3 +233,31 @@ def crop_hands(image, pose, hand_left, hand_right, depth_left, depth_right, foca
     crops.append(crop)
     oks.append(ok)
   return crops[0], crops[1], oks[0], oks[1]
+
+
+def rotated_box_iou(box_a, box_b) -> np.ndarray:
+  """Intersection over union of rotated square boxes (host-side, OpenCV).
+
+  Args:
+    box_a, box_b: [..., 4] (cx, cy, side_px, angle_rad), broadcast.
+
+  Returns:
+    float64 [...] in [0, 1]; 0 where either box is invalid (non-finite or
+    side <= 0).
+  """
+  a, b = np.broadcast_arrays(np.asarray(box_a, np.float64), np.asarray(box_b, np.float64))
+  if a.shape[-1:] != (4,):
+    raise ValueError(f'rotated_box_iou: boxes must be [..., 4] (cx, cy, side, angle), '
+                     f'got {a.shape}')
+  lead = a.shape[:-1]
+  a, b = a.reshape(-1, 4), b.reshape(-1, 4)
+  out = np.zeros(len(a))
+  ok = np.all(np.isfinite(a), -1) & np.all(np.isfinite(b), -1) & (a[:, 2] > 0) & (b[:, 2] > 0)
+  for i in np.flatnonzero(ok):
+    ra = ((a[i, 0], a[i, 1]), (a[i, 2], a[i, 2]), math.degrees(a[i, 3]))
+    rb = ((b[i, 0], b[i, 1]), (b[i, 2], b[i, 2]), math.degrees(b[i, 3]))
+    _, points = cv2.rotatedRectangleIntersection(ra, rb)
+    inter = 0.0 if points is None else float(cv2.contourArea(cv2.convexHull(points)))
+    union = a[i, 2] ** 2 + b[i, 2] ** 2 - inter
+    out[i] = min(max(inter / union, 0.0), 1.0) if union > 0 else 0.0
+  return out.reshape(lead)

@@ -1,6 +1,6 @@
 """The static hand-gesture pipeline (thesis ch. 3): data set -> model -> train -> evaluate.
 
-    >>> config = load_config('experiments/static_synthetic.py:quick')
+    >>> config = load_config('static_synthetic:quick')
     >>> summary = train_static(config, workdir)
     >>> summary['test']['accuracy']
 
@@ -17,14 +17,14 @@ import dataclasses
 import logging
 import os
 
-import jax
 import jax.numpy as jnp
 import ml_collections
-import numpy as np
 import tensorflow_datasets as tfds
 
+from gesture_jax import files
 from gesture_jax.data import augment, opensign, pipeline
 from gesture_jax.data.synthetic import backgrounds
+from gesture_jax.models import preprocessing
 from gesture_jax.train import loop
 
 log = logging.getLogger(__name__)
@@ -50,6 +50,7 @@ def build_model(config: ml_collections.ConfigDict, num_classes: int):
 
 
 def augment_config(config: ml_collections.ConfigDict) -> augment.AugmentConfig:
+  """``config.augment`` as the augmentation's dataclass (unknown keys: an error)."""
   fields = {f.name for f in dataclasses.fields(augment.AugmentConfig)}
   unknown = sorted(set(config.augment.keys()) - fields)
   if unknown:
@@ -67,18 +68,45 @@ def make_preprocess(aug: augment.AugmentConfig):
                                 consts['backgrounds'], aug)
     else:
       x = augment.eval_preprocess(batch['image'])
-    # Same input range as Keras `preprocess_input` for Inception V3.
-    return x / 127.5 - 1.0, batch['label']
+    return preprocessing.classifier_inputs(x), batch['label']
 
   return preprocess
+
+
+MODEL_NAMES = ('small_cnn', 'inception_v3')
+
+
+def validate(config: ml_collections.ConfigDict, workdir: str, check_data: bool = True) -> None:
+  """Checks everything a run can check before long work; raises a one-line error.
+
+  Args:
+    config: the experiment config.
+    workdir: the run directory (created and checked for writing).
+    check_data: also check ``config.data.manual_dir`` (False when the caller
+      generates the data after this check, as the demo does).
+  """
+  from gesture_jax import config as config_lib
+  if config.model.name not in MODEL_NAMES:
+    raise config_lib.ConfigError(f'config.model.name must be one of {MODEL_NAMES}, got '
+                                 f'{config.model.name!r}')
+  names = [c.name for c in opensign.OpenSign.BUILDER_CONFIGS]
+  if config.data.builder_config not in names:
+    raise config_lib.ConfigError(f'config.data.builder_config must be one of {names}, got '
+                                 f'{config.data.builder_config!r}')
+  augment_config(config)
+  weights = config.model.get('keras_weights')
+  if weights and not os.path.isfile(weights):
+    raise FileNotFoundError(f'config.model.keras_weights={weights}: no such file')
+  if check_data:
+    opensign.check_manual_dir(config.data.manual_dir)
+  loop.validate_config(config)
+  files.check_writable_dir(workdir, '--workdir')
 
 
 def prepare_dataset(config: ml_collections.ConfigDict):
   """Builds (once) and opens the OpenSign TFDS data set; returns (builder, splits)."""
   data = config.data
-  if not data.manual_dir:
-    raise ValueError('config.data.manual_dir is empty: point it at OpenSign-format data '
-                     '(or run `gesture-jax generate static --out DIR`)')
+  opensign.check_manual_dir(data.manual_dir)
   builder = opensign.OpenSign(config=data.builder_config, data_dir=data.data_dir or None,
                               file_format='array_record')
   builder.download_and_prepare(

@@ -6,12 +6,12 @@ import os
 import numpy as np
 import pytest
 
-from gesture_jax import cli, inference, static_gestures
+from gesture_jax import cli, inference
 from gesture_jax import config as config_lib
 from gesture_jax.data.synthetic import static_hands
+from gesture_jax.tasks import static_gestures
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-EXPERIMENT = os.path.join(ROOT, 'experiments', 'static_synthetic.py')
+EXPERIMENT = 'static_synthetic'
 
 
 def test_help_explains_each_subcommand(capsys):

@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from gesture_jax import pose3d_cli
+from gesture_jax.cli import pose3d as pose3d_cli
 from gesture_jax.kinematics import body, camera, fk
 from gesture_jax.pose import openpose, skeleton
 
