@@ -44,7 +44,7 @@ def make_batch(rng, n, size, pool=16):
 
 
 def keras_matrix(h, w, theta, tx, ty, shear, zx, zy, flip_h, flip_v):
-    """NumPy float64 twin of ``augment.affine_matrix`` (output -> input, (x, y))."""
+    """NumPy float64 twin of ``image_ops.affine_matrix`` (output -> input, (x, y))."""
     t, s = math.radians(theta), math.radians(shear)
     rot = np.array([[math.cos(t), -math.sin(t), 0], [math.sin(t), math.cos(t), 0], [0, 0, 1]])
     shift = np.array([[1, 0, tx], [0, 1, ty], [0, 0, 1]], float)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from gesture_jax.data import augment as A
+from gesture_jax.data import image_ops
 
 # Everything off: the pipeline must then be the identity.
 NEUTRAL = A.AugmentConfig(
@@ -43,30 +44,30 @@ def test_background_mask_at_the_18_percent_boundary():
     above = np.nextafter(np.float32(1180), np.float32(np.inf))  # 1180.0001220703125
     below = np.nextafter(np.float32(820), np.float32(0))
     depth = np.array([[1180, 1181, 820, 819], [above, below, 1000, 0], [np.nan, np.inf, -5, 1100]], np.float32)
-    mask = A.background_mask(depth, 1000.0)
+    mask = image_ops.background_mask(depth, 1000.0)
     np.testing.assert_array_equal(mask, [[1, 0, 1, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
     # Tolerance is a parameter: 10 % excludes 1180 and 1100 is the boundary.
-    np.testing.assert_array_equal(A.background_mask(depth, 1000.0, tolerance=0.1)[2], [0, 0, 0, 1])
-    np.testing.assert_array_equal(A.background_mask(depth, 1000.0, tolerance=0.1)[0], [0, 0, 0, 0])
+    np.testing.assert_array_equal(image_ops.background_mask(depth, 1000.0, tolerance=0.1)[2], [0, 0, 0, 1])
+    np.testing.assert_array_equal(image_ops.background_mask(depth, 1000.0, tolerance=0.1)[0], [0, 0, 0, 0])
 
 
 @pytest.mark.parametrize("wrist", [0.0, -1.0, np.nan, np.inf])
 def test_background_mask_invalid_wrist_is_empty(wrist):
-    assert not np.any(A.background_mask(np.full((4, 4), 1000.0, np.float32), wrist))
+    assert not np.any(image_ops.background_mask(np.full((4, 4), 1000.0, np.float32), wrist))
 
 
 @pytest.mark.parametrize("radius", [1, 2, 3])
 def test_dilation_grows_square_and_matches_cv2(radius):
     depth = np.full((21, 21), 5000.0, np.float32)
     depth[10, 10] = 1000.0
-    mask = np.asarray(A.background_mask(depth, 1000.0, dilation_px=radius))
+    mask = np.asarray(image_ops.background_mask(depth, 1000.0, dilation_px=radius))
     expected = np.zeros((21, 21), bool)
     expected[10 - radius : 11 + radius, 10 - radius : 11 + radius] = True
     np.testing.assert_array_equal(mask, expected)
     # Random mask (touching the borders) vs cv2.dilate with a square kernel.
     rnd = np.random.default_rng(radius).random((30, 40)) < 0.05
     kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
-    np.testing.assert_array_equal(A.dilate_mask(rnd, radius), cv2.dilate(rnd.astype(np.uint8), kernel) > 0)
+    np.testing.assert_array_equal(image_ops.dilate_mask(rnd, radius), cv2.dilate(rnd.astype(np.uint8), kernel) > 0)
 
 
 def test_substitute_background_takes_hand_from_rgb_rest_from_background():
@@ -74,13 +75,13 @@ def test_substitute_background_takes_hand_from_rgb_rest_from_background():
     background = _random_image(1, (16, 16, 3))
     depth = np.full((16, 16), 3000.0, np.float32)
     depth[4:9, 5:12] = 1100.0
-    out = np.asarray(A.substitute_background(rgb, depth, 1000.0, background))
+    out = np.asarray(image_ops.substitute_background(rgb, depth, 1000.0, background))
     assert out.dtype == np.float32
     hand = np.zeros((16, 16), bool)
     hand[4:9, 5:12] = True
     np.testing.assert_array_equal(out[hand], rgb[hand])
     np.testing.assert_array_equal(out[~hand], background[~hand])
-    out = np.asarray(A.substitute_background(rgb, depth, 1000.0, background, dilation_px=1))
+    out = np.asarray(image_ops.substitute_background(rgb, depth, 1000.0, background, dilation_px=1))
     grown = np.zeros((16, 16), bool)
     grown[3:10, 4:13] = True
     np.testing.assert_array_equal(out[grown], rgb[grown])
@@ -102,7 +103,7 @@ def test_equalize_histogram_matches_cv2_and_spans_full_range():
         ],
         axis=-1,
     ).astype(np.uint8)
-    out = np.asarray(A.equalize_histogram(img))
+    out = np.asarray(image_ops.equalize_histogram(img))
     ref = np.stack([cv2.equalizeHist(np.ascontiguousarray(img[..., c])) for c in range(3)], axis=-1)
     np.testing.assert_array_equal(out, ref)
     for c in range(3):
@@ -110,16 +111,16 @@ def test_equalize_histogram_matches_cv2_and_spans_full_range():
         order = np.argsort(img[..., c].ravel(), kind="stable")
         assert np.all(np.diff(out[..., c].ravel()[order]) >= 0)  # monotonic
     # Float input in [0, 255] is quantized to the same levels.
-    np.testing.assert_array_equal(A.equalize_histogram(img.astype(np.float32) + 0.2), ref)
+    np.testing.assert_array_equal(image_ops.equalize_histogram(img.astype(np.float32) + 0.2), ref)
 
 
 def test_equalize_histogram_constant_and_two_level_images():
     const = np.full((8, 8, 3), 77, np.uint8)
-    np.testing.assert_array_equal(A.equalize_histogram(const), const)
+    np.testing.assert_array_equal(image_ops.equalize_histogram(const), const)
     two = np.zeros((8, 8, 1), np.uint8)
     two[:2] = 30
     two[2:] = 90
-    out = np.asarray(A.equalize_histogram(two))
+    out = np.asarray(image_ops.equalize_histogram(two))
     np.testing.assert_array_equal(np.unique(out), [0, 255])
     np.testing.assert_array_equal(out[:2], 0)
 
@@ -127,7 +128,7 @@ def test_equalize_histogram_constant_and_two_level_images():
 def test_salt_and_pepper_fraction_and_balance():
     img = np.full((512, 512, 3), 128, np.uint8)
     amount = 0.1
-    out = np.asarray(A.salt_and_pepper(jax.random.key(0), img, amount))
+    out = np.asarray(image_ops.salt_and_pepper(jax.random.key(0), img, amount))
     # Whole pixels change: all channels equal to 0 or 255 together.
     salt = np.all(out == 255, axis=-1)
     pepper = np.all(out == 0, axis=-1)
@@ -138,30 +139,30 @@ def test_salt_and_pepper_fraction_and_balance():
     assert abs((salt | pepper).mean() - amount) < 5 * sd
     assert abs(salt.mean() - amount / 2) < 5 * np.sqrt(amount / 2 / n)
     assert abs(pepper.mean() - amount / 2) < 5 * np.sqrt(amount / 2 / n)
-    np.testing.assert_array_equal(A.salt_and_pepper(jax.random.key(0), img, 0.0), img)
+    np.testing.assert_array_equal(image_ops.salt_and_pepper(jax.random.key(0), img, 0.0), img)
 
 
 def test_gaussian_noise_statistics():
     img = np.full((256, 256, 3), 128.0, np.float32)
-    out = np.asarray(A.gaussian_noise(jax.random.key(1), img, 10.0))
+    out = np.asarray(image_ops.gaussian_noise(jax.random.key(1), img, 10.0))
     diff = out - 128.0
     assert abs(diff.std() - 10.0) < 0.1
     assert abs(diff.mean()) < 0.1
     # Channels get independent noise.
     assert abs(np.corrcoef(diff[..., 0].ravel(), diff[..., 1].ravel())[0, 1]) < 0.02
     # Clipped to [0, 255].
-    loud = np.asarray(A.gaussian_noise(jax.random.key(2), img, 500.0))
+    loud = np.asarray(image_ops.gaussian_noise(jax.random.key(2), img, 500.0))
     assert loud.min() == 0.0 and loud.max() == 255.0
 
 
 def test_preprocess_choice_frequencies():
     keys = jax.random.split(jax.random.key(3), 20000)
-    choice = np.asarray(jax.vmap(A.preprocess_choice)(keys))
+    choice = np.asarray(jax.vmap(image_ops.preprocess_choice)(keys))
     freq = np.bincount(choice, minlength=4) / choice.size
     sd = np.sqrt(0.3 * 0.7 / choice.size)
     np.testing.assert_allclose(freq, [0.3, 0.3, 0.3, 0.1], atol=5 * sd)
     # Zero-probability ops never happen.
-    only = np.asarray(jax.vmap(lambda k: A.preprocess_choice(k, (0.0, 0.5, 0.0, 0.5)))(keys[:2000]))
+    only = np.asarray(jax.vmap(lambda k: image_ops.preprocess_choice(k, (0.0, 0.5, 0.0, 0.5)))(keys[:2000]))
     assert set(np.unique(only).tolist()) == {1, 3}
 
 
@@ -169,16 +170,16 @@ def test_preprocess_mix_applies_exactly_the_chosen_op():
     img = _random_image(5, (24, 24, 3))
     img[..., 2] //= 4
     seen = set()
-    mix = jax.jit(A.preprocess_mix)
+    mix = jax.jit(image_ops.preprocess_mix)
     for i in range(24):
         key = jax.random.key(100 + i)
         k_choice, k_op = jax.random.split(key)
-        op = int(A.preprocess_choice(k_choice))
+        op = int(image_ops.preprocess_choice(k_choice))
         seen.add(op)
         expected = [
-            A.equalize_histogram(img),
-            A.gaussian_noise(k_op, img),
-            A.salt_and_pepper(k_op, img),
+            image_ops.equalize_histogram(img),
+            image_ops.gaussian_noise(k_op, img),
+            image_ops.salt_and_pepper(k_op, img),
             img.astype(np.float32),
         ][op]
         np.testing.assert_allclose(mix(key, img), expected, atol=1e-4)
@@ -194,22 +195,22 @@ def test_flip_twice_is_identity_and_flip_mirrors():
     img = _random_image(6, (17, 23, 3)).astype(np.float32)
     h, w = img.shape[:2]
     for kw, ref in ((dict(flip_horizontal=True), img[:, ::-1]), (dict(flip_vertical=True), img[::-1])):
-        m = A.affine_matrix(h, w, **kw)
-        once = A.affine_resample(img, m)
+        m = image_ops.affine_matrix(h, w, **kw)
+        once = image_ops.affine_resample(img, m)
         np.testing.assert_array_equal(once, ref)
-        np.testing.assert_array_equal(A.affine_resample(once, m), img)
+        np.testing.assert_array_equal(image_ops.affine_resample(once, m), img)
 
 
 def test_rotation_moves_marker_counter_clockwise():
     img = np.zeros((33, 33, 1), np.float32)
     img[16, 26] = 1.0  # 10 px right of the centre (16, 16)
-    out = np.asarray(A.affine_resample(img, A.affine_matrix(33, 33, rotation_deg=90.0)))[..., 0]
+    out = np.asarray(image_ops.affine_resample(img, image_ops.affine_matrix(33, 33, rotation_deg=90.0)))[..., 0]
     assert out[6, 16] == pytest.approx(1.0, abs=1e-5)  # now 10 px above
     assert out.sum() == pytest.approx(1.0, abs=1e-4)
-    out = np.asarray(A.affine_resample(img, A.affine_matrix(33, 33, rotation_deg=-90.0)))[..., 0]
+    out = np.asarray(image_ops.affine_resample(img, image_ops.affine_matrix(33, 33, rotation_deg=-90.0)))[..., 0]
     assert out[26, 16] == pytest.approx(1.0, abs=1e-5)  # 10 px below
     # 30 degrees: marker at centre + 10 (cos 30, -sin 30), bilinear mass there.
-    out = np.asarray(A.affine_resample(img, A.affine_matrix(33, 33, rotation_deg=30.0)))[..., 0]
+    out = np.asarray(image_ops.affine_resample(img, image_ops.affine_matrix(33, 33, rotation_deg=30.0)))[..., 0]
     ys, xs = np.mgrid[0:33, 0:33]
     centroid = (np.sum(out * xs) / out.sum(), np.sum(out * ys) / out.sum())
     np.testing.assert_allclose(centroid, (16 + 10 * np.cos(np.pi / 6), 16 - 10 * np.sin(np.pi / 6)), atol=0.3)
@@ -218,19 +219,19 @@ def test_rotation_moves_marker_counter_clockwise():
 def test_shift_and_zoom_directions():
     img = np.zeros((21, 21, 1), np.float32)
     img[10, 10] = 1.0
-    out = np.asarray(A.affine_resample(img, A.affine_matrix(21, 21, shift_x=3.0, shift_y=-2.0)))[..., 0]
+    out = np.asarray(image_ops.affine_resample(img, image_ops.affine_matrix(21, 21, shift_x=3.0, shift_y=-2.0)))[..., 0]
     assert out[12, 7] == 1.0 and out.sum() == 1.0  # content moves left 3, down 2
     img[10, 14] = 2.0
-    out = np.asarray(A.affine_resample(img, A.affine_matrix(21, 21, zoom_x=2.0, zoom_y=2.0)))[..., 0]
+    out = np.asarray(image_ops.affine_resample(img, image_ops.affine_matrix(21, 21, zoom_x=2.0, zoom_y=2.0)))[..., 0]
     assert out[10, 12] == 2.0  # zoom 2 (out): 4 px from the centre -> 2 px
 
 
 def test_constant_fill():
     img = np.full((10, 10, 2), 9.0, np.float32)
-    out = np.asarray(A.affine_resample(img, A.affine_matrix(10, 10, shift_x=4.0), fill_mode="constant", cval=-1.0))
+    out = np.asarray(image_ops.affine_resample(img, image_ops.affine_matrix(10, 10, shift_x=4.0), fill_mode="constant", cval=-1.0))
     np.testing.assert_array_equal(out[:, :6], 9.0)
     np.testing.assert_array_equal(out[:, 6:], -1.0)
-    out = np.asarray(A.affine_resample(img, A.affine_matrix(10, 10, shift_x=4.0)))
+    out = np.asarray(image_ops.affine_resample(img, image_ops.affine_matrix(10, 10, shift_x=4.0)))
     np.testing.assert_array_equal(out, 9.0)  # 'nearest' extends the edge
 
 
@@ -251,10 +252,10 @@ def test_affine_matches_keras_apply_affine_transform(fill_mode):
     ref = keras_image.apply_affine_transform(
         img, **params, row_axis=0, col_axis=1, channel_axis=2, fill_mode=fill_mode, cval=11.0
     )
-    m = A.affine_matrix(
+    m = image_ops.affine_matrix(
         40, 40, rotation_deg=17.0, shift_x=3.5, shift_y=-2.25, shear_deg=8.0, zoom_x=0.9, zoom_y=1.15
     )
-    out = np.asarray(A.affine_resample(img, m, fill_mode=fill_mode, cval=11.0))
+    out = np.asarray(image_ops.affine_resample(img, m, fill_mode=fill_mode, cval=11.0))
     np.testing.assert_allclose(out, ref, atol=2e-3)
 
 
