@@ -47,6 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gesture_jax.models.common import ParamsMismatchError, merge_params
 from gesture_jax.models.layers import (EMBEDDING_DIM, ConvBN, Dtype,
                                        avg_pool_same, check_image_batch, classification_head,
                                        concat_channels, fused_conv_bn, max_pool)
@@ -420,8 +421,10 @@ def load_keras_weights(h5_path: str | os.PathLike, num_classes: int, *,
   'kernel:0', 'beta:0', 'moving_mean:0', 'moving_variance:0'), or (b) a file
   written by Keras 3's legacy writer (names conv2d, conv2d_1, .., weights
   'conv2d/kernel'); a full ``model.save('x.h5')`` file also works. Layers are
-  matched by Keras creation order (`keras_unit_order`). The head
-  (``embedding``, ``classifier``) is freshly initialised from `seed`.
+  matched by Keras creation order (`keras_unit_order`) and merged into the
+  model's variables with `merge_params`; the head (``embedding``,
+  ``classifier``) is left out of the merge (``dont_load``) and freshly
+  initialised from `seed` (`fresh_head`).
 
   Args:
     h5_path: the .h5 file.
@@ -434,28 +437,26 @@ def load_keras_weights(h5_path: str | os.PathLike, num_classes: int, *,
   Raises:
     FileNotFoundError: no such file.
     KerasWeightsError (a ValueError): not an HDF5/Keras weights file, or a
-      missing, unexpected, mis-shaped or non-finite weight (named, with the file).
+      missing, unexpected, mis-shaped (all of them named) or non-finite weight,
+      with the file.
   """
   path = os.fspath(h5_path)
-  shapes = _backbone_shapes()
   order = keras_unit_order()
   layers, version = _read_keras_layers(path)
   conv_names = _ordered(path, 'conv2d', layers['conv2d'], len(order), version)
   bn_names = _ordered(path, 'batch_normalization', layers['batch_normalization'], len(order),
                       version)
+  loaded: dict[str, dict] = {'params': {}, 'batch_stats': {}}
+  keras_names = {}  # our path -> the file's layer/weight, for the error messages
 
-  def checked(layer, key, value, expected_shape):
-    if tuple(value.shape) != tuple(expected_shape):
-      raise KerasWeightsError(f'{path}: weight {layer}/{key} has shape {tuple(value.shape)}, '
-                              f'expected {tuple(expected_shape)}')
+  def put(collection, block, unit, ours, layer, key, value):
     if not np.all(np.isfinite(value)):
       raise KerasWeightsError(f'{path}: weight {layer}/{key} contains NaN or inf')
-    return jnp.asarray(value, jnp.float32)
+    loaded[collection].setdefault(block, {}).setdefault(unit, {})[ours] = (
+        jnp.asarray(value, jnp.float32))
+    keras_names[f'{collection}/{block}/{unit}/{ours}'] = f'{layer}/{key}'
 
-  params, batch_stats = {}, {}
   for (block, unit), conv, bn in zip(order, conv_names, bn_names):
-    p_shape = shapes['params'][block][unit]
-    s_shape = shapes['batch_stats'][block][unit]
     conv_w, bn_w = layers['conv2d'][conv], layers['batch_normalization'][bn]
     if set(conv_w) != {'kernel'}:
       raise KerasWeightsError(f'{path}: layer {conv} ({block}/{unit}) has weights '
@@ -467,25 +468,36 @@ def load_keras_weights(h5_path: str | os.PathLike, num_classes: int, *,
           + (f'missing {", ".join(f"{bn}/{k}" for k in sorted(missing))} ' if missing else '')
           + (f'unexpected {", ".join(f"{bn}/{k}" for k in sorted(extra))} ' if extra else '')
           + '(expected beta, moving_mean, moving_variance: BatchNorm(scale=False))')
-    unit_params = {'kernel': checked(conv, 'kernel', conv_w['kernel'], p_shape['kernel'].shape)}
-    unit_stats = {}
+    put('params', block, unit, 'kernel', conv, 'kernel', conv_w['kernel'])
     for key, (collection, ours) in _BN_MAP.items():
-      target = unit_params if collection == 'params' else unit_stats
-      ref = p_shape if collection == 'params' else s_shape
-      target[ours] = checked(bn, key, bn_w[key], ref[ours].shape)
-    params.setdefault(block, {})[unit] = unit_params
-    batch_stats.setdefault(block, {})[unit] = unit_stats
+      put(collection, block, unit, ours, bn, key, bn_w[key])
 
-  # The new head: glorot-uniform kernels (Keras's Dense default), zero biases,
-  # drawn with NumPy so that loading compiles nothing.
+  shapes = _backbone_shapes()
+  initialized = {'params': {**shapes['params'], **fresh_head(num_classes, seed)},
+                 'batch_stats': shapes['batch_stats']}
+  try:
+    return merge_params(loaded, initialized, dont_load=[f'params/{h}/.*' for h in HEAD])
+  except ParamsMismatchError as e:
+    raise KerasWeightsError(f'{path}: ' + e.describe(lambda p: keras_names.get(p, p))) from None
+
+
+def fresh_head(num_classes: int, seed: int = 0) -> dict[str, dict[str, jax.Array]]:
+  """Newly initialised ``embedding`` and ``classifier`` params for `num_classes`.
+
+  Glorot-uniform kernels (Keras's Dense default) and zero biases, drawn with
+  NumPy from `seed` so that building them compiles nothing.
+
+  Returns:
+    {'embedding': {'kernel' [2048, 1024], 'bias' [1024]},
+     'classifier': {'kernel' [1024, num_classes], 'bias' [num_classes]}} float32.
+  """
   rng = np.random.default_rng(seed)
 
   def glorot(fan_in, fan_out):
     limit = np.sqrt(6.0 / (fan_in + fan_out))
     return jnp.asarray(rng.uniform(-limit, limit, (fan_in, fan_out)).astype(np.float32))
 
-  params['embedding'] = {'kernel': glorot(FEATURE_DIM, EMBEDDING_DIM),
-                         'bias': jnp.zeros((EMBEDDING_DIM,), jnp.float32)}
-  params['classifier'] = {'kernel': glorot(EMBEDDING_DIM, num_classes),
-                          'bias': jnp.zeros((num_classes,), jnp.float32)}
-  return {'params': params, 'batch_stats': batch_stats}
+  return {'embedding': {'kernel': glorot(FEATURE_DIM, EMBEDDING_DIM),
+                        'bias': jnp.zeros((EMBEDDING_DIM,), jnp.float32)},
+          'classifier': {'kernel': glorot(EMBEDDING_DIM, num_classes),
+                         'bias': jnp.zeros((num_classes,), jnp.float32)}}

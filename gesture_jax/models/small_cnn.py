@@ -14,8 +14,8 @@ A space-to-depth stem, then blocks ``block1`` .. ``blockK`` (3x3 ConvBN units
 and 2x2 max pooling) as top-level submodules, so freezing rules and `frozen`
 work as for Inception V3 (blocks named in `frozen` keep BatchNorm in
 inference mode). Sized for 2 CPU cores: the default is ~30 MFLOP per 64x64
-image forward; the convolutions are `layers.conv2d` (im2col matmuls with
-cheap gradients on XLA:CPU) and pooling is `layers.max_pool_2x2`.
+image forward; the convolutions are `layers.conv2d` (on CPU, im2col matmuls
+with cheap gradients) and pooling is `layers.max_pool_2x2`.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from gesture_jax.models import layers
 class BiasedConv(nn.Module):
   """3x3 'same' convolution + bias through `layers.conv2d` (nn.Conv's parameter names).
 
-  `layers.conv2d` has much cheaper gradients than ``nn.Conv`` on XLA:CPU.
+  On XLA:CPU `layers.conv2d` has much cheaper gradients than ``nn.Conv``.
   """
   features: int
   in_features: int

@@ -1,9 +1,10 @@
 """Freezing as data: ordered (regex, trainable) rules compiled to static masks.
 
 A training phase lists rules like big_vision's ``schedule``/``frozen`` rules:
-the first rule whose regex fully matches a parameter's path ('/'-joined, e.g.
-``mixed9/branch3x3/conv/kernel``) decides whether it trains. Every parameter
-must match some rule, otherwise compiling raises and names the orphans.
+the first rule whose regex fully matches a parameter's path ('/'-joined by
+`gesture_jax.models.common.path_str`, e.g. ``mixed9/branch3x3_1/kernel``)
+decides whether it trains. Every parameter must match some rule, otherwise
+compiling raises and names the orphans.
 
     >>> rules = [('(embedding|classifier)/.*', True), ('.*', False)]
     >>> mask = trainable_mask(rules, params)       # pytree of Python bools
@@ -22,26 +23,9 @@ from collections.abc import Sequence
 import jax
 import optax
 
+from gesture_jax.models.common import path_str
+
 Rules = Sequence[tuple[str, bool]]
-
-
-def path_str(path) -> str:
-  """'/'-joined names of a jax key path (dict keys, attributes or indices)."""
-  parts = []
-  for k in path:
-    if isinstance(k, jax.tree_util.DictKey):
-      parts.append(str(k.key))
-    elif isinstance(k, jax.tree_util.GetAttrKey):
-      parts.append(k.name)
-    elif isinstance(k, jax.tree_util.SequenceKey):
-      parts.append(str(k.idx))
-    else:
-      parts.append(str(k))
-  return '/'.join(parts)
-
-
-def tree_paths(tree) -> list[str]:
-  return [path_str(p) for p, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
 
 
 def trainable_mask(rules: Rules, params):
@@ -60,7 +44,8 @@ def trainable_mask(rules: Rules, params):
   """
   compiled = []
   for i, rule in enumerate(rules):
-    if len(rule) != 2 or not isinstance(rule[1], bool):
+    if (not isinstance(rule, (tuple, list)) or len(rule) != 2 or not isinstance(rule[0], str)
+        or not isinstance(rule[1], bool)):
       raise ValueError(f'freeze rule {i} must be (regex, bool), got {rule!r}')
     try:
       compiled.append((re.compile(rule[0]), rule[1]))
@@ -105,6 +90,20 @@ def count(mask, params) -> tuple[int, int]:
 
 
 def masked_optimizer(tx: optax.GradientTransformation, mask) -> optax.GradientTransformation:
-  """`tx` on trainable leaves, zero updates (and no state) on frozen ones."""
+  """`tx` on trainable leaves, zero updates (and no state) on frozen ones.
+
+  ``optax.partition`` hands `tx` only the trainable leaves (the frozen ones
+  are ``optax.MaskedNode``), so `tx` keeps no state for frozen parameters.
+  This is ``optax.selective_transform`` with the group labels 'trainable' /
+  'frozen', which are keys of the optimizer state and so of every checkpoint.
+
+  Args:
+    tx: the optimizer of the trainable parameters.
+    mask: bool pytree like the parameters (True = trainable), e.g. from
+      `trainable_mask`.
+
+  Returns:
+    The masked optimizer.
+  """
   labels = jax.tree.map(lambda m: 'trainable' if m else 'frozen', mask)
-  return optax.multi_transform({'trainable': tx, 'frozen': optax.set_to_zero()}, labels)
+  return optax.partition({'trainable': tx, 'frozen': optax.set_to_zero()}, labels)

@@ -292,6 +292,23 @@ def test_bad_weights_are_named(tmp_path, synthetic, case):
   assert str(path) in str(info.value)
 
 
+def test_every_misshaped_weight_is_named_in_one_error(tmp_path, synthetic):
+  def edit(d):
+    d['conv2d_5']['kernel'] = d['conv2d_5']['kernel'][:, :, :, :100]
+    d['batch_normalization_9']['moving_variance'] = np.ones(3, np.float32)
+    d['conv2d_94']['kernel'] = np.ones((1, 1, 2048, 7), np.float32)
+  path = write_synthetic_h5(tmp_path / 'bad.h5', synthetic, edit=edit)
+  with pytest.raises(iv3.KerasWeightsError) as info:
+    iv3.load_keras_weights(path, CLASSES)
+  lines = str(info.value).splitlines()
+  assert lines[0] == f'{path}: 0 missing, 0 unexpected and 3 mis-shaped parameters ' \
+                     '(not covered by dont_load):'
+  assert sorted(lines[1:]) == sorted([
+      '  conv2d_5/kernel has shape (3, 3, 80, 100), expected (3, 3, 80, 192)',
+      '  conv2d_94/kernel has shape (1, 1, 2048, 7), expected (1, 1, 2048, 192)',
+      '  batch_normalization_9/moving_variance has shape (3,), expected (64,)'])
+
+
 def test_unreadable_files_are_named(tmp_path, synthetic):
   garbage = tmp_path / 'garbage.h5'
   garbage.write_bytes(b'this is not an HDF5 file' * 100)
