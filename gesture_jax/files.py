@@ -20,20 +20,29 @@ from collections.abc import Iterator
 from typing import IO, Any
 
 
-def temporary_path(path: str) -> str:
-  """A per-process temporary name beside `path` (same folder: the rename is atomic)."""
+def temporary_path(path: str, keep_extension: bool = False) -> str:
+  """A per-process temporary name beside `path` (same folder: the rename is atomic).
+
+  With `keep_extension` the marker goes before the extension
+  (`clip.tmp123.avi`), for writers that pick the format from the name.
+  """
+  if keep_extension:
+    stem, ext = os.path.splitext(path)
+    return f'{stem}.tmp{os.getpid()}{ext}'
   return f'{path}.tmp{os.getpid()}'
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[str]:
+def atomic_path(path: str | os.PathLike, keep_extension: bool = False) -> Iterator[str]:
   """Yields a temporary path to write; renames it to `path` if the block succeeds.
 
   For writers that want a file name (cv2.VideoWriter, np.savez, zipfile):
   on any exception the temporary file is removed and `path` is untouched.
+  `keep_extension` as in `temporary_path` (cv2.VideoWriter with FFmpeg
+  needs it).
   """
   path = os.fspath(path)
-  tmp = temporary_path(path)
+  tmp = temporary_path(path, keep_extension)
   try:
     yield tmp
     os.replace(tmp, path)

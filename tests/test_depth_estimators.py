@@ -91,16 +91,17 @@ def write_world(root, subjects=(('train', 4), ('valid', 1), ('test', 1)), videos
         for t in range(frames):
           openpose.write_frame(os.path.join(kp_dir, openpose.frame_filename(name, t)), kp[t])
         depth = cam_joints[v, :, :, 2]
-        wrist_depth = depth[:, [body.LWRIST, body.RWRIST]]
+        wrist_depth = depth[:, [body.Keypoint.LWRIST, body.Keypoint.RWRIST]]
         boxes = []
-        for e, w, k in ((body.LELBOW, body.LWRIST, 0), (body.RELBOW, body.RWRIST, 1)):
+        for e, w, k in ((body.Keypoint.LELBOW, body.Keypoint.LWRIST, 0),
+                        (body.Keypoint.RELBOW, body.Keypoint.RWRIST, 1)):
           c, side, ang = hands.forearm_box(uv[v, :, e], uv[v, :, w], wrist_depth[:, k], FOCAL)
           boxes.append(np.concatenate([np.asarray(c), np.asarray(side)[:, None],
                                        np.asarray(ang)[:, None]], -1))
         gt_dir = os.path.join(root, 'ground_truth', split, folder)
         os.makedirs(gt_dir, exist_ok=True)
         np.savez(os.path.join(gt_dir, name + '.npz'), joints3d=cam_joints[v],
-                 joints2d=uv[v], neck_depth=depth[:, body.NECK], wrist_depth=wrist_depth,
+                 joints2d=uv[v], neck_depth=depth[:, body.Keypoint.NECK], wrist_depth=wrist_depth,
                  hand_boxes=np.stack(boxes, 1), angles=angles[v], subject=subject, label=1,
                  label_name='wave', fps=10.0, focal_px=FOCAL, handedness='right')
         lists[split].append(f'{split}/{folder}/{name}.avi {split}/{folder}/K_{n:05d}.avi 1')
@@ -129,12 +130,13 @@ def test_standardizer_hand_computed_and_json_round_trip(tmp_path):
   lin = scalers.TargetScaler.fit(np.array([2.0, 4.0]), 'depth')
   np.testing.assert_allclose(lin.encode(np.array([2.0, 4.0, 5.0])), [-1.0, 1.0, 2.0])
   path = str(tmp_path / 'scalers.json')
-  scalers.save_scalers(path, s, t, estimator='neck')
+  scalers.save_scalers(path, s, t, estimator='neck', feature='upper_body_97')
   s2, t2 = scalers.load_scalers(path)
   np.testing.assert_array_equal(s2.mean, s.mean)
   np.testing.assert_array_equal(s2.std, s.std)
   assert t2 == t
-  assert json.load(open(path))['feature'] == 'upper_body_97'
+  with open(path) as f:
+    assert json.load(f)['feature'] == 'upper_body_97'
 
 
 @pytest.mark.parametrize('bad, match', [
@@ -311,7 +313,7 @@ def test_missing_and_corrupt_ground_truth_are_skipped_and_counted(small_world, t
 
 
 def test_frames_without_depth_or_joints_are_skipped_and_counted(small_world):
-  table = frame_tables.read_synthetic(small_world, 'valid', filter_window=1)
+  table = frame_tables.read_synthetic(small_world, 'validation', filter_window=1)
   table['neck_depth'][[0, 1]] = [np.nan, 0.0]
   table['wrist_depth'][2, 0] = np.inf
   table['pose'][3, 1] = np.nan                                # NaN neck: not estimable
@@ -341,7 +343,7 @@ def test_scale_augmentation_keeps_size_times_depth():
   uv, cam_joints, _ = _fk_videos(2, 4, seed=3)
   pose = jnp.asarray(_body25(uv.reshape(8, 14, 2))[:, :8])
   pose = pose.at[0, 7].set(0.0)                               # an undetected wrist
-  depth = jnp.asarray(cam_joints.reshape(8, 14, 3)[:, body.NECK, 2])
+  depth = jnp.asarray(cam_joints.reshape(8, 14, 3)[:, body.Keypoint.NECK, 2])
   aug, aug_depth = depth_features.augment_pose(jax.random.PRNGKey(0), pose, depth, 0.25, 0.0)
   shoulders = lambda p: np.linalg.norm(np.asarray(p[:, 2, :2] - p[:, 5, :2]), axis=-1)
   s = np.asarray(depth / aug_depth)
@@ -374,11 +376,11 @@ def test_mirroring_swaps_the_hands():
   np.testing.assert_allclose(lengths(depth_features.mirror_pose(pose[:, :8])), lengths(pose), atol=1e-3)
   np.testing.assert_allclose(depth_features.mirror_pose(depth_features.mirror_pose(pose)), pose)
   depth = cam_joints[0, :, :, 2]
-  table = {'pose': pose, 'neck_depth': depth[:, body.NECK],
-           'wrist_depth': depth[:, [body.LWRIST, body.RWRIST]]}
+  table = {'pose': pose, 'neck_depth': depth[:, body.Keypoint.NECK],
+           'wrist_depth': depth[:, [body.Keypoint.LWRIST, body.Keypoint.RWRIST]]}
   left = de.training_examples(table, 'left', mirror=True)
   assert len(left['y']) == 10 and list(left['row']) == list(range(5)) + [-1] * 5
-  np.testing.assert_allclose(left['y'][5:], depth[:, body.RWRIST])  # mirrored right arms
+  np.testing.assert_allclose(left['y'][5:], depth[:, body.Keypoint.RWRIST])  # mirrored right arms
   np.testing.assert_allclose(left['x'][5:],
                              features.hand_54(pose, 'right') * features.MIRROR_SIGN_54,
                              rtol=1e-4, atol=1e-3)

@@ -30,12 +30,12 @@ import collections
 import logging
 import math
 import os
-import zipfile
 from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from gesture_jax import batching
+from gesture_jax.data import isogd
 from gesture_jax.pose import filtering, openpose, skeleton
 
 log = logging.getLogger(__name__)
@@ -43,12 +43,10 @@ log = logging.getLogger(__name__)
 # Depth patch for OpenSign: median of the valid values in this square
 # (odd, centred at the joint pixel).
 DEPTH_PATCH = 5
-# On-disk folder names of the IsoGD layout -> split names used in Python.
-ISOGD_SPLITS = {'train': 'train', 'valid': 'validation', 'test': 'test'}
 
 TABLE_KEYS = ('pose', 'hand_left', 'hand_right', 'neck_depth', 'wrist_depth', 'hand_boxes',
                'focal_px', 'subject', 'video')
-_GT_KEYS = ('neck_depth', 'wrist_depth', 'hand_boxes', 'focal_px', 'subject')
+GT_KEYS = ('neck_depth', 'wrist_depth', 'hand_boxes', 'focal_px', 'subject')
 
 
 def empty_table() -> dict[str, np.ndarray]:
@@ -96,23 +94,6 @@ def _filter_videos(videos: list[dict], window: int) -> None:
         v[k] = o[..., a:b, :]
 
 
-def read_list_file(path: str) -> list[tuple[str, int]]:
-  """IsoGD-style list: ``(M video path relative to the root, label)`` per line."""
-  entries = []
-  with open(path) as f:
-    for n, line in enumerate(f, 1):
-      parts = line.split()
-      if not parts:
-        continue
-      if len(parts) != 3:
-        raise ValueError(f'{path}:{n}: expected "<M video> <K video> <label>", got {line!r}')
-      try:
-        entries.append((parts[0], int(parts[2])))
-      except ValueError:
-        raise ValueError(f'{path}:{n}: label {parts[2]!r} is not an integer') from None
-  return entries
-
-
 def read_synthetic(root: str, split: str, filter_window: int = filtering.DEFAULT_WINDOW,
                    skips: collections.Counter | None = None) -> dict[str, np.ndarray]:
   """Frame table of one split of the synthetic upper-body world.
@@ -120,7 +101,7 @@ def read_synthetic(root: str, split: str, filter_window: int = filtering.DEFAULT
   Args:
     root: the generator's output directory (``{split}_list.txt``,
       ``openpose/``, ``ground_truth/``).
-    split: 'train', 'valid' or 'test' (the list-file names).
+    split: 'train', 'validation' or 'test' (``valid_list.txt`` on disk).
     filter_window: skeleton filter window K (odd; 1 = no filtering).
     skips: Counter that receives the reasons for skipped videos/frames.
 
@@ -128,39 +109,33 @@ def read_synthetic(root: str, split: str, filter_window: int = filtering.DEFAULT
     The frame table (see the module docstring).
 
   Raises:
-    FileNotFoundError: no list file for the split. Videos with a missing or
-      malformed ground-truth file, missing or unreadable keypoints, or frame
+    FileNotFoundError: no list file for the split. Malformed list lines,
+      videos with a missing or malformed ground-truth file, missing or unreadable keypoints, or frame
       numbers past the ground truth are skipped and counted in ``skips``
       (with the first offending file named in the log).
   """
   skips = collections.Counter() if skips is None else skips
-  list_path = os.path.join(root, f'{split}_list.txt')
+  list_path = isogd.list_path(root, split)
   if not os.path.exists(list_path):
     raise FileNotFoundError(f'synthetic data: no list file {list_path} (is {root} the output '
                             'of gesture_jax.data.synthetic.upper_body?)')
+  listing = isogd.read_list_file(list_path, on_error='skip')
+  for bad in listing.skipped:
+    count_skip(skips, 'bad_list_line', f'{list_path}:{bad.line_number}: {bad.reason}')
   videos = []
-  for rel, _ in read_list_file(list_path):
-    stem = os.path.splitext(rel)[0]                      # train/001/M_00001
-    kp_dir = os.path.join(root, 'openpose', stem)
-    gt_path = os.path.join(root, 'ground_truth', stem + '.npz')
+  for entry in listing.entries:
+    stem = isogd.video_stem(entry.rgb)                   # train/001/M_00001
+    kp_dir = isogd.openpose_dir(root, entry.rgb)
+    gt_path = isogd.ground_truth_path(root, entry.rgb)
     if not os.path.exists(gt_path):
       count_skip(skips, 'missing_ground_truth', f'{gt_path}: ground-truth file not found')
       continue
     try:
-      with np.load(gt_path, allow_pickle=False) as z:
-        missing = [k for k in _GT_KEYS if k not in z.files]
-        if missing:
-          raise ValueError(f'lacks keys {missing}')
-        gt = {k: np.asarray(z[k]) for k in _GT_KEYS}
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
-      count_skip(skips, 'bad_ground_truth', f'{gt_path}: {e}')
+      gt = isogd.read_ground_truth(gt_path, keys=GT_KEYS)
+    except isogd.GroundTruthError as e:
+      count_skip(skips, 'bad_ground_truth', str(e))
       continue
     t_gt = len(gt['neck_depth'])
-    if gt['wrist_depth'].shape != (t_gt, 2) or gt['hand_boxes'].shape != (t_gt, 2, 4):
-      count_skip(skips, 'bad_ground_truth',
-            f'{gt_path}: shapes neck_depth {gt["neck_depth"].shape}, wrist_depth '
-            f'{gt["wrist_depth"].shape}, hand_boxes {gt["hand_boxes"].shape} disagree')
-      continue
     try:
       seq = openpose.read_sequence(kp_dir, strict=False)
     except (OSError, ValueError) as e:

@@ -39,6 +39,8 @@ import os
 
 import numpy as np
 
+# SPEC 2.1 / ch. 3.3: the OpenSign labels (9 ASL letters / numbers + None), in label order.
+CLASSES = ('A', 'F', 'D', 'L', '7', '5', '2', 'W', 'Y', 'None')
 DEPTH_UNIT = 'mm'
 # SPEC 2.2: "invalid: < 1 or inf" (in mm).
 MIN_VALID_DEPTH = 1.0

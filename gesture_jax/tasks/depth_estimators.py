@@ -237,8 +237,8 @@ def load_frames(config: ml_collections.ConfigDict, run_dir: str,
     root = data.dir or os.path.join(run_dir, 'data', 'synthetic')
     if not data.dir and not os.path.exists(os.path.join(root, 'test_list.txt')):
       generate_synthetic(config, root)
-    tables = {frame_tables.ISOGD_SPLITS[s]: frame_tables.read_synthetic(root, s, int(data.filter_window), skips)
-              for s in ('train', 'valid', 'test')}
+    tables = {s: frame_tables.read_synthetic(root, s, int(data.filter_window), skips)
+              for s in ('train', 'validation', 'test')}
   elif data.source == 'opensign':
     from gesture_jax.data import opensign
     if not data.dir:

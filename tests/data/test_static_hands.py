@@ -1,4 +1,4 @@
-"""Tests for the synthetic static-hand generator and the background pool."""
+"""Tests for the synthetic static-hand generator and its hand model and renderer."""
 
 import itertools
 import json
@@ -10,8 +10,11 @@ import numpy as np
 import pytest
 
 from gesture_jax.data import opensign_io
-from gesture_jax.data.synthetic import backgrounds
+from gesture_jax.data.synthetic import canvas
+from gesture_jax.data.synthetic import hand_model
+from gesture_jax.data.synthetic import render_static
 from gesture_jax.data.synthetic import static_hands as sh
+from gesture_jax.data.synthetic import subjects as subjects_lib
 from gesture_jax.pose import openpose
 from gesture_jax.pose import skeleton
 
@@ -64,7 +67,7 @@ _ROOMS = {}
 def _room(seed, subject_index):
   key = (seed, subject_index)
   if key not in _ROOMS:
-    _ROOMS[key] = sh.room_background(sh.subject_params(seed, subject_index), 240, 320)
+    _ROOMS[key] = canvas.room_background(subjects_lib.static_subject(seed, subject_index), 240, 320)
   return _ROOMS[key]
 
 
@@ -73,10 +76,10 @@ def _render(seed, subject_index, class_index, frame_index, label=None):
   if label is None:
     return sh.render_dataset_frame(seed, subject_index, class_index, frame_index,
                                    room=_room(seed, subject_index))
-  subject = sh.subject_params(seed, subject_index)
+  subject = subjects_lib.static_subject(seed, subject_index)
   rng = sh.frame_rng(seed, subject_index, class_index, frame_index)
-  side = sh.SIDES[int(rng.integers(0, 2))]
-  return sh.render_frame(rng, subject, label, side)
+  side = render_static.SIDES[int(rng.integers(0, 2))]
+  return render_static.render_frame(rng, subject, label, side)
 
 
 # --- Files and layout -------------------------------------------------------
@@ -98,20 +101,20 @@ def test_layout_and_names(dataset):
     assert (out / f.replace('.bin', '_keypoints.json')).exists()
     video, index = openpose.parse_frame_filename(f.replace('.bin', '_keypoints.json'))
     assert re.fullmatch(r'subject_\d\d_(A|F|D|L|7|5|2|W|Y|None)', video)
-  lines = [json.loads(l) for l in (out / 'ground_truth.jsonl').read_text().splitlines()]
-  assert [l['bin'] for l in lines] == expected
-  for l in lines:
-    assert l['keypoints'] == l['bin'].replace('.bin', '_keypoints.json')
-    assert l['subject'] == l['bin'].split('/')[0] and l['label'] == l['bin'].split('/')[1]
-    assert sh.CLASSES[l['label_index']] == l['label'] and l['side'] in ('left', 'right')
+  lines = [json.loads(r) for r in (out / 'ground_truth.jsonl').read_text().splitlines()]
+  assert [r['bin'] for r in lines] == expected
+  for r in lines:
+    assert r['keypoints'] == r['bin'].replace('.bin', '_keypoints.json')
+    assert r['subject'] == r['bin'].split('/')[0] and r['label'] == r['bin'].split('/')[1]
+    assert sh.CLASSES[r['label_index']] == r['label'] and r['side'] in ('left', 'right')
     # hand_center_xy is wrist + (wrist - elbow) / 3 (ch. 3.2.2).
-    w, e = np.array(l['wrist_xy']), np.array(l['elbow_xy'])
-    np.testing.assert_allclose(l['hand_center_xy'], w + (w - e) / 3, atol=2e-3)
-    np.testing.assert_allclose(l['hand_side_px'], 336.0 * 0.25 / l['hand_depth_m'], rtol=1e-4)
-    np.testing.assert_allclose(l['hand_depth'], 1000 * l['hand_depth_m'], rtol=1e-5)
-    assert 1.0 <= l['hand_depth_m'] <= 2.0
+    w, e = np.array(r['wrist_xy']), np.array(r['elbow_xy'])
+    np.testing.assert_allclose(r['hand_center_xy'], w + (w - e) / 3, atol=2e-3)
+    np.testing.assert_allclose(r['hand_side_px'], 336.0 * 0.25 / r['hand_depth_m'], rtol=1e-4)
+    np.testing.assert_allclose(r['hand_depth'], 1000 * r['hand_depth_m'], rtol=1e-5)
+    assert 1.0 <= r['hand_depth_m'] <= 2.0
   # Both hands gesture.
-  assert {l['side'] for l in lines} == {'left', 'right'}
+  assert {r['side'] for r in lines} == {'left', 'right'}
 
 
 def test_files_hold_the_rendered_frame(dataset):
@@ -159,19 +162,19 @@ def test_parallel_and_fewer_subjects_give_the_same_files(dataset, tmp_path):
 # --- Geometry consistent with the keypoints ---------------------------------
 def test_hand_inside_spec_box_from_json_and_depth(dataset):
   out, _ = dataset
-  lines = [json.loads(l) for l in (out / 'ground_truth.jsonl').read_text().splitlines()]
+  lines = [json.loads(r) for r in (out / 'ground_truth.jsonl').read_text().splitlines()]
   inside, offsets = [], []
-  for l in lines:
-    s = int(l['subject'][-2:])
-    frame = _render(SEED, s, l['label_index'], l['frame_index'])
-    pose, _, _ = openpose.read_frame(out / l['keypoints'])
-    _, depth = opensign_io.read_bin(out / l['bin'])
-    e, w = ARMS[l['side']]
+  for r in lines:
+    s = int(r['subject'][-2:])
+    frame = _render(SEED, s, r['label_index'], r['frame_index'])
+    pose, _, _ = openpose.read_frame(out / r['keypoints'])
+    _, depth = opensign_io.read_bin(out / r['bin'])
+    e, w = ARMS[r['side']]
     # The gesturing wrist is above its elbow (image y smaller), confidently seen.
     assert pose[w, 1] < pose[e, 1] and min(pose[w, 2], pose[e, 2]) >= 0.6
-    centre, side_px, up = _spec_box(pose, l['side'], depth, 336.0)
+    centre, side_px, up = _spec_box(pose, r['side'], depth, 336.0)
     # Keypoint jitter (1-2 px) moves the box centre only a few pixels.
-    assert np.linalg.norm(centre - np.array(l['hand_center_xy'])) < 8
+    assert np.linalg.norm(centre - np.array(r['hand_center_xy'])) < 8
     inside.append(_inside_fraction(frame['hand_mask'], centre, side_px, up))
     ys, xs = np.nonzero(frame['hand_mask'])
     offsets.append(np.hypot(xs.mean() - centre[0], ys.mean() - centre[1]) / side_px)
@@ -207,14 +210,14 @@ def test_depth_hand_near_background_far():
     np.testing.assert_allclose(np.median(depth[hand]), meta['hand_depth'], rtol=0.03)
     # Every hand pixel is within the thesis mask band (+-18 %) of the hand depth.
     assert np.all(np.abs(depth[hand] - meta['hand_depth']) <= 0.18 * meta['hand_depth'])
-    wall = (labels == sh.PART_BACKGROUND) & valid
+    wall = (labels == render_static.PART_BACKGROUND) & valid
     assert depth[wall].min() > 2450 and depth[wall].max() < 4100  # 2.5-4 m + noise
     # Kinect-like holes: present, but sparse.
     holes = ~valid
     assert 0 < holes.mean() < 0.05
     assert np.any(depth[holes] == 0) and np.any(np.isinf(depth[holes]))
     # The person is between the hand and the wall.
-    body = (labels == sh.PART_BODY) & valid
+    body = (labels == render_static.PART_BODY) & valid
     assert meta['hand_depth'] < np.median(depth[body]) < depth[wall].min()
 
 
@@ -236,7 +239,8 @@ def test_keypoints_arms_and_hand_joints():
     assert np.all(hand[:, 2] > 0)
     xy = np.round(hand[[0, 9], :2]).astype(int)
     dilated = cv2.dilate(frame['labels'], np.ones((7, 7), np.uint8))
-    assert np.all(np.isin(dilated[xy[:, 1], xy[:, 0]], [sh.PART_HAND, sh.PART_FOREARM]))
+    parts = [render_static.PART_HAND, render_static.PART_FOREARM]
+    assert np.all(np.isin(dilated[xy[:, 1], xy[:, 0]], parts))
   assert necks >= 7  # the neck is usually in view and detected
 
 
@@ -254,40 +258,43 @@ def test_classes_give_different_masks_in_the_same_scene():
 
 
 def _template_mask(label, subject):
-  canvas = sh._Canvas(np.zeros((160, 160, 3), np.uint8), np.zeros((160, 160), np.float32),
+  surface = canvas.Canvas(np.zeros((160, 160, 3), np.uint8), np.zeros((160, 160), np.float32),
                       np.zeros((160, 160), np.uint8))
-  template = sh._TEMPLATES[label]
+  template = hand_model.SIGN_POSES[label]
   pose = {'flex': template['flex'], 'spread': template['spread'], 'thumb': template['thumb']}
-  sh._draw_hand(canvas, sh.hand_geometry(pose, subject), np.array([80.0, 150.0]),
+  hand_model.draw_hand(surface, hand_model.hand_geometry(pose, subject), np.array([80.0, 150.0]),
                 np.array([0.0, -1.0]), np.array([1.0, 0.0]), 600.0, 1.0,
-                np.array([200.0, 150.0, 120.0]), sh.PART_HAND, np.random.default_rng(0))
-  return canvas.labels == sh.PART_HAND
+                np.array([200.0, 150.0, 120.0]), render_static.PART_HAND, np.random.default_rng(0))
+  return surface.labels == render_static.PART_HAND
 
 
 @pytest.mark.parametrize('subject_index', [0, 1])
 def test_look_alike_groups(subject_index):
   # The thesis chose look-alike signs on purpose (F, 7, W and A, L, Y, ch. 3.3):
   # within a group the shapes overlap more than across the groups.
-  subject = sh.subject_params(0, subject_index)
+  subject = subjects_lib.static_subject(0, subject_index)
   masks = {label: _template_mask(label, subject) for label in 'F7WALY'}
-  iou = lambda a, b: (masks[a] & masks[b]).sum() / (masks[a] | masks[b]).sum()
+
+  def iou(a, b):
+    return (masks[a] & masks[b]).sum() / (masks[a] | masks[b]).sum()
+
   within = [iou(a, b) for g in ('F7W', 'ALY') for a, b in itertools.combinations(g, 2)]
   across = [iou(a, b) for a in 'F7W' for b in 'ALY']
   assert min(within) > max(across)
 
 
 def test_left_hand_is_mirror_of_right():
-  subject = sh.subject_params(0, 0)
-  pose = sh.sample_hand_pose(np.random.default_rng(0), 'L', subject)
-  geometry = sh.hand_geometry(pose, subject)
+  subject = subjects_lib.static_subject(0, 0)
+  pose = hand_model.sample_hand_pose(np.random.default_rng(0), 'L', subject)
+  geometry = hand_model.hand_geometry(pose, subject)
   masks = []
   for thumb in (1.0, -1.0):
-    canvas = sh._Canvas(np.zeros((160, 161, 3), np.uint8), np.zeros((160, 161), np.float32),
+    surface = canvas.Canvas(np.zeros((160, 161, 3), np.uint8), np.zeros((160, 161), np.float32),
                         np.zeros((160, 161), np.uint8))
-    sh._draw_hand(canvas, geometry, np.array([80.0, 150.0]), np.array([0.0, -1.0]),
+    hand_model.draw_hand(surface, geometry, np.array([80.0, 150.0]), np.array([0.0, -1.0]),
                   np.array([thumb, 0.0]), 600.0, 1.0, np.array([200.0, 150.0, 120.0]),
-                  sh.PART_HAND, np.random.default_rng(0))
-    masks.append(canvas.labels == sh.PART_HAND)
+                  render_static.PART_HAND, np.random.default_rng(0))
+    masks.append(surface.labels == render_static.PART_HAND)
   mirrored = masks[1][:, ::-1]
   assert (masks[0] & mirrored).sum() / (masks[0] | mirrored).sum() > 0.97
   # ... and not symmetric by itself (the L thumb points one way).
@@ -295,13 +302,13 @@ def test_left_hand_is_mirror_of_right():
 
 
 def test_none_poses_stay_away_from_signs():
-  subject = sh.subject_params(0, 0)
+  subject = subjects_lib.static_subject(0, 0)
   rng = np.random.default_rng(0)
   for _ in range(50):
-    pose = sh.sample_hand_pose(rng, 'None', subject)
-    curl = pose['flex'].sum(axis=1) / sh._CURL_SUM
-    distance = np.abs(curl[None] - sh._TEMPLATE_CURL).max(axis=1)
-    assert distance.min() >= sh._NONE_MIN_CURL_DISTANCE
+    pose = hand_model.sample_hand_pose(rng, 'None', subject)
+    curl = pose['flex'].sum(axis=1) / sum(hand_model.CURLED)
+    distance = np.abs(curl[None] - hand_model.SIGN_CURL).max(axis=1)
+    assert distance.min() >= hand_model.NONE_MIN_CURL_DISTANCE
 
 
 def test_shapes_are_learnable_across_subjects():
@@ -310,13 +317,13 @@ def test_shapes_are_learnable_across_subjects():
   # classes differ by hand shape, and the shape survives subject changes.
   features, labels, subjects = [], [], []
   for s in range(5):
-    subject = sh.subject_params(0, s)
-    room = sh.room_background(subject, 240, 320)
+    subject = subjects_lib.static_subject(0, s)
+    room = canvas.room_background(subject, 240, 320)
     for c, label in enumerate(sh.CLASSES):
       for f in range(3):
         rng = sh.frame_rng(0, s, c, f)
-        side = sh.SIDES[int(rng.integers(0, 2))]
-        frame = sh.render_frame(rng, subject, label, side, room=room)
+        side = render_static.SIDES[int(rng.integers(0, 2))]
+        frame = render_static.render_frame(rng, subject, label, side, room=room)
         centre, side_px, up = _spec_box(frame['pose'], side, frame['depth'], 336.0)
         angle = np.degrees(np.arctan2(up[0], -up[1]))
         m = cv2.getRotationMatrix2D((float(centre[0]), float(centre[1])), float(angle),
@@ -356,37 +363,88 @@ def test_refuses_to_mix_with_existing_files(tmp_path):
 
 
 def test_bad_arguments():
-  subject = sh.subject_params(0, 0)
+  subject = subjects_lib.static_subject(0, 0)
   with pytest.raises(ValueError, match='unknown label'):
-    sh.render_frame(np.random.default_rng(0), subject, 'Q', 'left')
+    render_static.render_frame(np.random.default_rng(0), subject, 'Q', 'left')
   with pytest.raises(ValueError, match='side'):
-    sh.render_frame(np.random.default_rng(0), subject, 'A', 'middle')
+    render_static.render_frame(np.random.default_rng(0), subject, 'A', 'middle')
   with pytest.raises(ValueError, match='frames_per_class'):
     sh.generate_static_dataset('/nonexistent', frames_per_class=0, progress=False)
 
 
+@pytest.mark.parametrize('kwargs, message', [
+    ({'width': 0}, 'width must be > 0'),
+    ({'height': -1}, 'height must be > 0'),
+    ({'focal_px': 0.0}, 'focal_px must be > 0'),
+    ({'width': 40}, 'width 40 is too small for a hand'),
+    ({'height': 150}, 'height 150 is too small for a hand'),
+    ({'subjects': 0}, 'subjects must be an integer >= 1'),
+    ({'frames_per_class': 0}, 'frames_per_class must be an integer >= 1'),
+    ({'num_workers': 0}, 'num_workers must be an integer >= 1'),
+    ({'seed': -1}, 'seed must be a non-negative integer'),
+])
+def test_bad_arguments_are_rejected_before_writing(tmp_path, kwargs, message):
+  out = tmp_path / 'o'
+  args = dict(subjects=1, frames_per_class=1, progress=False)
+  args.update(kwargs)
+  with pytest.raises(ValueError, match=message):
+    sh.generate_static_dataset(out, **args)
+  assert not out.exists()
+
+
+def test_smallest_camera_that_fits_a_hand():
+  # The bound of check_camera, worked out for focal_px = 168: the nearest hand
+  # (1.0 m) has a box side 168 x 0.25 = 42 px (margin 0.55 x 42 = 23.1 px) and
+  # its centre lies 4/3 x 0.21 x 1.45 x 168 = 68.2 px from the elbow, so the
+  # image needs height >= 23.1 + 8 + 68.2 = 99.3 and width >= 23.1 + 8 +
+  # sin(40 deg) x 68.2 = 74.9.
+  render_static.check_camera(75, 100, 168.0)
+  with pytest.raises(ValueError, match='height 99 is too small.*width >= 75 and height >= 100'):
+    render_static.check_camera(75, 99, 168.0)
+  with pytest.raises(ValueError, match='width 74 is too small'):
+    render_static.check_camera(74, 100, 168.0)
+  # At that size every frame places its hand.
+  for s in range(2):
+    for c in range(len(sh.CLASSES)):
+      frame = sh.render_dataset_frame(1, s, c, 0, width=75, height=100, focal_px=168.0)
+      assert frame['hand_mask'].any()
+
+
+def test_overwrite_replaces_what_a_failed_run_left(tmp_path, monkeypatch):
+  out = tmp_path / 'o'
+  small = dict(width=160, height=120, focal_px=168.0, progress=False, subjects=1,
+               frames_per_class=1, seed=4)
+  write_bin = opensign_io.write_bin
+  written = []
+
+  def failing(path, rgb, depth):
+    if len(written) == 3:
+      raise OSError('disk full')
+    written.append(path)
+    write_bin(path, rgb, depth)
+  monkeypatch.setattr(opensign_io, 'write_bin', failing)
+  with pytest.raises(OSError, match='disk full'):
+    sh.generate_static_dataset(out, **small)
+  monkeypatch.setattr(opensign_io, 'write_bin', write_bin)
+  # The debris: the frames written before the failure, and no metadata.
+  left = _files(out)
+  assert len([f for f in left if f.endswith('.bin')]) == 3 and 'camera.json' not in left
+  with pytest.raises(ValueError, match='not empty'):
+    sh.generate_static_dataset(out, **small)
+  # The metadata of an older failed run blocks nothing either.
+  (out / 'camera.json').write_text('{}')
+  (out / 'classes.txt').write_text('A\n')
+  sh.generate_static_dataset(out, overwrite=True, **small)
+  fresh = tmp_path / 'fresh'
+  sh.generate_static_dataset(fresh, **small)
+  assert _files(out) == _files(fresh)
+  for f in _files(fresh):
+    assert (out / f).read_bytes() == (fresh / f).read_bytes(), f
+
+
 def test_subject_params_vary_and_repeat():
-  a, b = sh.subject_params(0, 0), sh.subject_params(0, 1)
-  assert a == sh.subject_params(0, 0)
+  a, b = subjects_lib.static_subject(0, 0), subjects_lib.static_subject(0, 1)
+  assert a == subjects_lib.static_subject(0, 0)
   assert a['skin_rgb'] != b['skin_rgb'] and a['hand_length_m'] != b['hand_length_m']
-  lengths = [sh.subject_params(0, s)['hand_length_m'] for s in range(20)]
+  lengths = [subjects_lib.static_subject(0, s)['hand_length_m'] for s in range(20)]
   assert 0.17 <= min(lengths) and max(lengths) <= 0.21
-
-
-# --- Backgrounds ------------------------------------------------------------
-def test_backgrounds_deterministic_and_varied():
-  a = backgrounds.make_background(np.random.default_rng(4), 48, 64)
-  b = backgrounds.make_background(np.random.default_rng(4), 48, 64)
-  assert a.dtype == np.uint8 and a.shape == (48, 64, 3)
-  np.testing.assert_array_equal(a, b)
-  for kind in backgrounds.KINDS:
-    image = backgrounds.make_background(np.random.default_rng(1), 48, 64, kind=kind)
-    assert image.shape == (48, 64, 3)
-    assert image.std() > 2.0, kind  # a texture, not a flat colour
-  pool = backgrounds.background_pool(seed=2, n=6, height=32, width=40)
-  assert pool.shape == (6, 32, 40, 3) and pool.dtype == np.uint8
-  np.testing.assert_array_equal(backgrounds.background_pool(2, 3, 32, 40), pool[:3])
-  flat = pool.reshape(6, -1).astype(float)
-  assert min(np.abs(p - q).mean() for p, q in itertools.combinations(flat, 2)) > 5
-  with pytest.raises(ValueError, match='unknown background kind'):
-    backgrounds.make_background(np.random.default_rng(0), 8, 8, kind='marble')

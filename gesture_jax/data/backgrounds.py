@@ -8,9 +8,9 @@ noise blobs, gradients, "indoor architecture" (walls, doors, windows,
 shelves, posters) and clutter (random shapes), sometimes blended in pairs.
 Everything is a pure function of the numpy Generator (or seed) passed in.
 
-    >>> rng = np.random.default_rng(0)
-    >>> wall = make_background(rng, 240, 320)             # uint8 [240, 320, 3]
-    >>> pool = background_pool(seed=1, n=64, height=224, width=224)  # [64, 224, 224, 3]
+    >>> from gesture_jax.data import backgrounds
+    >>> wall = backgrounds.make_background(np.random.default_rng(0), 240, 320)  # [240, 320, 3]
+    >>> pool = backgrounds.background_pool(seed=1, n=64, height=224, width=224)  # [64, 224, 224, 3]
 """
 
 from __future__ import annotations
