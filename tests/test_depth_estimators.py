@@ -80,7 +80,7 @@ def write_world(root, subjects=(('train', 4), ('valid', 1), ('test', 1)), videos
   lists = collections.defaultdict(list)
   for split, count in subjects:
     for _ in range(count):
-      subject = f's{n // videos:02d}'
+      subject = np.int64(n // videos)             # The schema's subject index.
       uv, cam_joints, angles = _fk_videos(videos, frames, seed=seed + n)
       for v in range(videos):
         n += 1
@@ -164,8 +164,9 @@ def test_scaler_errors(bad, match):
     ((np.nan, 0, 2, 0.0), (0, 0, 2, 0.0), 0.0),                 # invalid (NaN)
 ])
 def test_rotated_box_iou_hand_computed(a, b, expected):
+  # OpenCV intersects the rectangles in float32: ~1e-7 relative error.
   assert focus.rotated_box_iou(np.array(a, float), np.array(b, float)) == pytest.approx(expected,
-                                                                                    abs=1e-9)
+                                                                                    abs=1e-6)
 
 
 def _corners(box):
@@ -282,7 +283,7 @@ def test_read_synthetic_rows_match_the_ground_truth(small_world):
   table = frame_tables.read_synthetic(small_world, 'test', filter_window=1, skips=skips)
   assert not skips
   assert table['pose'].shape == (18, 25, 3) and table['wrist_depth'].shape == (18, 2)
-  assert set(table['subject']) == {'s03'}
+  assert set(table['subject']) == {'3'}
   with np.load(os.path.join(small_world, 'ground_truth', 'test', '001', 'M_00007.npz')) as z:
     np.testing.assert_allclose(table['neck_depth'][:9], z['neck_depth'], rtol=1e-6)
     np.testing.assert_allclose(table['pose'][:9, :8, :2], z['joints2d'][:, :8], atol=1e-3)
@@ -406,7 +407,7 @@ def trained(tmp_path_factory):
 def test_training_beats_the_predict_the_mean_baseline(trained):
   run_dir, _, summary = trained
   assert summary['frames'] == {'train': 384, 'validation': 96, 'test': 96}
-  assert summary['subjects']['test'] == ['s05'] and 's05' not in summary['subjects']['train']
+  assert summary['subjects']['test'] == ['5'] and '5' not in summary['subjects']['train']
   for name in ('neck', 'left', 'right'):
     r = summary[name]
     assert r['num_predicted'] == r['num_examples'] == 96
