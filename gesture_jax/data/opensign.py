@@ -14,10 +14,14 @@ classified), the hand box is found from the elbow->wrist line and the depth
 at the wrist (`gesture_jax.pose.hands`), and an upright crop of the colour and
 depth images is stored with the label, subject and side.
 
-    >>> builder = opensign.OpenSign(config='crop64', data_dir=data_dir)
-    >>> builder.download_and_prepare(download_config=tfds.download.DownloadConfig(
-    ...     manual_dir=manual_dir))
+    >>> builder = opensign.prepare({'config': 'crop64', 'data_dir': data_dir}, manual_dir)
     >>> train = builder.as_data_source()['train']    # no TensorFlow needed
+
+`prepare` checks ``manual_dir`` first (one-line errors), and rebuilds a
+prepared set whose source files changed since it was prepared: the relative
+paths, sizes and modification times of the frames and ``camera.json``, and
+the builder config, are kept in the prepared set's metadata
+(`source_fingerprint`) and compared on every call.
 
 Splits are subject-independent (3:1:1 of the subjects, seeded) by default;
 ``split_by='frame'`` reproduces the thesis's random 3:1:1 split of images.
@@ -32,19 +36,20 @@ import dataclasses
 import json
 import logging
 import os
-from collections.abc import Iterator, Sequence
+import shutil
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
 import tensorflow_datasets as tfds
 
-from gesture_jax.data import opensign_io
+from gesture_jax import config as config_lib
+from gesture_jax.data import opensign_io, splits
 from gesture_jax.pose import hands, openpose, skeleton
 
 log = logging.getLogger(__name__)
 
-# SPEC 2.1 / ch. 3.3: 9 ASL letters/numbers + None, in this label order.
-CLASSES = ('A', 'F', 'D', 'L', '7', '5', '2', 'W', 'Y', 'None')
 # libfreenect2's default Kinect V2 colour intrinsics (fx for 1920x1080).
 KINECT_V2_COLOR_FOCAL_PX = 1081.37
 # ch. 3.2.3: joints below this confidence are not trusted.
@@ -93,19 +98,8 @@ def read_focal(manual_dir: str) -> float:
       raise ValueError(f'{path}: expected JSON with a numeric "focal_px": {e}') from e
 
 
-def split_subjects(subjects: Sequence[str], seed: int = 0,
-                   ratios: tuple[int, int, int] = (3, 1, 1)) -> dict[str, list[str]]:
-  """Assigns whole subjects to train/validation/test in `ratios` (SPEC 3: 3:1:1)."""
-  subjects = sorted(set(subjects))
-  if len(subjects) < 3:
-    raise ValueError(f'need >= 3 subjects for a subject-independent split, got {subjects}')
-  order = list(np.random.default_rng(seed).permutation(subjects))
-  total = sum(ratios)
-  n_val = max(1, round(len(order) * ratios[1] / total))
-  n_test = max(1, round(len(order) * ratios[2] / total))
-  n_train = len(order) - n_val - n_test
-  return {'train': sorted(order[:n_train]), 'validation': sorted(order[n_train:n_train + n_val]),
-          'test': sorted(order[n_train + n_val:])}
+# The shared subject split (`gesture_jax.data.splits`), under the name callers use here.
+split_subjects = splits.split_subjects
 
 
 def extract_hands(rgb: np.ndarray, depth_mm: np.ndarray, pose: np.ndarray, focal_px: float,
@@ -186,7 +180,7 @@ class OpenSign(tfds.core.GeneratorBasedBuilder):
             'image': tfds.features.Image(shape=(s, s, 3), encoding_format='png'),
             'depth': tfds.features.Tensor(shape=(s, s), dtype=np.float32),
             'wrist_depth': tfds.features.Scalar(dtype=np.float32),
-            'label': tfds.features.ClassLabel(names=CLASSES),
+            'label': tfds.features.ClassLabel(names=opensign_io.CLASSES),
             'subject': tfds.features.Text(),
             'side': tfds.features.ClassLabel(names=('left', 'right')),
             'source': tfds.features.Text(),
@@ -198,9 +192,12 @@ class OpenSign(tfds.core.GeneratorBasedBuilder):
   def _split_generators(self, dl_manager):
     manual_dir = os.fspath(dl_manager.manual_dir)
     frames = find_frames(manual_dir)
-    unknown = sorted({f.label for f in frames} - set(CLASSES))
+    # Taken before reading: a file changed while preparing shows up next time.
+    self.info.metadata['source_fingerprint'] = source_fingerprint(manual_dir, self.builder_config)
+    unknown = sorted({f.label for f in frames} - set(opensign_io.CLASSES))
     if unknown:
-      raise ValueError(f'{manual_dir}: unknown label folders {unknown}; expected {CLASSES}')
+      raise ValueError(f'{manual_dir}: unknown label folders {unknown}; '
+                       f'expected {opensign_io.CLASSES}')
     cfg = self.builder_config
     if cfg.split_by == 'subject':
       assign = split_subjects([f.subject for f in frames], cfg.split_seed)
@@ -261,3 +258,125 @@ class OpenSign(tfds.core.GeneratorBasedBuilder):
 def bad_sample_report(builder: OpenSign) -> dict:
   """The skipped-frame counts and reasons recorded when the data set was prepared."""
   return dict(builder.info.metadata.get('bad_samples', {'total': 0, 'skipped': {}, 'reasons': []}))
+
+
+# ------------------------------------------------------------------------------------------------
+# Preparing: the manual folder checked, a stale prepared set rebuilt.
+# ------------------------------------------------------------------------------------------------
+
+# What a prepared set does when its source files changed since it was prepared.
+ON_CHANGE = ('rebuild', 'error')
+
+
+def check_manual_dir(manual_dir: str, what: str = 'config.data.manual_dir') -> str:
+  """Checks that `manual_dir` is a folder with something in it; one-line errors.
+
+  Args:
+    manual_dir: the OpenSign-format folder.
+    what: how the user named it, for the message.
+
+  Returns:
+    `manual_dir`.
+
+  Raises:
+    ConfigError: empty, or not a folder.
+    FileNotFoundError: no such folder, or an empty one.
+  """
+  if not manual_dir:
+    raise config_lib.ConfigError(f'{what} is empty: point it at OpenSign-format data (or run '
+                                 '`gesture-jax generate static --out DIR`)')
+  if not os.path.exists(manual_dir):
+    raise FileNotFoundError(f'{what}={manual_dir}: no such folder')
+  if not os.path.isdir(manual_dir):
+    raise config_lib.ConfigError(f'{what}={manual_dir}: is not a folder')
+  if not os.listdir(manual_dir):
+    raise FileNotFoundError(f'{what}={manual_dir}: the folder is empty (expected '
+                            '<subject>/<label>/<name>.bin and <name>_keypoints.json)')
+  return manual_dir
+
+
+def source_fingerprint(manual_dir: str, builder_config: OpenSignConfig) -> dict:
+  """What a prepared set was made from: source files (size, mtime) and builder config.
+
+  Returns:
+    ``{'config': {...}, 'files': {relative path: [size, mtime_ns]}}`` for
+    ``camera.json`` and every ``<subject>/<label>/*.bin`` and
+    ``*_keypoints.json`` (the files `find_frames` and `read_focal` read).
+  """
+  paths = ['camera.json'] if os.path.isfile(os.path.join(manual_dir, 'camera.json')) else []
+  for subject in sorted(os.listdir(manual_dir)):
+    sdir = os.path.join(manual_dir, subject)
+    if not os.path.isdir(sdir):
+      continue
+    for label in sorted(os.listdir(sdir)):
+      ldir = os.path.join(sdir, label)
+      if not os.path.isdir(ldir):
+        continue
+      paths += [os.path.join(subject, label, name) for name in sorted(os.listdir(ldir))
+                if name.endswith(('.bin', '_keypoints.json'))]
+  files = {}
+  for path in paths:
+    stat = os.stat(os.path.join(manual_dir, path))
+    files[path.replace(os.sep, '/')] = [int(stat.st_size), int(stat.st_mtime_ns)]
+  config = {'name': builder_config.name, 'crop_size': builder_config.crop_size,
+            'split_by': builder_config.split_by, 'split_seed': builder_config.split_seed,
+            'version': str(OpenSign.VERSION)}
+  return {'config': config, 'files': files}
+
+
+def describe_change(prepared: Mapping | None, current: Mapping) -> str | None:
+  """How `current` differs from the fingerprint a set was `prepared` with (None: same)."""
+  if not prepared or 'files' not in prepared:
+    return 'it records no source fingerprint'
+  if dict(prepared['config']) != dict(current['config']):
+    return f"the builder config changed from {dict(prepared['config'])} to {current['config']}"
+  old, new = prepared['files'], current['files']
+  added = sorted(set(new) - set(old))
+  removed = sorted(set(old) - set(new))
+  changed = sorted(k for k in set(old) & set(new) if list(old[k]) != list(new[k]))
+  if not (added or removed or changed):
+    return None
+  parts = [f'{len(names)} files {what} (e.g. {names[0]})'
+           for names, what in ((added, 'added'), (removed, 'removed'), (changed, 'changed'))
+           if names]
+  return ', '.join(parts)
+
+
+def prepare(builder_kwargs: Mapping[str, Any], manual_dir: str, on_change: str = 'rebuild',
+            what: str = 'config.data.manual_dir') -> OpenSign:
+  """The prepared OpenSign set of `manual_dir`: built once, rebuilt when its source changed.
+
+  Args:
+    builder_kwargs: `OpenSign` arguments (``config``, ``data_dir``,
+      ``file_format``, ...).
+    manual_dir: the OpenSign-format folder.
+    on_change: when the prepared set's source fingerprint differs from the
+      folder's: 'rebuild' (delete the prepared version and prepare again,
+      with a warning that says why) or 'error'.
+    what: how the user named `manual_dir`, for the messages.
+
+  Returns:
+    The prepared builder.
+
+  Raises:
+    ConfigError, FileNotFoundError: see `check_manual_dir`.
+    ValueError: the source changed and ``on_change='error'``.
+  """
+  if on_change not in ON_CHANGE:
+    raise ValueError(f'on_change must be one of {ON_CHANGE}, got {on_change!r}')
+  check_manual_dir(manual_dir, what)
+  builder = OpenSign(**builder_kwargs)
+  if builder.is_prepared():
+    change = describe_change(builder.info.metadata.get('source_fingerprint'),
+                             source_fingerprint(manual_dir, builder.builder_config))
+    if change and on_change == 'error':
+      raise ValueError(f'{builder.data_dir}: was prepared from other source files than '
+                       f'{what}={manual_dir} holds now ({change}); delete it to prepare again')
+    if change:
+      log.warning('OpenSign: the source files under %s changed since %s was prepared (%s): '
+                  'rebuilding it', manual_dir, builder.data_dir, change)
+      shutil.rmtree(os.fspath(builder.data_dir))
+      builder = OpenSign(**builder_kwargs)
+  builder.download_and_prepare(
+      download_config=tfds.download.DownloadConfig(manual_dir=manual_dir))
+  return builder

@@ -71,6 +71,10 @@ def epoch_order(num_examples: int, seed: int, epoch: int, shuffle: bool = True) 
 
 
 def num_batches(num_examples: int, batch_size: int, drop_remainder: bool = True) -> int:
+  """Batches per epoch (the last partial one dropped, or counted)."""
+  if (isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer))
+      or batch_size < 1):
+    raise ValueError(f'batch_size must be an integer >= 1, got {batch_size!r}')
   return num_examples // batch_size if drop_remainder else -(-num_examples // batch_size)
 
 
@@ -85,8 +89,8 @@ def iterate_batches(source, batch_size: int, *, seed: int = 0, epoch: int = 0,
   n = len(source)
   if n == 0:
     raise ValueError('cannot iterate over an empty data source')
-  order = epoch_order(n, seed, epoch, shuffle)
   count = num_batches(n, batch_size, drop_remainder)
+  order = epoch_order(n, seed, epoch, shuffle)
 
   def make(b):
     idx = order[b * batch_size:(b + 1) * batch_size]

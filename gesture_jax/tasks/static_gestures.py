@@ -17,14 +17,12 @@ import dataclasses
 import logging
 import os
 
-import jax.numpy as jnp
 import ml_collections
-import tensorflow_datasets as tfds
 
 from gesture_jax import files
 from gesture_jax.data import augment, opensign, pipeline
-from gesture_jax.data.synthetic import backgrounds
-from gesture_jax.models import preprocessing
+from gesture_jax.data import backgrounds
+from gesture_jax.models import classifier, preprocessing
 from gesture_jax.train import loop
 
 log = logging.getLogger(__name__)
@@ -33,20 +31,8 @@ INPUT_KEYS = ('image', 'depth', 'wrist_depth', 'label')
 
 
 def build_model(config: ml_collections.ConfigDict, num_classes: int):
-  """The classifier of ``config.model`` (import the module you mean: no registry)."""
-  name = config.model.name
-  dtype = jnp.dtype(config.model.get('dtype', 'float32'))
-  if name == 'small_cnn':
-    from gesture_jax.models import small_cnn
-    return small_cnn.SmallCNN(num_classes, dropout_rate=config.model.dropout_rate,
-                              widths=tuple(config.model.widths),
-                              convs_per_block=int(config.model.convs_per_block),
-                              batch_norm=config.model.batch_norm, dtype=dtype)
-  if name == 'inception_v3':
-    from gesture_jax.models import inception_v3
-    return inception_v3.InceptionV3(num_classes, dropout_rate=config.model.dropout_rate,
-                                    dtype=dtype)
-  raise ValueError(f"config.model.name must be 'small_cnn' or 'inception_v3', got {name!r}")
+  """The classifier of ``config.model`` (``models.classifier.build_classifier``)."""
+  return classifier.build_classifier(config.model, num_classes)
 
 
 def augment_config(config: ml_collections.ConfigDict) -> augment.AugmentConfig:
@@ -106,11 +92,8 @@ def validate(config: ml_collections.ConfigDict, workdir: str, check_data: bool =
 def prepare_dataset(config: ml_collections.ConfigDict):
   """Builds (once) and opens the OpenSign TFDS data set; returns (builder, splits)."""
   data = config.data
-  opensign.check_manual_dir(data.manual_dir)
-  builder = opensign.OpenSign(config=data.builder_config, data_dir=data.data_dir or None,
-                              file_format='array_record')
-  builder.download_and_prepare(
-      download_config=tfds.download.DownloadConfig(manual_dir=data.manual_dir))
+  builder = opensign.prepare({'config': data.builder_config, 'data_dir': data.data_dir or None,
+                              'file_format': 'array_record'}, data.manual_dir)
   report = opensign.bad_sample_report(builder)
   if report['total']:
     log.warning('OpenSign: %d bad frames were skipped while preparing (%s)', report['total'],
@@ -130,24 +113,25 @@ def build_task(config: ml_collections.ConfigDict) -> loop.Task:
   init_variables = None
   if config.model.get('keras_weights'):
     from gesture_jax.models import inception_v3
-    path = config.model.keras_weights
-    init_variables = lambda rng, x: inception_v3.load_keras_weights(
-        path, len(class_names), seed=int(config.seed))
+
+    def init_variables(rng, x):
+      del rng, x  # ImageNet weights from the file; the fresh head from config.seed.
+      return inception_v3.load_keras_weights(config.model.keras_weights, len(class_names),
+                                             seed=int(config.seed))
+
   report = opensign.bad_sample_report(builder)
   return loop.Task(model=model, splits=splits, preprocess=make_preprocess(augment_config(config)),
                    class_names=class_names, consts={'backgrounds': pool},
                    init_variables=init_variables,
-                   meta={'input_size': size, 'model': config.model.to_dict(),
-                         'bad_samples': report['total']})
+                   meta={'input_size': size, 'model': config.model.to_dict()},
+                   summary={'bad_samples': report['total']})
 
 
 def train_static(config: ml_collections.ConfigDict, workdir: str, **kwargs) -> dict:
   """Trains and evaluates the static gesture classifier; returns the summary."""
   task = build_task(config)
   log.info('OpenSign splits: %s', {k: len(v) for k, v in task.splits.items()})
-  summary = loop.train_and_evaluate(config, workdir, task, **kwargs)
-  summary['bad_samples'] = task.meta['bad_samples']
-  return summary
+  return loop.train_and_evaluate(config, workdir, task, **kwargs)
 
 
 def base_config() -> ml_collections.ConfigDict:

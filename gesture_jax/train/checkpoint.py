@@ -2,27 +2,78 @@
 
     >>> ckpt = Checkpointer(workdir, keep=3, best_metric='val/accuracy')
     >>> ckpt.save(step, state, meta={'phase': 0}, metrics={'val/accuracy': 0.9})
-    >>> meta = ckpt.latest_meta()                   # None on a fresh run
-    >>> state = ckpt.restore_latest(abstract_state)
+    >>> restored = ckpt.restore_latest(lambda meta: abstract_state)  # None on a fresh run
+    >>> ckpt.discard_after(restored)          # resuming: damaged or later steps out of the way
+    >>> restored.step, restored.state, restored.meta
+    >>> state, meta = restore_variables('runs/demo/best')            # for inference
 
 Saves are atomic (orbax writes to a temporary directory and renames), so a
 run killed at any moment resumes from its last complete checkpoint. Like
 jaxline, the best model lives in its own series (`best/`) so keep-N pruning
 of `checkpoints/` never deletes it.
+
+Files can still be damaged after the save (a disk that filled up, a copy
+that stopped half-way, a deleted file). Restoring tries the newest step
+first and falls back to the newest intact one with a warning that names
+the skipped steps and why; a run resumed from there renames the damaged
+steps ``<step>.damaged`` so that it can save those steps again. When no step
+is intact, or when a checkpoint holds another parameter tree than the model
+the config builds, the error is one line (`DamagedCheckpointError`,
+`ModelMismatchError`; both ValueErrors).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import os
-from collections.abc import Mapping
+import re
+import sys
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
 
+from gesture_jax.models import common
+
+log = logging.getLogger(__name__)
+
+# How many differing entries a model-mismatch message names (then "and N more").
+MISMATCHES_SHOWN = 4
+
+
+class DamagedCheckpointError(ValueError):
+  """No step of a checkpoint series can be read (the message names step and cause)."""
+
+
+class ModelMismatchError(ValueError):
+  """A checkpoint holds another parameter tree than the model the config builds."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Restored:
+  """A restored checkpoint step.
+
+  Attributes:
+    step: the step that was restored.
+    state: the state pytree.
+    meta: the JSON metadata saved with it.
+    skipped: (step, cause) of the newer steps that were damaged.
+  """
+
+  step: int
+  state: Any
+  meta: dict
+  skipped: tuple[tuple[int, str], ...] = ()
+
 
 def _manager(directory: str, options: ocp.CheckpointManagerOptions) -> ocp.CheckpointManager:
-  return ocp.CheckpointManager(os.path.abspath(directory), options=options,
-                               item_names=('state', 'meta'))
+  # Explicit handlers: item metadata can then be read without a restore call.
+  return ocp.CheckpointManager(
+      os.path.abspath(directory), options=options,
+      item_handlers={'state': ocp.StandardCheckpointHandler(),
+                     'meta': ocp.JsonCheckpointHandler()})
 
 
 class Checkpointer:
@@ -31,6 +82,7 @@ class Checkpointer:
   def __init__(self, workdir: str, keep: int = 3, best_metric: str | None = 'val/accuracy',
                best_mode: str = 'max'):
     self.best_metric = best_metric
+    self._closed = False
     self.latest = _manager(os.path.join(workdir, 'checkpoints'),
                            ocp.CheckpointManagerOptions(max_to_keep=keep, create=True))
     self.best = None
@@ -58,56 +110,227 @@ class Checkpointer:
     if self.best is not None:
       self.best.wait_until_finished()
 
-  def latest_meta(self) -> dict | None:
-    step = self.latest.latest_step()
-    if step is None:
-      return None
-    return dict(self.latest.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))['meta'])
+  def restore_latest(self, abstract_for: Callable[[dict], Any]) -> Restored | None:
+    """The newest intact step of the latest series (read-only; see `discard_after`).
 
-  def restore_latest(self, abstract_state):
-    return _restore(self.latest, self.latest.latest_step(), abstract_state)
+    Args:
+      abstract_for: ``meta -> abstract state`` (e.g. ``jax.eval_shape`` of a
+        fresh state for the phase in ``meta``): the tree to restore into.
+
+    Returns:
+      The restored step, or None when the series has no step at all.
+
+    Raises:
+      DamagedCheckpointError: every step is damaged.
+      ModelMismatchError: the newest readable step holds another tree.
+    """
+    return restore_newest_intact(self.latest, abstract_for)
+
+  def discard_after(self, restored: Restored) -> None:
+    """Makes room for a run resumed from `restored` to save its next steps again.
+
+    The damaged steps it skipped are renamed ``<step>.damaged`` (kept for a
+    look, ignored by orbax), and best-series steps after it are deleted: the
+    resumed run saves them again, as an uninterrupted run would have.
+    """
+    for step, _ in restored.skipped:
+      _set_aside(self.latest, step)
+    if self.best is not None:
+      for step in self.best.all_steps():
+        if step > restored.step:
+          self.best.delete(step)
+      self.best.reload()
+    self.latest.reload()
 
   def best_step(self) -> int | None:
     return None if self.best is None else self.best.best_step()
 
-  def restore_best(self, abstract_state):
-    return _restore(self.best, self.best.best_step(), abstract_state)
-
-  def best_meta(self) -> dict | None:
-    step = self.best_step()
-    if step is None:
+  def restore_best(self, abstract_for: Callable[[dict], Any]) -> Restored | None:
+    """The best step (None without a best series or step); errors as `restore_latest`."""
+    if self.best is None or self.best.best_step() is None:
       return None
-    return dict(self.best.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))['meta'])
+    return restore_newest_intact(self.best, abstract_for, steps=[self.best.best_step()])
 
   def close(self) -> None:
+    """Waits for pending saves and closes the managers (again: a no-op)."""
+    if self._closed:
+      return
+    self._closed = True
     self.wait()
     self.latest.close()
     if self.best is not None:
       self.best.close()
 
 
-def _restore(manager, step, abstract_state):
-  if step is None:
-    raise FileNotFoundError(f'no checkpoint in {manager.directory}')
-  abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
-  restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
-  return restored['state']
+def restore_newest_intact(manager: ocp.CheckpointManager,
+                          abstract_for: Callable[[dict], Any] | None = None,
+                          steps=None) -> Restored | None:
+  """Restores the newest step of `manager` that reads back whole.
+
+  Args:
+    manager: an orbax manager with the items 'state' and 'meta'.
+    abstract_for: ``meta -> abstract state``; None restores the arrays as
+      saved (numpy, on the host) without a model check.
+    steps: the steps to try, newest first (default: all of the series).
+
+  Returns:
+    The first intact step, or None when there are no steps.
+
+  Raises:
+    DamagedCheckpointError, ModelMismatchError: see `Checkpointer.restore_latest`.
+  """
+  directory = os.fspath(manager.directory)
+  steps = sorted(manager.all_steps() if steps is None else steps, reverse=True)
+  if not steps:
+    return None
+  _drop_closed_loop_reports()
+  skipped = []
+  for step in steps:
+    step_dir = os.path.join(directory, str(step))
+    try:
+      meta = dict(manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+                  ['meta'])
+    except Exception as e:  # orbax / JSON / OS errors all mean: this step is unreadable.
+      skipped.append((step, f'meta: {short_cause(e, step_dir)}'))
+      continue
+    if abstract_for is None:
+      restore = ocp.args.StandardRestore()
+    else:
+      abstract = abstract_for(meta)
+      try:
+        saved = manager.item_metadata(step)['state']
+      except Exception as e:
+        skipped.append((step, f'state: {short_cause(e, step_dir)}'))
+        continue
+      check_same_tree(step_dir, _metadata_tree(saved), abstract)
+      restore = ocp.args.StandardRestore(jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract))
+    try:
+      state = manager.restore(step, args=ocp.args.Composite(state=restore))['state']
+    except Exception as e:
+      skipped.append((step, f'state: {short_cause(e, step_dir)}'))
+      continue
+    for bad, cause in skipped:
+      log.warning('%s: step %d is damaged (%s); using step %d instead', directory, bad, cause,
+                  step)
+    return Restored(step, state, meta, tuple(skipped))
+  newest, cause = skipped[0]
+  older = [str(step) for step, _ in skipped[1:]]
+  so_are = (f'; so {"are the older steps" if len(older) > 1 else "is the older step"} '
+            f'{", ".join(older)}' if older else '')
+  raise DamagedCheckpointError(f'{directory}/{newest}: checkpoint is damaged ({cause}){so_are}')
 
 
 def restore_variables(directory: str, abstract_state=None):
-  """Restores a state pytree from the newest step under `directory` (for inference).
+  """Restores a state pytree from the newest intact step under `directory` (for inference).
 
   Without `abstract_state` the arrays come back as saved (numpy on host).
+
+  Returns:
+    (state, meta).
+
+  Raises:
+    FileNotFoundError: no checkpoint in `directory`.
+    DamagedCheckpointError: no step reads back whole (one line naming the
+      newest step and the first line of the cause).
+    ModelMismatchError: `abstract_state` is given and the tree differs.
   """
   manager = _manager(directory, ocp.CheckpointManagerOptions(read_only=True))
-  step = manager.latest_step()
-  if step is None:
+  try:
+    abstract_for = None if abstract_state is None else (lambda meta: abstract_state)
+    restored = restore_newest_intact(manager, abstract_for)
+  finally:
+    manager.close()
+  if restored is None:
     raise FileNotFoundError(f'no checkpoint in {directory}')
-  if abstract_state is None:
-    args = ocp.args.Composite(state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore())
-  else:
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
-    args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore())
-  restored = manager.restore(step, args=args)
-  manager.close()
-  return restored['state'], dict(restored['meta'])
+  return restored.state, restored.meta
+
+
+def check_same_tree(where: str, saved: Mapping[str, tuple[int, ...]], abstract) -> None:
+  """Raises ModelMismatchError when a checkpoint's tree differs from `abstract`'s.
+
+  Args:
+    where: the checkpoint step's folder, for the message.
+    saved: {'/'-joined path: shape} of the checkpoint.
+    abstract: the expected state pytree (leaves with a ``shape``).
+  """
+  expected = {k: tuple(v.shape) for k, v in common.flatten_with_paths(abstract).items()}
+  missing = sorted(k for k in expected if k not in saved)
+  unexpected = sorted(k for k in saved if k not in expected)
+  reshaped = sorted(k for k in expected if k in saved and tuple(saved[k]) != expected[k])
+  if not (missing or unexpected or reshaped):
+    return
+  differences = ([(k, f'{k} (not in the checkpoint)') for k in missing]
+                 + [(k, f'{k} (only in the checkpoint)') for k in unexpected]
+                 + [(k, f'{k} {tuple(saved[k])} in the checkpoint, {expected[k]} from the config')
+                    for k in reshaped])
+
+  def in_model(k):
+    return k.startswith(('params/', 'batch_stats/'))
+
+  # The model's own entries first: the optimizer state's differences follow from them.
+  names = [text for k, text in sorted(differences, key=lambda d: (not in_model(d[0]), d[0]))]
+  what = ('another model than the config builds' if any(in_model(k) for k, _ in differences)
+          else 'another optimizer state than config.optim and config.phases build')
+  more = f' and {len(names) - MISMATCHES_SHOWN} more' if len(names) > MISMATCHES_SHOWN else ''
+  raise ModelMismatchError(
+      f'{where}: the run folder holds {what}; {len(names)} entries differ: '
+      f'{"; ".join(names[:MISMATCHES_SHOWN])}{more}. Use a new --workdir for this config.')
+
+
+def short_cause(error: BaseException, root: str | None = None, limit: int = 240) -> str:
+  """The first line of the innermost cause of `error` (TensorStore errors run to KBs).
+
+  Args:
+    error: the exception.
+    root: a folder whose absolute path is cut from the file names in the text.
+    limit: the most characters kept.
+  """
+  while error.__cause__ is not None:
+    error = error.__cause__
+  text = str(error).strip().split('\n')[0]
+  for noise in (' See full TensorStore details', ' [tensorstore_spec='):
+    text = text.split(noise)[0]
+  text = re.sub(r' in OCDBT database at local file "[^"]*"', '', text)
+  if root:
+    text = text.replace(os.path.join(os.path.abspath(root), ''), '')
+  text = text if len(text) <= limit else text[:limit - 3] + '...'
+  return f'{type(error).__name__}: {text}' if text else type(error).__name__
+
+
+def _metadata_tree(saved) -> dict[str, tuple[int, ...]]:
+  tree = saved.tree if hasattr(saved, 'tree') else saved
+  return {k: tuple(v.shape) for k, v in common.flatten_with_paths(tree).items()}
+
+
+def _set_aside(manager: ocp.CheckpointManager, step: int) -> None:
+  """Renames a damaged step folder to ``<step>.damaged`` (orbax ignores such names)."""
+  folder = os.path.join(os.fspath(manager.directory), str(step))
+  target, n = f'{folder}.damaged', 1
+  while os.path.exists(target):
+    target, n = f'{folder}.damaged{n}', n + 1
+  os.rename(folder, target)
+  log.warning('%s: damaged step renamed to %s', folder, os.path.basename(target))
+
+
+def _drop_closed_loop_reports() -> None:
+  """Silences the stray 'Event loop is closed' reports of a failed orbax read.
+
+  When one file of a damaged checkpoint fails to read, orbax closes its
+  event loop while TensorStore still completes the other reads in flight;
+  each completion then reports ``RuntimeError('Event loop is closed')``
+  through `sys.unraisablehook`, dozens of tracebacks after the one-line
+  error. Only those reports are dropped; every other one reaches the hook
+  that was installed before. Installed once, on the first restore.
+  """
+  previous = sys.unraisablehook
+  if getattr(previous, 'drops_closed_loop_reports', False):
+    return
+
+  def hook(report):
+    if isinstance(report.exc_value, RuntimeError) and str(report.exc_value) == (
+        'Event loop is closed'):
+      return
+    previous(report)
+
+  hook.drops_closed_loop_reports = True
+  sys.unraisablehook = hook

@@ -11,20 +11,31 @@ grad_clip_norm}``, ``phase_order`` and ``phases.<name>.{epochs, rules}``,
 ``checkpoint.{keep, best_metric, best_mode}`` (best_mode 'max' by default;
 'min' for a loss).
 
+`validate_config` checks these keys; tasks call it before they make or
+prepare data, and `train_and_evaluate` calls it before it writes anything.
+
 The loop, in the order things happen:
-  1. setup: device mesh (data parallel over all local devices), writers;
-  2. init or resume: variables from the model (or pretrained), or the latest
-     checkpoint (exact resume: the step fixes phase, epoch and batch);
+  1. setup: config check, device mesh (data parallel over all local
+     devices), writers;
+  2. init or resume: variables from the model (or pretrained), or the newest
+     intact checkpoint (exact resume: the step fixes phase, epoch and batch);
   3. phases: each builds its masked optimizer once and compiles its step;
-     epochs of steps with a NaN guard, periodic logging and checkpoints,
-     validation at each epoch end (best-by-metric checkpoint);
-  4. final evaluation of the best checkpoint on validation and test.
+     epochs of steps, validation at each epoch end (best-by-metric
+     checkpoint), periodic logging and checkpoints. The steps' measurements
+     stay on the device and are read back only on logging, checkpoint and
+     epoch-end steps, so the host never makes the device wait in between;
+     the NaN guard then checks every step since the last read-back;
+  4. final evaluation of the best checkpoint on validation and test, and
+     ``summary.json`` (with the task's own facts, `Task.summary`).
+
+Why one module: like big_vision's ``train.py``, the loop is read top to
+bottom in the order things happen; the config check, the read-back of the
+measurements and the restore trees are steps of that loop used nowhere else.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import os
 import time
@@ -39,7 +50,8 @@ import optax
 from jax.sharding import NamedSharding, PartitionSpec as P
 from tqdm.auto import tqdm
 
-from gesture_jax import plots
+from gesture_jax import config as config_lib
+from gesture_jax import files, plots
 from gesture_jax.data import pipeline
 from gesture_jax.train import checkpoint as ckpt_lib
 from gesture_jax.train import freeze
@@ -75,6 +87,10 @@ class Task:
       loop then reports losses only (no accuracy, no confusion matrices;
       ``class_names`` may be empty). Select the best checkpoint with
       ``checkpoint.best_metric='val/loss'`` and ``best_mode='min'``.
+    summary: JSON-able facts about the run's data, merged into
+      ``summary.json`` and the returned summary (e.g. ``{'bad_samples': 3}``,
+      the frames skipped while preparing the data set); its keys must not
+      be the loop's own (`SUMMARY_KEYS`).
   """
 
   model: Any
@@ -85,6 +101,12 @@ class Task:
   init_variables: Callable | None = None
   meta: Mapping[str, Any] = dataclasses.field(default_factory=dict)
   loss_fn: Callable | None = None
+  summary: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+
+# The keys of summary.json that the loop writes itself.
+SUMMARY_KEYS = ('workdir', 'final_step', 'best_step', 'classes', 'num_devices', 'phase_starts',
+                'phases', 'train_steps_per_s', 'validation', 'test')
 
 
 def make_optimizer(config: ml_collections.ConfigDict,
@@ -104,23 +126,28 @@ def make_optimizer(config: ml_collections.ConfigDict,
   lr, kind = config.learning_rate, config.get('schedule', 'inverse_time')
   if kind == 'inverse_time':
     decay = config.get('decay', 0.0)
-    schedule = lambda count: lr / (1.0 + decay * count)
+
+    def schedule(count):
+      return lr / (1.0 + decay * count)
+
   elif kind == 'cosine':
     warmup = int(config.get('warmup_steps', 0))
     if num_steps is None:
-      raise ValueError("optim.schedule='cosine' needs the phase length (num_steps)")
+      raise ValueError("config.optim.schedule='cosine' needs the phase length (num_steps)")
     schedule = optax.warmup_cosine_decay_schedule(
         init_value=0.0 if warmup else lr, peak_value=lr, warmup_steps=warmup,
         decay_steps=max(int(num_steps), warmup + 1),
         end_value=lr * config.get('final_lr_fraction', 0.0))
   else:
-    raise ValueError(f"optim.schedule must be 'inverse_time' or 'cosine', got {kind!r}")
+    raise config_lib.ConfigError(
+        f"config.optim.schedule must be 'inverse_time' or 'cosine', got {kind!r}")
   if config.name == 'adam':
     tx = optax.adam(schedule)
   elif config.name == 'sgd':
     tx = optax.sgd(schedule, momentum=config.get('momentum', 0.0) or None)
   else:
-    raise ValueError(f"optim.name must be 'adam' or 'sgd', got {config.name!r}")
+    raise config_lib.ConfigError(
+        f"config.optim.name must be 'adam' or 'sgd', got {config.name!r}")
   if config.get('grad_clip_norm', 0.0):
     tx = optax.chain(optax.clip_by_global_norm(config.grad_clip_norm), tx)
   return tx
@@ -154,17 +181,137 @@ class Schedule:
     return 0
 
 
-def _check_finite(measurements: Mapping[str, np.ndarray], batch: Mapping[str, np.ndarray],
-                  step: int, phase: str) -> None:
-  loss = float(measurements['loss'])
-  if np.isfinite(loss) and np.isfinite(float(measurements['grad_norm'])):
-    return
-  bad = [k for k, v in batch.items()
-         if np.issubdtype(np.asarray(v).dtype, np.floating) and not np.all(np.isfinite(v))]
-  cause = (f'the input batch has non-finite values in {bad}' if bad else
-           'the inputs were finite: the model diverged; lower the learning rate')
-  raise NonFiniteError(f'non-finite loss ({loss}) at step {step} in phase {phase!r}: {cause}. '
-                       'Training stopped; the last good checkpoint is kept.')
+# ------------------------------------------------------------------------------------------------
+# Config validation: before any data is made or any file is written.
+# ------------------------------------------------------------------------------------------------
+
+def validate_config(config: ml_collections.ConfigDict, num_train_examples: int | None = None,
+                    num_devices: int | None = None) -> None:
+  """Checks every key the loop reads, so that a bad value fails in seconds.
+
+  Tasks call this before they generate or prepare data; `train_and_evaluate`
+  calls it again (with the training split's size) before it writes anything.
+
+  Args:
+    config: the experiment config (keys in the module docstring).
+    num_train_examples: the training split's size, when known: a batch must fit.
+    num_devices: devices the batch is split over (default: all local devices).
+
+  Raises:
+    ConfigError: one line naming the key and the problem.
+  """
+  num_devices = len(jax.devices()) if num_devices is None else int(num_devices)
+  batch_size = _int_at_least(config, 'train.batch_size', 1)
+  eval_batch_size = _int_at_least(config, 'train.eval_batch_size', 1, default=batch_size)
+  for key, size in (('train.batch_size', batch_size), ('train.eval_batch_size', eval_batch_size)):
+    if size % num_devices:
+      raise config_lib.ConfigError(f'config.{key}={size} must be divisible by the '
+                                   f'{num_devices} devices')
+  if num_train_examples is not None and num_train_examples < batch_size:
+    raise config_lib.ConfigError(f'config.train.batch_size={batch_size} is larger than the '
+                                 f'training split ({num_train_examples} examples)')
+  _int_at_least(config, 'train.log_every_steps', 1)
+  _int_at_least(config, 'train.checkpoint_every_steps', 0, default=0)
+  smoothing = _value(config, 'train.label_smoothing', default=0.0)
+  if not isinstance(smoothing, (int, float)) or not 0.0 <= smoothing < 1.0:
+    raise config_lib.ConfigError(f'config.train.label_smoothing={smoothing!r} must be in [0, 1)')
+  _int_at_least(config, 'seed', 0)
+  _int_at_least(config, 'checkpoint.keep', 1)
+  mode = _value(config, 'checkpoint.best_mode', default='max')
+  if mode not in ('max', 'min'):
+    raise config_lib.ConfigError(f"config.checkpoint.best_mode must be 'max' or 'min', "
+                                 f'got {mode!r}')
+  lr = _value(config, 'optim.learning_rate')
+  if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not lr > 0:
+    raise config_lib.ConfigError(f'config.optim.learning_rate={lr!r} must be a positive number')
+  _value(config, 'optim.name')
+  make_optimizer(config.optim, num_steps=1)  # Name and schedule.
+
+  order = _value(config, 'phase_order')
+  if isinstance(order, str) or not order:
+    raise config_lib.ConfigError(f'config.phase_order={order!r} must be a non-empty sequence '
+                                 'of phase names')
+  phases = _value(config, 'phases')
+  for name in order:
+    if name not in phases:
+      raise config_lib.ConfigError(
+          f"config.phase_order names '{name}' but config.phases has no such entry "
+          f'(has: {", ".join(phases.keys())})')
+  total = 0
+  for name in order:
+    total += _int_at_least(config, f'phases.{name}.epochs', 0)
+    _value(config, f'phases.{name}.rules')
+  if total == 0:
+    raise config_lib.ConfigError(
+        f'config.phases.{{{",".join(order)}}}.epochs are all 0: nothing would be trained '
+        '(set at least one phase\'s epochs >= 1)')
+
+
+_REQUIRED = object()  # `_value`'s default: the key must be there.
+
+
+def _value(config: ml_collections.ConfigDict, key: str, default: Any = _REQUIRED) -> Any:
+  """``config.<key>`` for a dotted key; a missing key is an error naming it (or `default`)."""
+  node = config
+  for part in key.split('.'):
+    if not isinstance(node, (Mapping, ml_collections.ConfigDict)) or part not in node:
+      if default is _REQUIRED:
+        raise config_lib.ConfigError(f'config.{key} is missing')
+      return default
+    node = node[part]
+  return node
+
+
+def _int_at_least(config: ml_collections.ConfigDict, key: str, minimum: int,
+                  default: Any = _REQUIRED) -> int:
+  value = _value(config, key, default)
+  if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+    raise config_lib.ConfigError(f'config.{key}={value!r} must be an integer >= {minimum}')
+  return int(value)
+
+
+# ------------------------------------------------------------------------------------------------
+# Measurements: read back from the device in batches of steps, checked there.
+# ------------------------------------------------------------------------------------------------
+
+def read_back(pending: Sequence[Mapping[str, jax.Array]], step: int, phase: str,
+              batch_at: Callable[[int], Mapping[str, np.ndarray]] | None = None
+              ) -> dict[str, float]:
+  """Reads the measurements of the steps since the last read-back and checks them.
+
+  Args:
+    pending: the train step's measurements (device arrays) of global steps
+      ``step - len(pending) + 1 .. step``, oldest first.
+    step: the global step count after the last of them.
+    phase: the phase's name, for the message.
+    batch_at: ``step index (0-based) -> that step's input batch``, to name the
+      inputs that were not finite (the batches are a pure function of the
+      step, so they need not be kept).
+
+  Returns:
+    The last step's measurements as floats.
+
+  Raises:
+    NonFiniteError: a loss or gradient norm was NaN/inf; names the step range
+      since the last read-back, the first bad step and the probable cause.
+  """
+  values = jax.device_get(list(pending))
+  first = step - len(values) + 1
+  for offset, m in enumerate(values):
+    loss = float(m['loss'])
+    if np.isfinite(loss) and np.isfinite(float(m['grad_norm'])):
+      continue
+    bad_step = first + offset
+    batch = batch_at(bad_step - 1) if batch_at is not None else {}
+    bad = [k for k, v in batch.items()
+           if np.issubdtype(np.asarray(v).dtype, np.floating) and not np.all(np.isfinite(v))]
+    cause = (f'the input batch of step {bad_step} has non-finite values in {bad}' if bad else
+             'the inputs were finite: the model diverged; lower the learning rate')
+    where = f'at step {step}' if first == step else f'between steps {first} and {step}'
+    raise NonFiniteError(f'non-finite loss {where} in phase {phase!r} (first at step '
+                         f'{bad_step}: loss {loss}): {cause}. Training stopped; the last good '
+                         'checkpoint is kept.')
+  return {k: float(v) for k, v in values[-1].items()}
 
 
 def evaluate(eval_fn, params, batch_stats, source, batch_size: int, consts, batch_sharding,
@@ -190,7 +337,8 @@ def evaluate(eval_fn, params, batch_stats, source, batch_size: int, consts, batc
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Task, *,
                        devices: Sequence[jax.Device] | None = None,
-                       interrupt_at_step: int | None = None) -> dict:
+                       interrupt_at_step: int | None = None,
+                       sync_every_step: bool = False) -> dict:
   """Trains through all phases (resuming if `workdir` has checkpoints), then evaluates.
 
   Args:
@@ -201,45 +349,45 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
     interrupt_at_step: testing aid that simulates a kill: raises
       KeyboardInterrupt once this global step is reached (after any
       checkpoint of that step).
+    sync_every_step: benchmark aid: read the measurements back after every
+      step, as a loop that checks each loss on the host does (the device
+      then waits for the host between steps).
 
   Returns:
     The summary dict (also written to ``workdir/summary.json``).
+
+  Raises:
+    ConfigError: a bad config value (before anything is written).
+    NonFiniteError: a NaN/inf loss (the checkpoints before it are kept).
+    DamagedCheckpointError, ModelMismatchError: the run folder cannot be
+      resumed (see `gesture_jax.train.checkpoint`).
   """
   # ---------------------------------------------------------------- setup --
-  os.makedirs(workdir, exist_ok=True)
-  with open(os.path.join(workdir, 'config.json'), 'w') as f:
-    f.write(config.to_json_best_effort(indent=2))
   devices = list(devices or jax.devices())
+  train_src, val_src = task.splits['train'], task.splits['validation']
+  validate_config(config, num_train_examples=len(train_src), num_devices=len(devices))
+  clash = sorted(set(task.summary) & set(SUMMARY_KEYS))
+  if clash:
+    raise ValueError(f'Task.summary keys {clash} are written by the loop itself')
+  files.check_writable_dir(workdir, '--workdir')
   mesh = jax.sharding.Mesh(np.asarray(devices), ('data',))
   replicated = NamedSharding(mesh, P())
   data_sharding = NamedSharding(mesh, P('data'))
   batch_size = config.train.batch_size
   eval_batch_size = config.train.get('eval_batch_size', batch_size)
-  for name, b in (('train.batch_size', batch_size), ('train.eval_batch_size', eval_batch_size)):
-    if b % len(devices):
-      raise ValueError(f'config.{name}={b} must be divisible by the {len(devices)} devices')
-  train_src, val_src = task.splits['train'], task.splits['validation']
-  if len(train_src) < batch_size:
-    raise ValueError(f'the training split has {len(train_src)} examples, fewer than '
-                     f'config.train.batch_size={batch_size}')
+  log_every = config.train.log_every_steps
+  checkpoint_every = config.train.get('checkpoint_every_steps', 0)
   steps_per_epoch = pipeline.num_batches(len(train_src), batch_size)
   phase_names = tuple(config.phase_order)
-  for name in phase_names:
-    if name not in config.phases:
-      raise ValueError(f"config.phase_order names '{name}' but config.phases has no such entry "
-                       f'(has: {", ".join(config.phases.keys())})')
   schedule = Schedule(phase_names, tuple(int(config.phases[n].epochs) for n in phase_names),
                       steps_per_epoch)
   seed = int(config.seed)
   consts = jax.device_put(task.consts, replicated)
-  ckpt = ckpt_lib.Checkpointer(workdir, keep=config.checkpoint.keep,
-                               best_metric=config.checkpoint.best_metric,
-                               best_mode=config.checkpoint.get('best_mode', 'max'))
   log.info('devices: %d (%s); %d steps/epoch; phases %s', len(devices),
            devices[0].platform, steps_per_epoch, dict(zip(phase_names, schedule.phase_epochs)))
 
   # -------------------------------------------------------- init / resume --
-  first = train_src[np.arange(min(batch_size, len(train_src)))]
+  first = train_src[np.arange(batch_size)]
   init_inputs, _ = task.preprocess(None, first, task.consts, False)
   init_rng, state_rng = jax.random.split(jax.random.PRNGKey(seed))
   if task.init_variables is not None:
@@ -257,114 +405,138 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
     tx = freeze.masked_optimizer(make_optimizer(config.optim, phase_steps), mask)
     return mask, tx
 
-  def fresh_state(p, params, batch_stats, step):
-    _, tx = build_phase(p)
-    return {'params': params, 'batch_stats': batch_stats, 'opt_state': tx.init(params),
-            'step': jnp.asarray(step, jnp.int32), 'rng': state_rng}
+  def batch_at(index):  # The input batch of 0-based step `index`, recomputed.
+    epoch, b = divmod(index, steps_per_epoch)
+    return next(pipeline.iterate_batches(train_src, batch_size, seed=seed, epoch=epoch,
+                                         start_batch=b, prefetch=0))
 
-  meta = ckpt.latest_meta()
-  if meta is None:
-    start_step, state_phase = 0, schedule.phase_of(0)
-    state = fresh_state(state_phase, params, batch_stats, 0)
-  else:
-    start_step, state_phase = int(meta['step']), int(meta['phase'])
-    abstract = jax.eval_shape(lambda: fresh_state(state_phase, params, batch_stats, 0))
-    state = ckpt.restore_latest(abstract)
-    log.info('resumed from step %d (phase %s)', start_step, phase_names[state_phase])
-  state = jax.device_put(state, replicated)
-  writer = metrics_lib.MetricWriter(workdir, resume_step=start_step if meta else None)
-  base_meta = {'class_names': list(task.class_names), **dict(task.meta)}
+  def abstract_for(meta):  # The checkpoint's own phase fixes its optimizer state's tree.
+    return abstract_state(config, params, batch_stats, int(meta['phase']))
 
-  def save(step, phase, metrics=None):
-    ckpt.save(step, state, meta={**base_meta, 'step': step, 'phase': phase}, metrics=metrics)
+  ckpt = ckpt_lib.Checkpointer(workdir, keep=config.checkpoint.keep,
+                               best_metric=config.checkpoint.best_metric,
+                               best_mode=config.checkpoint.get('best_mode', 'max'))
+  writer = None
+  bar = None
+  try:
+    restored = ckpt.restore_latest(abstract_for)
+    if restored is None:
+      start_step, state_phase = 0, schedule.phase_of(0)
+      _, tx = build_phase(state_phase)
+      state = {'params': params, 'batch_stats': batch_stats, 'opt_state': tx.init(params),
+               'step': jnp.asarray(0, jnp.int32), 'rng': state_rng}
+    else:
+      ckpt.discard_after(restored)
+      start_step, state_phase = restored.step, int(restored.meta['phase'])
+      state = restored.state
+      log.info('resumed from step %d (phase %s)', start_step, phase_names[state_phase])
+    # Written only now: a folder that holds another model keeps its own config.
+    with files.atomic_write(os.path.join(workdir, 'config.json')) as f:
+      f.write(config.to_json_best_effort(indent=2))
+    state = jax.device_put(state, replicated)
+    writer = metrics_lib.MetricWriter(workdir, resume_step=start_step if restored else None)
+    base_meta = {'class_names': list(task.class_names), **dict(task.meta)}
 
-  eval_fn = jax.jit(steps.make_eval_step(task.model.apply, task.preprocess, task.loss_fn),
-                    in_shardings=(replicated, replicated, data_sharding, replicated))
+    def save(step, phase, metrics=None):
+      ckpt.save(step, state, meta={**base_meta, 'step': step, 'phase': phase}, metrics=metrics)
 
-  # --------------------------------------------------------------- phases --
-  step = start_step
-  for p, phase in enumerate(phase_names):
-    phase_end = schedule.phase_starts[p] + schedule.phase_epochs[p] * steps_per_epoch
-    if step >= phase_end or schedule.phase_epochs[p] == 0:
-      continue
-    mask, tx = build_phase(p)
-    frozen = freeze.frozen_blocks(mask)
-    n_train, n_total = freeze.count(mask, params)
-    log.info('phase %s: %d / %d parameters trainable; BatchNorm frozen in %s', phase,
-             n_train, n_total, sorted(frozen))
-    if p != state_phase:  # Keras-style recompile: new optimizer state per phase.
-      state = dict(state, opt_state=jax.device_put(tx.init(state['params']), replicated))
-      state_phase = p
-    train_fn = jax.jit(
-        steps.make_train_step(task.model.apply, tx, mask, frozen, task.preprocess,
-                              config.train.get('label_smoothing', 0.0), task.loss_fn),
-        in_shardings=(replicated, data_sharding, replicated), out_shardings=(replicated, replicated),
-        donate_argnums=0)
-    bar = tqdm(total=phase_end - schedule.phase_starts[p], initial=step - schedule.phase_starts[p],
-               desc=f'phase {p + 1}/{len(phase_names)} {phase}', unit='step')
-    while step < phase_end:
-      epoch = step // steps_per_epoch
-      start_batch = step - epoch * steps_per_epoch
-      t0, t0_step = time.perf_counter(), step
-      for batch in pipeline.iterate_batches(train_src, batch_size, seed=seed, epoch=epoch,
-                                            start_batch=start_batch):
-        state, m = train_fn(state, jax.device_put(batch, data_sharding), consts)
-        m = jax.device_get(m)
-        try:
-          _check_finite(m, batch, step, phase)
-        except NonFiniteError:
-          ckpt.close()  # Finish pending saves: the last good checkpoint stays intact.
-          writer.close()
-          bar.close()
-          raise
-        step += 1
-        bar.update(1)
-        if step % config.train.log_every_steps == 0 or step % steps_per_epoch == 0:
-          # The logged step's own measurements (as big_vision), so a resumed
-          # run writes exactly the records an uninterrupted one writes.
-          agg = {f'train/{k}': float(v) for k, v in m.items()}
-          agg['train/phase'] = p
-          writer.write(step, agg)
-          dt = time.perf_counter() - t0
-          postfix = {'loss': f"{agg['train/loss']:.3f}"}
-          if 'train/accuracy' in agg:
-            postfix['acc'] = f"{agg['train/accuracy']:.3f}"
-          bar.set_postfix(**postfix,
-                          ex_per_s=f'{(step - t0_step) * batch_size / max(dt, 1e-9):.0f}')
-          t0, t0_step = time.perf_counter(), step
-        if step % steps_per_epoch == 0:
-          res = evaluate(eval_fn, state['params'], state['batch_stats'], val_src,
-                         eval_batch_size, consts, data_sharding, desc='validation')
-          val = {'val/loss': float(res['loss'].mean())}
-          if task.loss_fn is None:
-            val['val/accuracy'] = float(np.mean(res['preds'] == res['labels']))
-          writer.write(step, val)
-          save(step, p, metrics=val)
-        elif config.train.checkpoint_every_steps and step % config.train.checkpoint_every_steps == 0:
-          save(step, p)
-        if interrupt_at_step is not None and step >= interrupt_at_step:
-          ckpt.close()
-          writer.close()
-          bar.close()
-          raise KeyboardInterrupt(f'interrupted at step {step} (testing aid)')
-        if step >= phase_end:
-          break
-    bar.close()
-  ckpt.wait()
-  writer.close()
+    eval_fn = jax.jit(steps.make_eval_step(task.model.apply, task.preprocess, task.loss_fn),
+                      in_shardings=(replicated, replicated, data_sharding, replicated))
 
-  # ----------------------------------------------------- final evaluation --
-  best_step = ckpt.best_step()
-  final = ckpt.restore_best(jax.eval_shape(lambda: state)) if best_step is not None else state
-  ckpt.close()
-  summary = {'workdir': os.path.abspath(workdir), 'final_step': step, 'best_step': best_step,
+    # ------------------------------------------------------------- phases --
+    step = start_step
+    timed_steps, timed_s = 0, 0.0  # Training throughput, compile and evaluation left out.
+    for p, phase in enumerate(phase_names):
+      phase_end = schedule.phase_starts[p] + schedule.phase_epochs[p] * steps_per_epoch
+      if step >= phase_end or schedule.phase_epochs[p] == 0:
+        continue
+      mask, tx = build_phase(p)
+      frozen = freeze.frozen_blocks(mask)
+      n_train, n_total = freeze.count(mask, params)
+      log.info('phase %s: %d / %d parameters trainable; BatchNorm frozen in %s', phase,
+               n_train, n_total, sorted(frozen))
+      if p != state_phase:  # Keras-style recompile: new optimizer state per phase.
+        state = dict(state, opt_state=jax.device_put(tx.init(state['params']), replicated))
+        state_phase = p
+      train_fn = jax.jit(
+          steps.make_train_step(task.model.apply, tx, mask, frozen, task.preprocess,
+                                config.train.get('label_smoothing', 0.0), task.loss_fn),
+          in_shardings=(replicated, data_sharding, replicated),
+          out_shardings=(replicated, replicated), donate_argnums=0)
+      bar = tqdm(total=phase_end - schedule.phase_starts[p],
+                 initial=step - schedule.phase_starts[p],
+                 desc=f'phase {p + 1}/{len(phase_names)} {phase}', unit='step')
+      synced = None  # (time, step) of the last read-back; None until the step is compiled.
+      pending = []  # Device measurements of the steps since the last read-back.
+      while step < phase_end:
+        epoch = step // steps_per_epoch
+        start_batch = step - epoch * steps_per_epoch
+        for batch in pipeline.iterate_batches(train_src, batch_size, seed=seed, epoch=epoch,
+                                              start_batch=start_batch):
+          state, m = train_fn(state, jax.device_put(batch, data_sharding), consts)
+          pending.append(m)
+          step += 1
+          bar.update(1)
+          epoch_end = step % steps_per_epoch == 0
+          log_now = step % log_every == 0 or epoch_end
+          save_now = epoch_end or (checkpoint_every and step % checkpoint_every == 0)
+          stop_now = interrupt_at_step is not None and step >= interrupt_at_step
+          if not (log_now or save_now or stop_now or sync_every_step):
+            continue  # The host queues the next step; the device never waits for it.
+          # Before any checkpoint: a non-finite state is never saved.
+          last = read_back(pending, step, phase, batch_at)
+          pending = []
+          now = time.perf_counter()
+          if synced is not None:
+            timed_steps, timed_s = timed_steps + step - synced[1], timed_s + now - synced[0]
+            if log_now:
+              shown = {k: f'{last[k]:.3f}' for k in ('loss', 'accuracy') if k in last}
+              bar.set_postfix(**shown,
+                              ex_per_s=f'{timed_steps * batch_size / max(timed_s, 1e-9):.0f}')
+          synced = (now, step)
+          if log_now:
+            # The logged step's own measurements (as big_vision), so a resumed
+            # run writes exactly the records an uninterrupted one writes.
+            writer.write(step, {**{f'train/{k}': v for k, v in last.items()}, 'train/phase': p})
+          if epoch_end:
+            res = evaluate(eval_fn, state['params'], state['batch_stats'], val_src,
+                           eval_batch_size, consts, data_sharding, desc='validation')
+            val = {'val/loss': float(res['loss'].mean())}
+            if task.loss_fn is None:
+              val['val/accuracy'] = float(np.mean(res['preds'] == res['labels']))
+            writer.write(step, val)
+            save(step, p, metrics=val)
+          elif save_now:
+            save(step, p)
+          if save_now:
+            synced = (time.perf_counter(), step)  # Evaluation and saving are not training.
+          if stop_now:
+            raise KeyboardInterrupt(f'interrupted at step {step} (testing aid)')
+          if step >= phase_end:
+            break
+      bar.close()
+    ckpt.wait()
+    writer.close()
+
+    # --------------------------------------------------- final evaluation --
+    best = ckpt.restore_best(abstract_for)
+    final = state if best is None else best.state
+  finally:
+    ckpt.close()  # Finishes pending saves: the last good checkpoint stays intact.
+    if writer is not None:
+      writer.close()
+    if bar is not None:
+      bar.close()
+  summary = {'workdir': os.path.abspath(workdir), 'final_step': step,
+             'best_step': None if best is None else best.step,
              'classes': list(task.class_names), 'num_devices': len(devices),
-             'phase_starts': list(schedule.phase_starts), 'phases': list(phase_names)}
+             'phase_starts': list(schedule.phase_starts), 'phases': list(phase_names),
+             'train_steps_per_s': timed_steps / timed_s if timed_s else None}
   summary.update(evaluate_splits(config, workdir, task, final, devices=devices))
+  summary.update(task.summary)
   plots.save_curves_png(metrics_lib.read_metrics(writer.path),
-                              os.path.join(workdir, 'curves.png'), schedule.phase_starts)
-  with open(os.path.join(workdir, 'summary.json'), 'w') as f:
-    json.dump(summary, f, indent=2)
+                        os.path.join(workdir, 'curves.png'), schedule.phase_starts)
+  files.write_json(os.path.join(workdir, 'summary.json'), summary)
   return summary
 
 
@@ -404,28 +576,56 @@ def evaluate_splits(config: ml_collections.ConfigDict, workdir: str, task: Task,
   return out
 
 
+def abstract_state(config: ml_collections.ConfigDict, params, batch_stats, phase: int):
+  """The train state's tree (shapes only) in `phase` (index into ``config.phase_order``).
+
+  The optimizer state depends on the phase's trainable mask (frozen leaves
+  keep none), so a checkpoint is restored into the tree of its own phase.
+  """
+  rules = [tuple(r) for r in config.phases[config.phase_order[phase]].rules]
+  # Only the optimizer state's structure matters here, not the schedule.
+  tx = freeze.masked_optimizer(make_optimizer(config.optim, num_steps=1),
+                               freeze.trainable_mask(rules, params))
+
+  def shapes(tree):
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), tree)
+
+  return {'params': shapes(params), 'batch_stats': shapes(batch_stats),
+          'opt_state': jax.eval_shape(tx.init, params),
+          'step': jax.ShapeDtypeStruct((), jnp.int32),
+          'rng': jax.eval_shape(lambda: jax.random.PRNGKey(0))}
+
+
 def restore_for_eval(config: ml_collections.ConfigDict, workdir: str, task: Task,
                      which: str = 'best'):
-  """The best (or latest) checkpointed state of a finished or running run."""
-  ckpt = ckpt_lib.Checkpointer(workdir, keep=config.checkpoint.keep,
-                               best_metric=config.checkpoint.best_metric,
-                               best_mode=config.checkpoint.get('best_mode', 'max'))
-  meta = ckpt.best_meta() if which == 'best' else ckpt.latest_meta()
-  if meta is None:
-    raise FileNotFoundError(f'no {which} checkpoint under {workdir}')
+  """The best (or latest) checkpointed state of a finished or running run.
+
+  Returns:
+    (state, meta).
+
+  Raises:
+    FileNotFoundError: no such checkpoint.
+    DamagedCheckpointError, ModelMismatchError (ValueErrors): see
+      `gesture_jax.train.checkpoint`.
+  """
   first = task.splits['train'][np.arange(min(2, len(task.splits['train'])))]
   inputs, _ = task.preprocess(None, first, task.consts, False)
   variables = jax.eval_shape(
       lambda: task.model.init({'params': jax.random.PRNGKey(0), 'dropout': jax.random.PRNGKey(0)},
                               inputs, train=False))
-  rules = [tuple(r) for r in config.phases[config.phase_order[int(meta['phase'])]].rules]
-  # Only the optimizer state's structure matters here, not the schedule.
-  tx = freeze.masked_optimizer(make_optimizer(config.optim, num_steps=1),
-                               freeze.trainable_mask(rules, variables['params']))
-  abstract = {'params': variables['params'], 'batch_stats': variables.get('batch_stats', {}),
-              'opt_state': jax.eval_shape(tx.init, variables['params']),
-              'step': jax.ShapeDtypeStruct((), jnp.int32),
-              'rng': jax.eval_shape(lambda: jax.random.PRNGKey(0))}
-  state = ckpt.restore_best(abstract) if which == 'best' else ckpt.restore_latest(abstract)
-  ckpt.close()
-  return state, meta
+  params, batch_stats = variables['params'], variables.get('batch_stats', {})
+
+  def abstract_for(meta):
+    return abstract_state(config, params, batch_stats, int(meta['phase']))
+
+  ckpt = ckpt_lib.Checkpointer(workdir, keep=config.checkpoint.keep,
+                               best_metric=config.checkpoint.best_metric,
+                               best_mode=config.checkpoint.get('best_mode', 'max'))
+  try:
+    restored = (ckpt.restore_best(abstract_for) if which == 'best' else
+                ckpt.restore_latest(abstract_for))
+  finally:
+    ckpt.close()
+  if restored is None:
+    raise FileNotFoundError(f'no {which} checkpoint under {workdir}')
+  return restored.state, restored.meta

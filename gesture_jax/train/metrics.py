@@ -15,6 +15,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from gesture_jax import files
+
 
 class MetricWriter:
   """Appends scalars to `metrics.jsonl` and TensorBoard event files.
@@ -31,11 +33,9 @@ class MetricWriter:
       records = [r for r in records if r['step'] <= resume_step]
     else:
       records = []
-    tmp = self.path + '.tmp'
-    with open(tmp, 'w') as f:
+    with files.atomic_write(self.path) as f:  # Nothing written before is lost.
       for r in records:
         f.write(json.dumps(r) + '\n')
-    os.replace(tmp, self.path)  # Atomic: nothing written before is lost.
     self._tb = None
     if tensorboard:
       from tensorboardX import SummaryWriter  # Light; no TensorFlow needed.
@@ -51,9 +51,11 @@ class MetricWriter:
         self._tb.add_scalar(k, float(v), int(step))
 
   def close(self) -> None:
+    """Flushes and closes the TensorBoard writer (again: a no-op)."""
     if self._tb is not None:
       self._tb.flush()
       self._tb.close()
+      self._tb = None
 
 
 def read_metrics(path: str) -> list[dict]:

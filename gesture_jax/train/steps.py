@@ -79,7 +79,10 @@ def _train_step(state, batch, consts, *, apply_fn, tx, mask, frozen, preprocess,
                             state['params'], updates, mask)
   new_state = dict(state, params=new_params, batch_stats=new_stats, opt_state=opt_state,
                    step=state['step'] + 1)
-  trainable = lambda t: [x for x, m in zip(jax.tree.leaves(t), jax.tree.leaves(mask)) if m]
+
+  def trainable(t):
+    return [x for x, m in zip(jax.tree.leaves(t), jax.tree.leaves(mask)) if m]
+
   measurements = {'loss': loss}
   if loss_fn is None:
     measurements['accuracy'] = jnp.mean(jnp.argmax(logits, -1) == labels)
@@ -91,8 +94,8 @@ def _train_step(state, batch, consts, *, apply_fn, tx, mask, frozen, preprocess,
   return new_state, measurements
 
 
-def make_train_step(apply_fn, tx, mask, frozen, preprocess: Preprocess, label_smoothing: float = 0.0,
-                    loss_fn=None):
+def make_train_step(apply_fn, tx, mask, frozen, preprocess: Preprocess,
+                    label_smoothing: float = 0.0, loss_fn=None):
   """Binds the static arguments of the train step (jit it with donate_argnums=0)."""
   return functools.partial(_train_step, apply_fn=apply_fn, tx=tx, mask=mask,
                            frozen=frozenset(frozen), preprocess=preprocess,

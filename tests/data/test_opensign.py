@@ -1,11 +1,14 @@
 """OpenSign TFDS builder on hand-built frames in the real .bin + OpenPose formats."""
 
+import logging
 import os
+import time
 
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
+from gesture_jax.config import ConfigError
 from gesture_jax.data import opensign, opensign_io
 from gesture_jax.pose import openpose
 
@@ -139,3 +142,80 @@ def test_extract_hands_rules():
   pose[4, 2] = 0.9
   found, skipped = opensign.extract_hands(rgb, depth, pose, FOCAL, 32)
   assert found == [] and any('no valid depth' in s for s in skipped)
+
+
+def _prepare(root, **kwargs):
+  return opensign.prepare({'config': 'crop64', 'data_dir': str(root / 'tfds'),
+                           'file_format': 'array_record'}, str(root / 'manual'), **kwargs)
+
+
+def _count(builder):
+  return sum(len(v) for v in builder.as_data_source().values())
+
+
+def _warnings(caplog):
+  return [r.getMessage() for r in caplog.records
+          if r.levelno == logging.WARNING and 'rebuilding' in r.getMessage()]
+
+
+def test_changed_source_files_rebuild_the_prepared_set(tmp_path, caplog):
+  caplog.set_level(logging.WARNING, logger='gesture_jax.data.opensign')
+  manual = tmp_path / 'manual'
+  _write_manual(manual)
+  first = _prepare(tmp_path)
+  assert _count(first) == 10
+  info = os.path.join(first.data_dir, 'dataset_info.json')
+  built_at = os.stat(info).st_mtime_ns
+  # Unchanged: reused as it is, no rebuild.
+  assert _count(_prepare(tmp_path)) == 10
+  assert os.stat(info).st_mtime_ns == built_at and not _warnings(caplog)
+
+  # A frame rewritten with the left arm raised too: new mtime and size, one more hand.
+  stem = str(manual / 's2' / 'A' / 's2_A_000000000000')
+  size = os.path.getsize(stem + '_keypoints.json')
+  time.sleep(0.01)
+  _frame(stem, (200, 0, 20), low_left=False)
+  assert os.path.getsize(stem + '_keypoints.json') != size
+  assert _count(_prepare(tmp_path)) == 11
+  (warning,) = _warnings(caplog)
+  assert f'the source files under {manual} changed since {first.data_dir} was prepared' in warning
+  assert '2 files changed (e.g. s2/A/s2_A_000000000000.bin)' in warning
+
+  # One frame deleted (both files), one added.
+  caplog.clear()
+  os.remove(stem + '.bin')
+  os.remove(stem + '_keypoints.json')
+  _frame(str(manual / 's3' / 'L' / 'extra'), (200, 10, 30))
+  builder = _prepare(tmp_path)
+  assert _count(builder) == 10  # -2 hands of the deleted frame, +1 of the new one.
+  sources = {x['source'].decode() for split in builder.as_data_source().values() for x in split}
+  assert os.path.join('s3', 'L', 'extra.bin') in sources
+  assert os.path.join('s2', 'A', 's2_A_000000000000.bin') not in sources
+  (warning,) = _warnings(caplog)
+  assert '2 files added (e.g. s3/L/extra.bin), 2 files removed (e.g. s2/A/s2_A_' in warning
+
+
+def test_changed_source_can_be_refused(tmp_path):
+  _write_manual(tmp_path / 'manual')
+  builder = _prepare(tmp_path)
+  (tmp_path / 'manual' / 's0' / 'A' / 'broken.bin').write_bytes(b'\x00' * 30)
+  with pytest.raises(ValueError, match=rf'^{builder.data_dir}: was prepared from other source '
+                                       r'files than config\.data\.manual_dir=.* holds now \(1 '
+                                       r'files changed \(e\.g\. s0/A/broken\.bin\)\)'):
+    _prepare(tmp_path, on_change='error')
+  assert _count(_prepare(tmp_path)) == 10  # Rebuilt by default; broken.bin is still broken.
+
+
+def test_manual_dir_errors_are_one_line(tmp_path):
+  with pytest.raises(FileNotFoundError, match=r'^config\.data\.manual_dir=\S+/none: no such '
+                                              r'folder$'):
+    opensign.prepare({'config': 'crop64', 'data_dir': str(tmp_path)}, str(tmp_path / 'none'))
+  (tmp_path / 'file').write_text('x')
+  with pytest.raises(ConfigError, match=r'^config\.data\.manual_dir=\S+/file: is not a folder$'):
+    opensign.check_manual_dir(str(tmp_path / 'file'))
+  (tmp_path / 'empty').mkdir()
+  with pytest.raises(FileNotFoundError, match=r'/empty: the folder is empty'):
+    opensign.check_manual_dir(str(tmp_path / 'empty'))
+  with pytest.raises(ConfigError, match=r'^config\.data\.manual_dir is empty'):
+    opensign.check_manual_dir('')
+  assert not (tmp_path / 'open_sign').exists()  # Nothing was prepared.

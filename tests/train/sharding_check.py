@@ -41,20 +41,19 @@ def main():
   assert len(jax.devices()) == 8, jax.devices()
   s1, m1, _ = one_step(jax.devices()[:1])
   s8, m8, shards = one_step(jax.devices())
-  diff = lambda a, b: max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))))
-                          for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+  def diff(a, b):
+    return max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))))
+               for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
   out = {'devices': len(jax.devices()), 'state_devices': shards,
          'step_params': diff(s1['params'], s8['params']),
          'step_stats': diff(s1['batch_stats'], s8['batch_stats']),
          'step_loss': abs(float(m1['loss']) - float(m8['loss']))}
   with tempfile.TemporaryDirectory() as d:
-    task = lambda: loop.Task(model=toy.ToyNet(3), splits={'train': toy.blobs(64, 1),
-                             'validation': toy.blobs(32, 2), 'test': toy.blobs(32, 3)},
-                             preprocess=toy.preprocess, class_names=('a', 'b', 'c'),
-                             consts={'scale': np.float32(1.0)})
-    r1 = loop.train_and_evaluate(toy.config(), os.path.join(d, 'one'), task(),
+    r1 = loop.train_and_evaluate(toy.config(), os.path.join(d, 'one'), toy.task(),
                                  devices=jax.devices()[:1])
-    r8 = loop.train_and_evaluate(toy.config(), os.path.join(d, 'eight'), task())
+    r8 = loop.train_and_evaluate(toy.config(), os.path.join(d, 'eight'), toy.task())
   out['loop_devices'] = r8['num_devices']
   out['loop_test_loss'] = abs(r1['test']['loss'] - r8['test']['loss'])
   out['loop_test_acc'] = abs(r1['test']['accuracy'] - r8['test']['accuracy'])

@@ -2,23 +2,15 @@
 
 import json
 import os
+import shutil
 
 import jax
 import numpy as np
 import pytest
 
+from gesture_jax.data import pipeline
 from gesture_jax.train import freeze, loop, steps
 from tests.train import toy
-
-
-def _task(nan=False):
-  train = toy.blobs(64, seed=1)
-  if nan:
-    train.arrays['x'][5, 2] = np.nan
-  return loop.Task(model=toy.ToyNet(3), splits={'train': train, 'validation': toy.blobs(32, 2),
-                                                'test': toy.blobs(32, 3)},
-                   preprocess=toy.preprocess, class_names=('a', 'b', 'c'),
-                   consts={'scale': np.float32(1.0)})
 
 
 def _init_state(model, rules, tx_base):
@@ -83,39 +75,101 @@ def test_first_matching_rule_wins_and_counts():
   assert total == (8 * 16 + 32) + (16 * 16 + 32) + (16 * 3 + 3)
 
 
-def test_resume_after_kill_gives_identical_metrics(tmp_path):
-  full = loop.train_and_evaluate(toy.config(), str(tmp_path / 'full'), _task())
+def test_resume_after_kill_gives_identical_metrics(tmp_path, full_run):
+  full_dir, full = full_run
   killed = str(tmp_path / 'killed')
   # 64 examples / 16 = 4 steps per epoch; step 5 is mid-epoch in phase 1 and
   # its last checkpoint is step 4 (epoch end) -- one step is redone.
   with pytest.raises(KeyboardInterrupt):
-    loop.train_and_evaluate(toy.config(), killed, _task(), interrupt_at_step=5)
+    loop.train_and_evaluate(toy.config(), killed, toy.task(), interrupt_at_step=5)
   # Kill again in phase 2, right after a mid-epoch checkpoint (step 9).
   with pytest.raises(KeyboardInterrupt):
-    loop.train_and_evaluate(toy.config(), killed, _task(), interrupt_at_step=10)
-  resumed = loop.train_and_evaluate(toy.config(), killed, _task())
+    loop.train_and_evaluate(toy.config(), killed, toy.task(), interrupt_at_step=10)
+  resumed = loop.train_and_evaluate(toy.config(), killed, toy.task())
   assert full['final_step'] == resumed['final_step'] == 16
   for split in ('validation', 'test'):
     assert full[split]['accuracy'] == resumed[split]['accuracy']
     assert full[split]['loss'] == resumed[split]['loss']
-  def records(d):
-    with open(os.path.join(d, 'metrics.jsonl')) as f:
-      return [json.loads(line) for line in f]
-  assert records(str(tmp_path / 'full')) == records(killed)
+  assert toy.records(full_dir) == toy.records(killed)
   assert os.path.exists(os.path.join(killed, 'curves.png'))
   assert full['test']['accuracy'] > 0.8  # The blobs are separable: it learned.
 
 
+def test_reading_back_every_step_changes_no_record(tmp_path, full_run):
+  # The same run with the host reading the measurements after each step
+  # (the benchmark's baseline): identical records, summary facts merged in.
+  full_dir, full = full_run
+  workdir = str(tmp_path / 'sync')
+  summary = loop.train_and_evaluate(toy.config(), workdir, toy.task(summary={'bad_samples': 3}),
+                                    sync_every_step=True)
+  assert toy.records(workdir) == toy.records(full_dir)
+  assert summary['test'] == full['test']
+  with open(os.path.join(workdir, 'summary.json')) as f:
+    written = json.load(f)
+  assert written['bad_samples'] == summary['bad_samples'] == 3
+  assert written['train_steps_per_s'] > 0
+  assert 'bad_samples' not in full
+
+
+def test_task_summary_may_not_replace_the_loops_keys(tmp_path):
+  with pytest.raises(ValueError, match=r"Task.summary keys \['test'\] are written by the loop"):
+    loop.train_and_evaluate(toy.config(), str(tmp_path / 'x'), toy.task(summary={'test': 1}))
+  assert not os.path.exists(tmp_path / 'x')
+
+
 def test_nan_batch_stops_with_clear_error(tmp_path):
-  with pytest.raises(loop.NonFiniteError, match=r"step \d+ in phase 'head'.*non-finite values in \['x'\]"):
-    loop.train_and_evaluate(toy.config(), str(tmp_path / 'nan'), _task(nan=True))
+  # Example 5 is NaN. Read-backs happen at steps 2, 3 and 4 (log every 2,
+  # checkpoint every 3, epoch end 4): the error names the steps since the
+  # last read-back and the first bad one, found from the epoch order.
+  position = int(np.flatnonzero(pipeline.epoch_order(64, 0, 0) == 5)[0])
+  bad = position // 16 + 1
+  since, until = {1: (1, 2), 2: (1, 2), 3: (3, 3), 4: (4, 4)}[bad]
+  where = f'at step {bad}' if since == until else f'between steps {since} and {until}'
+  with pytest.raises(loop.NonFiniteError) as e:
+    loop.train_and_evaluate(toy.config(), str(tmp_path / 'nan'), toy.task(nan=True))
+  assert str(e.value).startswith(f"non-finite loss {where} in phase 'head' (first at step {bad}")
+  assert f"the input batch of step {bad} has non-finite values in ['x']" in str(e.value)
 
 
-def test_bad_phase_name(tmp_path):
-  cfg = toy.config()
-  cfg.phase_order = ('head', 'missing')
-  with pytest.raises(ValueError, match="names 'missing'"):
-    loop.train_and_evaluate(cfg, str(tmp_path / 'x'), _task())
+def test_nan_after_resume_names_the_range_and_keeps_the_checkpoints(tmp_path, killed_run):
+  # Resumed from step 9 with example 5 now NaN, and a read-back only at epoch
+  # ends (log every 4, no periodic checkpoints): steps 10-12 or 13-16.
+  workdir = str(tmp_path / 'run')
+  shutil.copytree(killed_run, workdir)
+
+  def in_batch(i):  # Whether step index i's batch holds example 5.
+    return 5 in pipeline.epoch_order(64, 0, i // 4)[(i % 4) * 16:(i % 4 + 1) * 16]
+
+  bad = next(i for i in range(9, 16) if in_batch(i)) + 1
+  since, until = (10, 12) if bad <= 12 else (13, 16)
+  config = toy.config(**{'train.log_every_steps': 4, 'train.checkpoint_every_steps': 0})
+  with pytest.raises(loop.NonFiniteError,
+                     match=rf"between steps {since} and {until} in phase 'all' \(first at step "
+                           rf"{bad}: loss nan\).*non-finite values in \['x'\]"):
+    loop.train_and_evaluate(config, workdir, toy.task(nan=True))
+  # The last good checkpoints are kept and nothing non-finite was saved.
+  saved = sorted(int(d) for d in os.listdir(os.path.join(workdir, 'checkpoints')) if d.isdigit())
+  assert saved == ([8, 9] if bad <= 12 else [9, 12])
+
+
+def test_read_back_checks_every_pending_step():
+  ok = {'loss': np.float32(0.5), 'grad_norm': np.float32(1.0)}
+  nan = {'loss': np.float32(np.nan), 'grad_norm': np.float32(1.0)}
+  inf_grad = {'loss': np.float32(0.5), 'grad_norm': np.float32(np.inf)}
+  assert loop.read_back([ok, ok], step=2, phase='p') == {'loss': 0.5, 'grad_norm': 1.0}
+  asked = []
+
+  def batch_at(i):
+    asked.append(i)
+    return {'x': np.array([1.0, np.nan]), 'label': np.array([1])}
+
+  with pytest.raises(loop.NonFiniteError, match=r"between steps 10 and 12 in phase 'p' \(first at "
+                     r"step 11: loss nan\): the input batch of step 11 has non-finite values in "
+                     r"\['x'\]"):
+    loop.read_back([ok, nan, nan], step=12, phase='p', batch_at=batch_at)
+  assert asked == [10]  # The 0-based index of step 11's batch.
+  with pytest.raises(loop.NonFiniteError, match=r"at step 7 in phase 'p' .*model diverged"):
+    loop.read_back([inf_grad], step=7, phase='p', batch_at=lambda i: {'x': np.ones(2)})
 
 
 def _learning_rates(optim: dict, num_steps: int, count: int) -> list[float]:

@@ -13,7 +13,7 @@ def test_eight_devices_match_one_device():
   proc = subprocess.run([sys.executable, '-m', 'tests.train.sharding_check'], cwd=ROOT, env=env,
                         capture_output=True, text=True, timeout=600)
   assert proc.returncode == 0, proc.stderr[-3000:]
-  line = [l for l in proc.stdout.splitlines() if l.startswith('RESULT ')][-1]
+  line = [out for out in proc.stdout.splitlines() if out.startswith('RESULT ')][-1]
   r = json.loads(line[len('RESULT '):])
   assert r['devices'] == 8 and r['state_devices'] == 8 and r['loop_devices'] == 8
   # Same math, different reduction order across shards: float tolerance only.

@@ -1,12 +1,15 @@
-"""A tiny two-block classifier with BatchNorm, honouring the model contract."""
+"""A tiny two-block classifier with BatchNorm, honouring the model contract, and its task."""
+
+import json
+import os
 
 import flax.linen as nn
 import jax
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
 from gesture_jax.data import pipeline
+from gesture_jax.train import loop
 
 
 class Block(nn.Module):
@@ -61,3 +64,21 @@ def config(**overrides):
   c.checkpoint = ml_collections.ConfigDict(dict(keep=2, best_metric='val/accuracy'))
   c.update_from_flattened_dict(overrides)
   return c
+
+
+def task(nan: bool = False, num_classes: int = 3, **kwargs) -> loop.Task:
+  """The toy blobs task; `nan` puts a NaN into training example 5."""
+  train = blobs(64, seed=1)
+  if nan:
+    train.arrays['x'][5, 2] = np.nan
+  return loop.Task(model=ToyNet(num_classes),
+                   splits={'train': train, 'validation': blobs(32, 2),
+                           'test': blobs(32, 3)},
+                   preprocess=preprocess, class_names=('a', 'b', 'c', 'd')[:num_classes],
+                   consts={'scale': np.float32(1.0)}, **kwargs)
+
+
+def records(workdir: str) -> list[dict]:
+  """The records of a run's metrics.jsonl."""
+  with open(os.path.join(workdir, 'metrics.jsonl')) as f:
+    return [json.loads(line) for line in f]
