@@ -331,7 +331,6 @@ def dynamic_129(seq, fps, relative_to_neck: bool = False):
 @functools.partial(jax.jit, static_argnums=2)
 def _dynamic_129(seq, fps, relative_to_neck):
   xy, present = _upper8(seq)
-  t_len = xy.shape[-3]
   static = _augmented(xy, present, _LAYOUT_97)
   if relative_to_neck:
     # Motion of neck-relative positions (a missing Neck leaves no motion);

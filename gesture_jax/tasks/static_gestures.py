@@ -83,10 +83,10 @@ def validate(config: ml_collections.ConfigDict, workdir: str, check_data: bool =
   weights = config.model.get('keras_weights')
   if weights and not os.path.isfile(weights):
     raise FileNotFoundError(f'config.model.keras_weights={weights}: no such file')
-  if check_data:
-    opensign.check_manual_dir(config.data.manual_dir)
   loop.validate_config(config)
   files.check_writable_dir(workdir, '--workdir')
+  if check_data:
+    opensign.check_manual_dir(config.data.manual_dir)
 
 
 def prepare_dataset(config: ml_collections.ConfigDict):

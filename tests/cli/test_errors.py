@@ -142,7 +142,7 @@ def test_generate_static_width_zero_then_retry(tmp_path, capsys):
   # The failed call left nothing that blocks a corrected retry.
   rc = cli.main(['generate', 'static', '--out', str(out), '--subjects', '1',
                  '--frames-per-class', '1', '--width', '160', '--height', '120',
-                 '--num-workers', '1'])
+                 '--focal-px', '168', '--num-workers', '1'])
   assert rc == 0
   with open(out / 'camera.json') as f:
     assert json.load(f)['width'] == 160

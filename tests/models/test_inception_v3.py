@@ -135,7 +135,6 @@ def test_features_match_keras_for_both_h5_layouts(keras_model, h5_files, images,
 
 
 def test_parameter_counts_match_keras(keras_model, variables):
-  import keras
   count = lambda tree: sum(int(np.prod(a.shape)) for a in jax.tree.leaves(tree))
   backbone = {k: v for k, v in variables['params'].items() if k not in iv3.HEAD}
   trainable = sum(int(np.prod(w.shape)) for w in keras_model.trainable_weights)
