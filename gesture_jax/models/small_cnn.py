@@ -91,7 +91,7 @@ class SmallCNN(nn.Module):
     batch_norm: BatchNorm after each convolution. On the synthetic hand crops
       (varied backgrounds, batch 64) BatchNorm stalls training for hundreds of
       steps at chance level (measured: loss still 2.3 after 300 Adam steps vs
-      0.24 without), so `experiments/static_synthetic.py` turns it off.
+      0.24 without), so `gesture_jax/configs/static_synthetic.py` turns it off.
     stem_block: space-to-depth factor applied to the input (1 = none).
     pooling: 'flatten' (LeNet: keeps where each finger is) or 'avg' (global
       average pooling, any input size).

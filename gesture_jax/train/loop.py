@@ -4,7 +4,7 @@
     ...             preprocess=preprocess, class_names=CLASSES)
     >>> summary = train_and_evaluate(config, workdir, task)
 
-Config keys read here (see `experiments/static_synthetic.py`): ``seed``,
+Config keys read here (see `gesture_jax/configs/static_synthetic.py`): ``seed``,
 ``train.{batch_size, eval_batch_size, log_every_steps, checkpoint_every_steps,
 label_smoothing}``, ``optim.{name, learning_rate, decay, momentum,
 grad_clip_norm}``, ``phase_order`` and ``phases.<name>.{epochs, rules}``,
