@@ -34,6 +34,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import time
@@ -43,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
 
-from gesture_jax.kinematics import body, camera, fit, fk, normalize
+from gesture_jax.kinematics import body, camera, fit, fk, normalize, objective
 from gesture_jax.pose import skeleton
 
 NOISE_PX = 2.0
@@ -62,7 +63,7 @@ def random_cameras(rng, n):
   dist = rng.uniform(3.0, 4.5, n)
   height = b.trunk + rng.uniform(-0.15, 0.15, n)
   lateral = rng.uniform(-0.3, 0.3, n)
-  cams = [camera.kinect_v2_camera(d, h, l) for d, h, l in zip(dist, height, lateral)]
+  cams = [camera.kinect_v2_camera(d, h, side) for d, h, side in zip(dist, height, lateral)]
   return camera.Camera(*(jnp.stack(x) for x in zip(*cams)))
 
 
@@ -74,7 +75,7 @@ def observe(angles, cams, rng, drop=DROP):
   kp = np.zeros((n, 25, 3), np.float32)
   idx = list(body.BODY25_INDEX)
   kp[:, idx, :2] = clean + rng.normal(0, NOISE_PX, clean.shape)
-  mid = 0.5 * (clean[:, body.RHIP] + clean[:, body.LHIP])
+  mid = 0.5 * (clean[:, body.Keypoint.RHIP] + clean[:, body.Keypoint.LHIP])
   kp[:, skeleton.MIDHIP, :2] = mid + rng.normal(0, NOISE_PX, mid.shape)
   kp[:, idx + [skeleton.MIDHIP], 2] = rng.uniform(0.5, 1.0, (n, 15))
   dropped = rng.random((n, 25)) < drop
@@ -167,25 +168,26 @@ def _rz(a):
 
 def numpy_fk(m, b=body.DEFAULT_BONES):
   """The FK of `gesture_jax.kinematics.fk`, written with plain rotation matrices."""
+  kp = body.Keypoint
   root = _rz(m[body.TRUNK_Z])
   spine = root @ _rx(m[body.TRUNK_X]) @ _ry(m[body.TRUNK_Y])
   neck = spine @ [0, 0, b.trunk]
   out = np.zeros((14, 3))
-  out[body.NECK] = neck
-  out[body.NOSE] = neck + spine @ _rx(m[body.NECK_X]) @ _ry(m[body.NECK_Y]) @ [
+  out[kp.NECK] = neck
+  out[kp.NOSE] = neck + spine @ _rx(m[body.NECK_X]) @ _ry(m[body.NECK_Y]) @ [
       b.head_depth, 0, b.head_height]
   for side, (s, e, w), (ax, ay, az, ae) in (
-      (1, (body.LSHOULDER, body.LELBOW, body.LWRIST),
+      (1, (kp.LSHOULDER, kp.LELBOW, kp.LWRIST),
        (body.LSHOULDER_X, body.LSHOULDER_Y, body.LSHOULDER_Z, body.LELBOW_X)),
-      (-1, (body.RSHOULDER, body.RELBOW, body.RWRIST),
+      (-1, (kp.RSHOULDER, kp.RELBOW, kp.RWRIST),
        (body.RSHOULDER_X, body.RSHOULDER_Y, body.RSHOULDER_Z, body.RELBOW_X))):
     out[s] = neck + spine @ [0, side * b.shoulder_half_width, 0]
     arm = spine @ _rx(side * m[ax]) @ _ry(-m[ay]) @ _rz(m[az])
     out[e] = out[s] + arm @ [0, 0, -b.upper_arm]
     out[w] = out[e] + arm @ _rx(side * m[ae]) @ [0, 0, -b.forearm]
   for side, (h, k, a), (ax, ay, ak) in (
-      (1, (body.LHIP, body.LKNEE, body.LANKLE), (body.LHIP_X, body.LHIP_Y, body.LKNEE_Y)),
-      (-1, (body.RHIP, body.RKNEE, body.RANKLE), (body.RHIP_X, body.RHIP_Y, body.RKNEE_Y))):
+      (1, (kp.LHIP, kp.LKNEE, kp.LANKLE), (body.LHIP_X, body.LHIP_Y, body.LKNEE_Y)),
+      (-1, (kp.RHIP, kp.RKNEE, kp.RANKLE), (body.RHIP_X, body.RHIP_Y, body.RKNEE_Y))):
     out[h] = root @ [0, side * b.hip_half_width, 0]
     leg = root @ _rx(side * m[ax]) @ _ry(-m[ay])
     out[k] = out[h] + leg @ [0, 0, -b.thigh]
@@ -199,8 +201,8 @@ def numpy_objective(free_values, base, free, xy, weight, obs_hip, obs_trunk, K, 
   m[free] = free_values
   uvw = (K @ (R @ numpy_fk(m).T + t[:, None])).T
   p = uvw[:, :2] / uvw[:, 2:]
-  hip = 0.5 * (p[body.RHIP] + p[body.LHIP])
-  trunk = np.linalg.norm(p[body.NECK] - hip)
+  hip = 0.5 * (p[body.Keypoint.RHIP] + p[body.Keypoint.LHIP])
+  trunk = np.linalg.norm(p[body.Keypoint.NECK] - hip)
   target = (xy - obs_hip) * (trunk / obs_trunk) + hip
   r = (p[keys] - target[keys]) * np.sqrt(weight[keys])[:, None] / K[0, 0]
   return 0.5 * np.sum(r * r)
@@ -240,14 +242,14 @@ def check_numpy_reference(kp, cams, mode):
   o = jax.tree.map(np.asarray, obs)
   rng = np.random.default_rng(1)
   worst = 0.0
-  bones = fit._bones_tree(body.DEFAULT_BONES)
+  bones, _ = fit.bones_and_camera()
   for i in range(5):
     if not o.fittable[i]:
       continue
     m = rng.uniform(LO, HI)
     cam_i = jax.tree.map(lambda x: x[i], cams)
-    r = fit._residuals(jnp.asarray(m, jnp.float32), jax.tree.map(lambda x: x[i], obs), cam_i,
-                       bones, spec.keypoints)
+    r = objective.residuals(jnp.asarray(m, jnp.float32), jax.tree.map(lambda x: x[i], obs),
+                            cam_i, bones, spec.keypoints)
     e_jax = 0.5 * float(jnp.sum(r * r))
     e_np = numpy_objective(m[free], m, free, o.xy[i], o.weight[i], o.hip[i], float(o.trunk[i]),
                            *(np.asarray(x, np.float64) for x in cam_i), keys)
@@ -316,7 +318,7 @@ def main():
     for name, kw in configs:
       n = args.num if kw['solver'] == 'lm' else min(args.bfgs_num or args.num, args.num)
       x = kp[:n]
-      run = lambda x=x, kw=kw: fit.fit_pose_3d(x, mode=mode, **kw)
+      run = functools.partial(fit.fit_pose_3d, x, mode=mode, **kw)
       _, compile_s = timed(run)
       res, batch_s = timed(run, repeats=2)
       block(fit.fit_pose_3d(kp[0], mode=mode, **kw))

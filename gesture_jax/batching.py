@@ -106,7 +106,8 @@ class CompiledCache:
   def __call__(self, name: str, fn: Callable, *args, **static):
     """``fn(*args, **static)`` through the cache; `static` are static arguments."""
     leaves, treedef = jax.tree.flatten(args)
-    key = (name, treedef, tuple((tuple(np.shape(x)), np.result_type(x)) for x in leaves),
+    key = (name, treedef,
+           tuple((tuple(np.shape(x)), np.result_type(getattr(x, 'dtype', x))) for x in leaves),
            tuple(sorted(static.items())))
     program = self._programs.pop(key, None)
     if program is None:

@@ -119,8 +119,8 @@ def save_pose3d_frame_png(path, result, index, frame_number, mode, status_name):
   joints = result.joints3d[index]
   fig = plt.figure(figsize=(10, 5))
   ax = fig.add_subplot(1, 2, 1)
-  hip = 0.5 * (model2d[body.RHIP] + model2d[body.LHIP])
-  trunk = np.stack([model2d[body.NECK], hip])
+  hip = 0.5 * (model2d[body.Keypoint.RHIP] + model2d[body.Keypoint.LHIP])
+  trunk = np.stack([model2d[body.Keypoint.NECK], hip])
   ax.plot(trunk[:, 0], trunk[:, 1], color='tab:green', lw=2)
   for a, b in body.SKELETON_EDGES:
     ax.plot(model2d[[a, b], 0], model2d[[a, b], 1], color='tab:green', lw=2)
@@ -135,7 +135,8 @@ def save_pose3d_frame_png(path, result, index, frame_number, mode, status_name):
                f'{result.reprojection_rmse[index]:.2f} px RMSE')
   ax.legend(loc='lower right', fontsize=8)
   ax3 = fig.add_subplot(1, 2, 2, projection='3d')
-  spine = np.stack([joints[body.NECK], 0.5 * (joints[body.RHIP] + joints[body.LHIP])])
+  kp = body.Keypoint
+  spine = np.stack([joints[kp.NECK], 0.5 * (joints[kp.RHIP] + joints[kp.LHIP])])
   ax3.plot(spine[:, 0], spine[:, 1], spine[:, 2], color='tab:blue', lw=2)
   for a, b in body.SKELETON_EDGES:
     ax3.plot(joints[[a, b], 0], joints[[a, b], 1], joints[[a, b], 2], color='tab:blue', lw=2)

@@ -12,6 +12,22 @@ proportions of body height.
     (19, 2)
     >>> bones = body.bone_lengths(height_m=1.62)  # a shorter subject
     >>> keypoints14 = body25[..., body.BODY25_INDEX, :]   # [..., 25, 3] -> [..., 14, 3]
+    >>> keypoints14[..., body.Keypoint.RHIP, :]            # model index 8
+
+Two keypoint index spaces meet here, and the same joint has different
+numbers in them:
+
+  model (`Keypoint`, 14 points: `KEYPOINT_NAMES`): the body model's
+      keypoints, BODY_25 order without MidHip (which the model does not
+      have): `Keypoint.RHIP == 8`. Indexes FK output (`fk`), the fit's
+      `joints3d`, `projected`, `model2d`, and every [..., 14, ...] array.
+  BODY_25 (`gesture_jax.pose.skeleton`, 25 points): OpenPose's output, the
+      fit's input: `skeleton.RHIP == 9`.
+
+`BODY25_INDEX[k]` is the BODY_25 index of model keypoint k, so
+`body25[..., BODY25_INDEX, :]` maps BODY_25 arrays into the model space.
+The model indices live only in the `Keypoint` enum (no bare `body.RHIP`),
+so that code that indexes a BODY_25 array with a model index reads wrong.
 
 Axis conventions, rotation directions and the rest pose are documented in
 `gesture_jax.kinematics.fk`.
@@ -19,6 +35,7 @@ Axis conventions, rotation directions and the rest pose are documented in
 
 from __future__ import annotations
 
+import enum
 from typing import NamedTuple
 
 import numpy as np
@@ -113,21 +130,36 @@ KEYPOINT_NAMES = (
 )
 NUM_KEYPOINTS = len(KEYPOINT_NAMES)
 
-NOSE, NECK = 0, 1
-RSHOULDER, RELBOW, RWRIST = 2, 3, 4
-LSHOULDER, LELBOW, LWRIST = 5, 6, 7
-RHIP, RKNEE, RANKLE = 8, 9, 10
-LHIP, LKNEE, LANKLE = 11, 12, 13
+
+class Keypoint(enum.IntEnum):
+  """Model keypoint indices (not BODY_25's: see the module docstring)."""
+  NOSE = 0
+  NECK = 1
+  RSHOULDER = 2
+  RELBOW = 3
+  RWRIST = 4
+  LSHOULDER = 5
+  LELBOW = 6
+  LWRIST = 7
+  RHIP = 8
+  RKNEE = 9
+  RANKLE = 10
+  LHIP = 11
+  LKNEE = 12
+  LANKLE = 13
+
 
 # BODY25_INDEX[k] is the BODY_25 index of model keypoint k:
 # body25[..., BODY25_INDEX, :] gives the 14 model keypoints.
 BODY25_INDEX = tuple(skeleton.BODY_25.index(name) for name in KEYPOINT_NAMES)
 
 # Bones drawn between keypoints (plots): (parent, child) model indices.
+_K = Keypoint
 SKELETON_EDGES = (
-    (NECK, NOSE), (NECK, RSHOULDER), (RSHOULDER, RELBOW), (RELBOW, RWRIST),
-    (NECK, LSHOULDER), (LSHOULDER, LELBOW), (LELBOW, LWRIST),
-    (RHIP, LHIP), (RHIP, RKNEE), (RKNEE, RANKLE), (LHIP, LKNEE), (LKNEE, LANKLE),
+    (_K.NECK, _K.NOSE), (_K.NECK, _K.RSHOULDER), (_K.RSHOULDER, _K.RELBOW),
+    (_K.RELBOW, _K.RWRIST), (_K.NECK, _K.LSHOULDER), (_K.LSHOULDER, _K.LELBOW),
+    (_K.LELBOW, _K.LWRIST), (_K.RHIP, _K.LHIP), (_K.RHIP, _K.RKNEE), (_K.RKNEE, _K.RANKLE),
+    (_K.LHIP, _K.LKNEE), (_K.LKNEE, _K.LANKLE),
 )
 
 # ---------------------------------------------------------------- bones --

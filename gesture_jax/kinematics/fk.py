@@ -6,9 +6,9 @@ grad (also with respect to the bone lengths).
 
     >>> from gesture_jax.kinematics import body, fk
     >>> joints = fk.forward_kinematics(jnp.zeros(19))          # the rest pose
-    >>> joints[body.LWRIST]   # (0, w, L - ua - fa): hanging straight down
+    >>> joints[body.Keypoint.LWRIST]   # (0, w, L - ua - fa): hanging straight down
     >>> m = jnp.zeros(19).at[body.LSHOULDER_X].set(jnp.pi / 2)
-    >>> fk.forward_kinematics(m)[body.LWRIST]  # arm stretched out sideways
+    >>> fk.forward_kinematics(m)[body.Keypoint.LWRIST]  # arm stretched out sideways
     >>> joints, jac = fk.forward_kinematics_and_jacobian(m)    # jac: [14, 3, 19]
 
 Body frame (right-handed, metres), origin at the hip centre (mid-point of
@@ -132,17 +132,18 @@ def _fk(angles, bones, with_jacobian: bool, columns=None):
     c, s = cs(k, sign)
     return (_times_rx, _times_ry, _times_rz)[local_axis](rot, c, s)
 
-  K = body
-  upper = (K.NOSE, K.NECK, K.RSHOULDER, K.RELBOW, K.RWRIST, K.LSHOULDER, K.LELBOW, K.LWRIST)
+  K, KP = body, body.Keypoint    # angle indices, model keypoint indices
+  upper = (KP.NOSE, KP.NECK, KP.RSHOULDER, KP.RELBOW, KP.RWRIST,
+           KP.LSHOULDER, KP.LELBOW, KP.LWRIST)
   # Trunk: Rz(Z) turns everything about the hip centre, Rx(X) Ry(Y) bend the upper body.
   root = rotate(identity, K.TRUNK_Z, 2, 1.0, zero, tuple(range(K.NUM_KEYPOINTS)))
   spine = rotate(root, K.TRUNK_X, 0, 1.0, zero, upper)
   spine = rotate(spine, K.TRUNK_Y, 1, 1.0, zero, upper)
   neck = length(b.trunk) * spine[2]
-  p[K.NECK] = neck
-  head = rotate(spine, K.NECK_X, 0, 1.0, neck, (K.NOSE,))
-  head = rotate(head, K.NECK_Y, 1, 1.0, neck, (K.NOSE,))
-  p[K.NOSE] = neck + length(b.head_depth) * head[0] + length(b.head_height) * head[2]
+  p[KP.NECK] = neck
+  head = rotate(spine, K.NECK_X, 0, 1.0, neck, (KP.NOSE,))
+  head = rotate(head, K.NECK_Y, 1, 1.0, neck, (KP.NOSE,))
+  p[KP.NOSE] = neck + length(b.head_depth) * head[0] + length(b.head_height) * head[2]
 
   def arm(side, shoulder_kp, elbow_kp, wrist_kp, ax, ay, az, ae):
     shoulder = neck + side * length(b.shoulder_half_width) * spine[1]
@@ -155,9 +156,9 @@ def _fk(angles, bones, with_jacobian: bool, columns=None):
     p[shoulder_kp], p[elbow_kp] = shoulder, elbow
     p[wrist_kp] = elbow - length(b.forearm) * rot[2]
 
-  arm(1.0, K.LSHOULDER, K.LELBOW, K.LWRIST, K.LSHOULDER_X, K.LSHOULDER_Y, K.LSHOULDER_Z,
+  arm(1.0, KP.LSHOULDER, KP.LELBOW, KP.LWRIST, K.LSHOULDER_X, K.LSHOULDER_Y, K.LSHOULDER_Z,
       K.LELBOW_X)
-  arm(-1.0, K.RSHOULDER, K.RELBOW, K.RWRIST, K.RSHOULDER_X, K.RSHOULDER_Y, K.RSHOULDER_Z,
+  arm(-1.0, KP.RSHOULDER, KP.RELBOW, KP.RWRIST, K.RSHOULDER_X, K.RSHOULDER_Y, K.RSHOULDER_Z,
       K.RELBOW_X)
 
   def leg(side, hip_kp, knee_kp, ankle_kp, ax, ay, ak):
@@ -169,8 +170,8 @@ def _fk(angles, bones, with_jacobian: bool, columns=None):
     p[hip_kp], p[knee_kp] = hip, knee
     p[ankle_kp] = knee - length(b.shank) * rot[2]
 
-  leg(1.0, K.LHIP, K.LKNEE, K.LANKLE, K.LHIP_X, K.LHIP_Y, K.LKNEE_Y)
-  leg(-1.0, K.RHIP, K.RKNEE, K.RANKLE, K.RHIP_X, K.RHIP_Y, K.RKNEE_Y)
+  leg(1.0, KP.LHIP, KP.LKNEE, KP.LANKLE, K.LHIP_X, K.LHIP_Y, K.LKNEE_Y)
+  leg(-1.0, KP.RHIP, KP.RKNEE, KP.RANKLE, K.RHIP_X, K.RHIP_Y, K.RKNEE_Y)
 
   joints = jnp.stack(p, axis=-2)
   if not with_jacobian:

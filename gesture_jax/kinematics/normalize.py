@@ -114,8 +114,8 @@ def model_frame(points2d):
   Args:
     points2d: [..., 14, 2] model keypoints in pixels (`body.KEYPOINT_NAMES`).
   """
-  hip = 0.5 * (points2d[..., body.RHIP, :] + points2d[..., body.LHIP, :])
-  d = points2d[..., body.NECK, :] - hip
+  hip = 0.5 * (points2d[..., body.Keypoint.RHIP, :] + points2d[..., body.Keypoint.LHIP, :])
+  d = points2d[..., body.Keypoint.NECK, :] - hip
   return hip, jnp.sqrt(jnp.sum(d * d, axis=-1) + 1e-12)
 
 

@@ -48,6 +48,20 @@ def test_keypoints_map_to_body25():
   assert skeleton.MIDHIP not in body.BODY25_INDEX
 
 
+def test_model_keypoint_indices_are_their_own_namespace():
+  # The enum follows KEYPOINT_NAMES; the same joint has another BODY_25 index.
+  assert [k.name for k in body.Keypoint] == [n.upper() for n in body.KEYPOINT_NAMES]
+  assert [int(k) for k in body.Keypoint] == list(range(body.NUM_KEYPOINTS))
+  assert body.Keypoint.RHIP == 8 and skeleton.RHIP == 9
+  for k in body.Keypoint:
+    assert body.BODY25_INDEX[k] == getattr(skeleton, k.name)
+  # No bare model indices next to BODY_25's names: body.RHIP would read as either.
+  for name in body.Keypoint.__members__:
+    assert not hasattr(body, name), name
+  assert all(isinstance(a, body.Keypoint) and isinstance(b, body.Keypoint)
+             for a, b in body.SKELETON_EDGES)
+
+
 def test_bone_lengths_follow_winter_and_scale():
   b = body.bone_lengths(2.0)
   assert b.upper_arm == pytest.approx(0.186 * 2.0)
@@ -86,30 +100,30 @@ R90 = np.pi / 2
 
 @pytest.mark.parametrize('angles,keypoint,expected', [
     # Elbow X 90 deg with the arm hanging: the forearm swings outward, horizontal.
-    (dict(LELBOW_X=R90), body.LWRIST, (0, W + FA, L - UA)),
-    (dict(RELBOW_X=R90), body.RWRIST, (0, -W - FA, L - UA)),
+    (dict(LELBOW_X=R90), body.Keypoint.LWRIST, (0, W + FA, L - UA)),
+    (dict(RELBOW_X=R90), body.Keypoint.RWRIST, (0, -W - FA, L - UA)),
     # Shoulder abduction 90: the arm straight out sideways.
-    (dict(LSHOULDER_X=R90), body.LWRIST, (0, W + UA + FA, L)),
-    (dict(RSHOULDER_X=R90), body.RELBOW, (0, -W - UA, L)),
+    (dict(LSHOULDER_X=R90), body.Keypoint.LWRIST, (0, W + UA + FA, L)),
+    (dict(RSHOULDER_X=R90), body.Keypoint.RELBOW, (0, -W - UA, L)),
     # Shoulder flexion 90: the arm straight forward.
-    (dict(LSHOULDER_Y=R90), body.LWRIST, (UA + FA, W, L)),
+    (dict(LSHOULDER_Y=R90), body.Keypoint.LWRIST, (UA + FA, W, L)),
     # "Hands up": abducted 90, elbow 90 -> forearm vertical.
-    (dict(LSHOULDER_X=R90, LELBOW_X=R90), body.LWRIST, (0, W + UA, L + FA)),
+    (dict(LSHOULDER_X=R90, LELBOW_X=R90), body.Keypoint.LWRIST, (0, W + UA, L + FA)),
     # Shoulder Z -90 (left) turns the elbow hinge: the forearm points forward.
-    (dict(LSHOULDER_Z=-R90, LELBOW_X=R90), body.LWRIST, (FA, W, L - UA)),
-    (dict(RSHOULDER_Z=R90, RELBOW_X=R90), body.RWRIST, (FA, -W, L - UA)),
+    (dict(LSHOULDER_Z=-R90, LELBOW_X=R90), body.Keypoint.LWRIST, (FA, W, L - UA)),
+    (dict(RSHOULDER_Z=R90, RELBOW_X=R90), body.Keypoint.RWRIST, (FA, -W, L - UA)),
     # Hip flexion 90: thigh forward; knee flexion 90: shank backward.
-    (dict(LHIP_Y=R90), body.LANKLE, (TH + SH, HW, 0)),
-    (dict(RKNEE_Y=R90), body.RANKLE, (-SH, -HW, -TH)),
-    (dict(RHIP_X=R90), body.RKNEE, (0, -HW - TH, 0)),
+    (dict(LHIP_Y=R90), body.Keypoint.LANKLE, (TH + SH, HW, 0)),
+    (dict(RKNEE_Y=R90), body.Keypoint.RANKLE, (-SH, -HW, -TH)),
+    (dict(RHIP_X=R90), body.Keypoint.RKNEE, (0, -HW - TH, 0)),
     # Nod 90: the nose goes forward and down.
-    (dict(NECK_Y=R90), body.NOSE, (HH, 0, L - HD)),
+    (dict(NECK_Y=R90), body.Keypoint.NOSE, (HH, 0, L - HD)),
     # Trunk Z 90 turns the whole body towards its left: (x, y, z) -> (-y, x, z).
-    (dict(TRUNK_Z=R90), body.LSHOULDER, (-W, 0, L)),
-    (dict(TRUNK_Z=R90), body.RANKLE, (HW, 0, -TH - SH)),
+    (dict(TRUNK_Z=R90), body.Keypoint.LSHOULDER, (-W, 0, L)),
+    (dict(TRUNK_Z=R90), body.Keypoint.RANKLE, (HW, 0, -TH - SH)),
     # Trunk X leans the upper body to the subject's right.
-    (dict(TRUNK_X=0.3), body.NECK, (0, -L * np.sin(0.3), L * np.cos(0.3))),
-    (dict(TRUNK_Y=0.3), body.NECK, (L * np.sin(0.3), 0, L * np.cos(0.3))),
+    (dict(TRUNK_X=0.3), body.Keypoint.NECK, (0, -L * np.sin(0.3), L * np.cos(0.3))),
+    (dict(TRUNK_Y=0.3), body.Keypoint.NECK, (L * np.sin(0.3), 0, L * np.cos(0.3))),
 ])
 def test_single_joint_rotations_hand_computed(angles, keypoint, expected):
   np.testing.assert_allclose(fk.forward_kinematics(_pose(**angles))[keypoint], expected,
@@ -155,8 +169,9 @@ def test_bone_scaling_scales_joints():
   long_arm = B._replace(forearm=2 * FA)
   d = fk.forward_kinematics(m, long_arm) - fk.forward_kinematics(m)
   # Only the wrists move, each by one more forearm length.
-  assert np.abs(np.delete(np.asarray(d), [body.LWRIST, body.RWRIST], axis=1)).max() < 1e-6
-  np.testing.assert_allclose(np.linalg.norm(d[:, body.LWRIST], axis=-1), FA, rtol=1e-5)
+  wrists = [body.Keypoint.LWRIST, body.Keypoint.RWRIST]
+  assert np.abs(np.delete(np.asarray(d), wrists, axis=1)).max() < 1e-6
+  np.testing.assert_allclose(np.linalg.norm(d[:, body.Keypoint.LWRIST], axis=-1), FA, rtol=1e-5)
 
 
 def test_gradients_match_numerical_and_analytic_jacobian():

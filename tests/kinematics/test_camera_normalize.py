@@ -64,8 +64,8 @@ def test_observed_distance_reproduces_the_trunk_length():
   cam = camera.default_camera()
   moved = camera.at_observed_distance(cam, jnp.asarray([150.0, 75.0]))
   uv = camera.project(fk.rest_pose()[None], moved.K, moved.R, moved.t)
-  hip = 0.5 * (uv[:, body.RHIP] + uv[:, body.LHIP])
-  np.testing.assert_allclose(np.linalg.norm(uv[:, body.NECK] - hip, axis=-1), [150, 75],
+  hip = 0.5 * (uv[:, body.Keypoint.RHIP] + uv[:, body.Keypoint.LHIP])
+  np.testing.assert_allclose(np.linalg.norm(uv[:, body.Keypoint.NECK] - hip, axis=-1), [150, 75],
                              rtol=1e-5)
   np.testing.assert_allclose(camera.camera_centre(moved)[:, 2], body.DEFAULT_BONES.trunk,
                              rtol=1e-6)
@@ -90,18 +90,19 @@ def test_normalization_hand_computed():
   assert float(obs.trunk) == pytest.approx(100.0)
   # Model projection: hip centre at (10, 20), trunk 50 px -> scale 0.5.
   p = normalize.normalize(obs, jnp.asarray([10.0, 20.0]), jnp.asarray(50.0))
-  np.testing.assert_allclose(p[body.LWRIST], [10 + 0.5 * 40, 20 + 0.5 * -50])
-  np.testing.assert_allclose(p[body.NECK], [10, 20 - 50])
-  np.testing.assert_allclose(p[body.RHIP], [10 - 10, 20])
+  np.testing.assert_allclose(p[body.Keypoint.LWRIST], [10 + 0.5 * 40, 20 + 0.5 * -50])
+  np.testing.assert_allclose(p[body.Keypoint.NECK], [10, 20 - 50])
+  np.testing.assert_allclose(p[body.Keypoint.RHIP], [10 - 10, 20])
   # Weights are the confidences, 0 for undetected keypoints (which sit on the hip).
   np.testing.assert_allclose(
-      np.asarray(obs.weight)[[body.RHIP, body.LHIP, body.NECK, body.LWRIST]],
+      np.asarray(obs.weight)[[body.Keypoint.RHIP, body.Keypoint.LHIP, body.Keypoint.NECK,
+                              body.Keypoint.LWRIST]],
       [0.9, 0.8, 1.0, 0.5])
-  assert float(obs.weight[body.RWRIST]) == 0
-  np.testing.assert_allclose(p[body.RWRIST], [10, 20])
+  assert float(obs.weight[body.Keypoint.RWRIST]) == 0
+  np.testing.assert_allclose(p[body.Keypoint.RWRIST], [10, 20])
   # denormalize inverts it for detected keypoints.
   back = normalize.denormalize(p, obs, jnp.asarray([10.0, 20.0]), jnp.asarray(50.0))
-  np.testing.assert_allclose(back[body.LWRIST], [160, 150], rtol=1e-6)
+  np.testing.assert_allclose(back[body.Keypoint.LWRIST], [160, 150], rtol=1e-6)
 
 
 def test_midhip_stands_in_for_a_missing_hip():

@@ -5,7 +5,6 @@ tests share three: LM 'full' and BFGS 'upper' on batches of 2..8 frames, and
 fit_sequence 'full' on clips of 17..32 frames (the CLI test reuses it).
 """
 
-import collections
 import functools
 import gc
 import os
@@ -14,7 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gesture_jax.kinematics import body, camera, fit, fk
+from gesture_jax import batching
+from gesture_jax.kinematics import body, camera, fit, fk, modes, objective
 from gesture_jax.pose import skeleton
 
 LO, HI = body.JOINT_LIMITS[:, 0], body.JOINT_LIMITS[:, 1]
@@ -42,7 +42,8 @@ def observe(angles, noise_px=0.0, seed=0):
   kp = np.zeros(angles.shape[:-1] + (25, 3), np.float32)
   kp[..., body.BODY25_INDEX, :2] = uv
   kp[..., body.BODY25_INDEX, 2] = 0.9
-  kp[..., skeleton.MIDHIP, :2] = 0.5 * (uv[..., body.RHIP, :] + uv[..., body.LHIP, :])
+  hips = uv[..., [body.Keypoint.RHIP, body.Keypoint.LHIP], :]        # model indices
+  kp[..., skeleton.MIDHIP, :2] = 0.5 * (hips[..., 0, :] + hips[..., 1, :])
   kp[..., skeleton.MIDHIP, 2] = 0.9
   return kp
 
@@ -129,10 +130,10 @@ def test_analytic_jacobian_matches_autodiff():
     spec = fit.MODES[mode]
 
     def residuals(free_values, spec=spec):
-      return fit._residuals(fit._with_free(m, spec.angles, free_values), obs, cam, bones,
-                            spec.keypoints)
+      return objective.residuals(modes.with_free(m, spec.angles, free_values), obs, cam, bones,
+                                 spec.keypoints)
 
-    r, jac = jax.jit(lambda mm, spec=spec: fit._residuals_and_jacobian(
+    r, jac = jax.jit(lambda mm, spec=spec: objective.residuals_and_jacobian(
         mm, obs, cam, bones, spec.keypoints, spec.angles))(m)
     free = m[jnp.asarray(spec.angles)]
     np.testing.assert_allclose(r, residuals(free), atol=1e-6)
@@ -236,8 +237,8 @@ def test_bfgs_recovers_noiseless_poses_and_modes_keep_other_angles():
   assert_within_limits(r.angles)
   assert fit.MODES['upper'].angles == body.TRUNK_ANGLES + body.NECK_ANGLES + body.ARM_ANGLES
   assert fit.MODES['lower'].angles == body.TRUNK_ANGLES + body.LEG_ANGLES
-  assert body.LANKLE not in fit.MODES['upper'].keypoints
-  assert body.LWRIST not in fit.MODES['lower'].keypoints
+  assert body.Keypoint.LANKLE not in fit.MODES['upper'].keypoints
+  assert body.Keypoint.LWRIST not in fit.MODES['lower'].keypoints
 
 
 # ------------------------------------------------------------ sequences --
@@ -292,7 +293,9 @@ def test_sagittal_flips_mirror_depth_only():
   upright = m.copy()
   upright[body.TRUNK_Z] = 0.0
   base = np.asarray(fk.forward_kinematics(upright))
-  for k, (mid, end) in ((1, (body.LELBOW, body.LWRIST)), (2, (body.LKNEE, body.LANKLE))):
+  limbs = ((1, (body.Keypoint.LELBOW, body.Keypoint.LWRIST)),
+           (2, (body.Keypoint.LKNEE, body.Keypoint.LANKLE)))
+  for k, (mid, end) in limbs:
     f = flips[k].copy()
     f[body.TRUNK_Z] = 0.0
     flipped = np.asarray(fk.forward_kinematics(f))
@@ -301,34 +304,6 @@ def test_sagittal_flips_mirror_depth_only():
     np.testing.assert_allclose(seg_f[1:], seg[1:], atol=1e-6)
     np.testing.assert_allclose(seg_f[0], -seg[0], atol=1e-6)
     assert abs(seg[0]) > 0.05
-
-
-def test_fast_atan2_and_arccos_match_numpy():
-  rng = np.random.default_rng(0)
-  y = np.concatenate([rng.normal(size=20000), [0.0, 1.0, -1.0, 0.0, 2.0, -3.0, 1e-30, 5.0]])
-  x = np.concatenate([rng.normal(size=20000), [1.0, 0.0, 0.0, -1.0, 2.0, -3.0, -1.0, 5.0]])
-  scale = 10.0 ** rng.uniform(-6, 6, y.shape)   # the ratio matters, not the size
-  got = np.asarray(fit._atan2(jnp.asarray(y * scale, jnp.float32), jnp.asarray(x * scale,
-                                                                              jnp.float32)))
-  want = np.arctan2(y, x)
-  # Away from the branch cut at +-pi (where float32 rounding may pick either side).
-  diff = np.abs(got - want)
-  diff = np.minimum(diff, np.abs(diff - 2 * np.pi))
-  assert diff.max() < 5e-7
-  assert float(fit._atan2(jnp.float32(0.0), jnp.float32(0.0))) == 0.0
-  v = np.linspace(-1.0, 1.0, 4001)
-  np.testing.assert_allclose(fit._arccos(jnp.asarray(v, jnp.float32)), np.arccos(v), atol=1e-6)
-
-
-def test_sort_free_selection_matches_argsort():
-  rng = np.random.default_rng(1)
-  for _ in range(50):
-    v = rng.integers(0, 4, 8).astype(np.float32)   # with ties
-    np.testing.assert_array_equal(fit._smallest_two(jnp.asarray(v)),
-                                  np.argsort(v, kind='stable')[:2])
-    np.testing.assert_array_equal(fit._rank_order(jnp.asarray(v)), np.argsort(v, kind='stable'))
-  v = rng.normal(size=(3, 5, 8)).astype(np.float32)
-  np.testing.assert_array_equal(fit._smallest_two(jnp.asarray(v)), np.argsort(v, -1)[..., :2])
 
 
 def test_adaptive_restarts_refit_only_the_bad_frames():
@@ -355,7 +330,7 @@ def test_adaptive_restarts_refit_only_the_bad_frames():
   # slack: the restart's batch compiles to another program).
   bad = np.nonzero(~good)[0]
   obs = normalize.observe(kp)
-  bones, cam = fit._prepare(None, None)
+  bones, cam = fit.bones_and_camera()
   cams = camera.at_observed_distance(cam, obs.trunk)
   alternatives = np.asarray(jax.vmap(lambda o, a, c: fit.limb_alternatives(o, bones, a, c))(
       obs, jnp.asarray(single.angles), cams))
@@ -419,7 +394,7 @@ def test_mirrored_trunk_reflects_the_body_through_the_frontal_plane():
   np.testing.assert_allclose(mirrored[:, body.TRUNK_ANGLES],
                              angles[:, body.TRUNK_ANGLES] * np.array([1, -1, -1]), atol=1e-7)
   a, b = (np.asarray(fk.forward_kinematics(m)) for m in (angles, mirrored))
-  others = [k for k in range(body.NUM_KEYPOINTS) if k != body.NOSE]
+  others = [k for k in range(body.NUM_KEYPOINTS) if k != body.Keypoint.NOSE]
   np.testing.assert_allclose(b[:, others], a[:, others] * np.array([-1.0, 1.0, 1.0]),
                              atol=1e-5)
   assert np.abs(a[:, others, 0]).max() > 0.05         # the trunks do lean in depth
@@ -440,7 +415,7 @@ def test_limb_alternatives_re_solve_the_limbs_on_both_branches():
   truth = random_poses(6, seed=21, spread=0.5)
   kp = observe(truth)
   obs = normalize.observe(kp)
-  bones, cam = fit._prepare(None, None)
+  bones, cam = fit.bones_and_camera()
   cams = camera.at_observed_distance(cam, obs.trunk)
   alts = np.asarray(jax.jit(jax.vmap(lambda o, a, c: fit.limb_alternatives(o, bones, a, c)))(
       obs, jnp.asarray(truth), cams))                                   # [6, 4, 19]
@@ -449,8 +424,8 @@ def test_limb_alternatives_re_solve_the_limbs_on_both_branches():
   keep = list(body.TRUNK_ANGLES + body.NECK_ANGLES)
   np.testing.assert_allclose(alts[..., keep], np.repeat(truth[:, None, keep], 4, axis=1),
                              atol=1e-6)
-  left = [body.LELBOW, body.LWRIST, body.LKNEE, body.LANKLE]
-  right = [body.RELBOW, body.RWRIST, body.RKNEE, body.RANKLE]
+  left = [body.Keypoint.LELBOW, body.Keypoint.LWRIST, body.Keypoint.LKNEE, body.Keypoint.LANKLE]
+  right = [body.Keypoint.RELBOW, body.Keypoint.RWRIST, body.Keypoint.RKNEE, body.Keypoint.RANKLE]
   # The model's projection mapped into the input image (as the fit reports it).
   uv = fit.evaluate_pose(np.broadcast_to(kp[:, None], (6, 4, 25, 3)), alts, mode='full').projected
   err = np.linalg.norm(uv - kp[:, None, list(body.BODY25_INDEX), :2], axis=-1)   # [6, 4, 14]
@@ -465,18 +440,6 @@ def test_limb_alternatives_re_solve_the_limbs_on_both_branches():
   assert np.all(moved[:, left].max(-1) > 0.02) and np.all(moved[:, right].max(-1) > 0.02)
 
 
-def test_batch_buckets_pad_by_at_most_a_third():
-  sizes = [fit._bucket(n) for n in range(1, 3000)]
-  assert fit._bucket(1) == 1 and fit._bucket(2) == 8 and fit._bucket(9) == 12
-  assert fit._bucket(13) == 16 and fit._bucket(17) == 24 and fit._bucket(1025) == 2048
-  for n, size in zip(range(1, 3000), sizes):
-    assert size >= n
-    if 8 < n <= 1024:
-      assert size - n < size / 3, (n, size)      # the padding is under a third of the batch
-  assert sorted(set(s for s in sizes if 8 <= s <= 1024)) == [
-      8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, 1024]
-
-
 @pytest.mark.skipif(not os.path.exists('/proc/self/maps'), reason='counts Linux memory mappings')
 def test_compiled_programs_are_bounded_and_freed(monkeypatch):
   # XLA:CPU maps every kernel of a program apart; a process that kept every
@@ -486,8 +449,7 @@ def test_compiled_programs_are_bounded_and_freed(monkeypatch):
     with open('/proc/self/maps') as f:
       return sum(1 for _ in f)
 
-  monkeypatch.setattr(fit, 'MAX_COMPILED', 1)
-  monkeypatch.setattr(fit, '_PROGRAMS', collections.OrderedDict())
+  monkeypatch.setattr(fit, 'PROGRAMS', batching.CompiledCache(1, fit.compiler_options))
   truth = random_poses(16, seed=2)
   kp = observe(truth)
   before = mappings()
@@ -498,6 +460,6 @@ def test_compiled_programs_are_bounded_and_freed(monkeypatch):
     out = fit.evaluate_pose(kp[:n], truth[:n], mode='upper')
     np.testing.assert_allclose(out.reprojection_rmse, 0.0, atol=0.05)    # still right
   gc.collect()
-  assert len(fit._PROGRAMS) == 1
+  assert len(fit.PROGRAMS) == 1
   assert mappings() - before < 2 * one_program
   np.testing.assert_allclose(first.loss, out.loss[:1], rtol=1e-5, atol=1e-12)

@@ -29,7 +29,7 @@ def _write_clip(directory, t=6):
     pose = np.zeros((25, 3), np.float32)
     pose[list(body.BODY25_INDEX), :2] = uv[i] + rng.normal(0, 1.0, uv[i].shape)
     pose[list(body.BODY25_INDEX), 2] = 0.8
-    pose[skeleton.MIDHIP] = [*(0.5 * (uv[i, body.RHIP] + uv[i, body.LHIP])), 0.8]
+    pose[skeleton.MIDHIP] = [*(0.5 * (uv[i, body.Keypoint.RHIP] + uv[i, body.Keypoint.LHIP])), 0.8]
     if i == 2:
       pose[:] = 0.0                                  # nobody in this frame
     openpose.write_frame(directory / openpose.frame_filename('clip', 10 + i), pose)
@@ -71,7 +71,7 @@ def test_pose3d_writes_json_npz_and_plots(tmp_path, capsys):
   assert np.all(npz['angles'] <= body.JOINT_LIMITS[:, 1])
   # The raised left arm: its wrist climbs from frame to frame (body z up).
   ok = [0, 1, 3, 4, 5]
-  assert np.all(np.diff(npz['joints3d'][ok, body.LWRIST, 2]) > 0)
+  assert np.all(np.diff(npz['joints3d'][ok, body.Keypoint.LWRIST, 2]) > 0)
 
   pngs = sorted(os.listdir(out / 'plots'))
   assert len(pngs) == 2 and pngs[0] == 'frame_000000000010.png'

@@ -1,0 +1,198 @@
+"""The fit's objective and its solve (thesis ch. 5.5): residuals, Jacobian, one frame's fit.
+
+The objective (eq. 5.2, confidence-weighted as SPEC 6 asks) is
+
+    E(m) = 1/2 sum_j w_j || P(FK(m))_j - p_n,j(m) ||^2 / f^2
+
+over the keypoints j of the mode, where P is the virtual camera (ch. 5.3),
+p_n the observation normalized onto the model projection (ch. 5.4;
+re-normalized at every m, as its anchor and scale come from the projection)
+and f the focal length: residuals in pixels / f keep BFGS's line search
+well scaled.
+
+    >>> from gesture_jax.kinematics import objective
+    >>> r = residuals(angles, obs, cam, bones, modes.MODES['upper'].keypoints)  # [2K]
+    >>> angles, cost, iterations, converged = solve(
+    ...     obs, init, starts, init, None, cam, bones, mode='upper', solver='lm',
+    ...     max_iterations=20)
+
+Joint limits hold exactly in every result: LM works on the angles inside
+their Table 5.1 box (projected Newton steps, `solvers.levenberg_marquardt`);
+BFGS, which has no bounds, on u with m = mid + half * sin(u)
+(`modes.from_unbounded`; measured: the box needs fewer LM iterations, as
+the sine's gradient vanishes near the limits).
+
+Solvers: 'lm' (Levenberg-Marquardt with the analytic Jacobian, vmapped over
+starts) or 'bfgs' (jax.scipy.optimize.minimize, lax.map over starts).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from gesture_jax.kinematics import body
+from gesture_jax.kinematics import camera as camera_lib
+from gesture_jax.kinematics import fastmath
+from gesture_jax.kinematics import fk
+from gesture_jax.kinematics import modes
+from gesture_jax.kinematics import normalize as normalize_lib
+from gesture_jax.kinematics import solvers
+
+# LM stops once an iteration lowers the objective by less than 0.1 %: past
+# that point the fit moves the joints by far less than a pixel (measured on
+# the synthetic benchmark, 8 iterations fit as many frames as 60 do).
+LM_FTOL = 1e-3
+# Nielsen's tau (initial damping tau * max diag J^T J): 1e-2 from a cold
+# start (measured best from the closed-form guess), 1e-4 from the previous
+# frame's pose in `fit_sequence`, which is already near the minimum.
+LM_INITIAL_DAMPING = 1e-2
+LM_WARM_DAMPING = 1e-4
+
+
+def model2d(angles, cam, bones):
+  """[..., 14, 2] the model's keypoints at angles [..., 19] seen by `cam`, in its pixels."""
+  return camera_lib.project(fk.forward_kinematics(angles, bones), cam.K, cam.R, cam.t)
+
+
+def residuals(angles, obs, cam, bones, keypoints):
+  """[2K] weighted residuals (pixels / f) of one frame at `angles`: E = 1/2 sum r^2.
+
+  Args:
+    angles: [19] the pose.
+    obs: `normalize.Observation` of one frame.
+    cam: the frame's virtual camera.
+    bones: `body.Bones`.
+    keypoints: the K model keypoints (`body.Keypoint`, static) that enter E.
+  """
+  p = model2d(angles, cam, bones)
+  hip, trunk = normalize_lib.model_frame(p)
+  target = normalize_lib.normalize(obs, hip, trunk)
+  w = jnp.sqrt(fastmath.take(obs.weight, keypoints))
+  return ((fastmath.take(p, keypoints) - fastmath.take(target, keypoints))
+          * (w / cam.focal)[:, None]).reshape(-1)
+
+
+def residuals_and_jacobian(angles, obs, cam, bones, keypoints, free):
+  """`residuals` and their analytic Jacobian [2K, P] w.r.t. the `free` angles [P] (static).
+
+  The chain: geometric FK Jacobian -> pinhole projection -> the ch. 5.4
+  normalization, whose model hip centre and trunk length move with m:
+  target_j = q_j * trunk(m) + hip(m), q_j = (o_j - o_hip) / trunk_obs.
+  """
+  joints, j3 = fk.forward_kinematics_and_jacobian(angles, bones, columns=free)
+  p, jp = camera_lib.project_and_jacobian(joints, j3, cam.K, cam.R, cam.t)
+  kp = body.Keypoint
+  hip = 0.5 * (p[kp.RHIP] + p[kp.LHIP])
+  jhip = 0.5 * (jp[kp.RHIP] + jp[kp.LHIP])                      # [2, P]
+  d = p[kp.NECK] - hip
+  trunk = jnp.sqrt(jnp.sum(d * d) + 1e-12)
+  jtrunk = (d @ (jp[kp.NECK] - jhip)) / trunk                   # [P]
+  weight = fastmath.take(obs.weight, keypoints)
+  seen = weight > 0
+  q = (fastmath.take(obs.xy, keypoints) - obs.hip) / obs.trunk           # [K, 2]
+  target = jnp.where(seen[:, None], q * trunk + hip, hip)
+  jtarget = jnp.where(seen[:, None, None], q[:, :, None] * jtrunk + jhip, jhip)
+  w = (jnp.sqrt(weight) / cam.focal)[:, None]
+  r = ((fastmath.take(p, keypoints) - target) * w).reshape(-1)
+  jac = ((fastmath.take(jp, keypoints) - jtarget) * w[..., None]).reshape(-1, len(free))
+  return r, jac
+
+
+def exact_fit_cost(num_residuals, focal):
+  """The cost at which a solve stops: a fit exact to 0.01 virtual pixels RMS
+  (noiseless input), for `num_residuals` residuals and focal length `focal`."""
+  return 0.5 * num_residuals * (0.01 / focal) ** 2
+
+
+def solve(obs, init, starts, prior, smooth, cam, bones, *, mode, solver, max_iterations,
+          keep_first=1.0, first_damping=None):
+  """Fits one frame from several starts, keeping the lowest objective.
+
+  Args:
+    obs: Observation of one frame.
+    cam: the frame's virtual camera; bones: `body.Bones` of arrays.
+    mode: a key of `modes.MODES` (static); solver: 'lm' or 'bfgs' (static).
+    max_iterations: [] int budget per start (may be traced).
+    init: [19] values of the angles the mode does not fit.
+    starts: [S, 19] start poses (their free angles are used).
+    prior: [19] angles the smoothness term pulls towards.
+    smooth: [] smoothness weight in pixels per radian, or None (no term).
+    keep_first: another start's result wins only if its objective is below
+      keep_first times the first start's (1 = plain minimum; < 1 keeps a
+      warm start unless an alternative is clearly better).
+    first_damping: LM's initial damping for the first start (a warm start
+      is near its minimum: less damping converges in fewer iterations).
+
+  Returns:
+    (angles [19], cost [], iterations [] int32, converged [] bool); angles
+    `init` and cost 0 where the solve gave a non-finite result.
+  """
+  spec = modes.MODES[mode]
+  free_t = spec.angles
+  free = jnp.asarray(free_t)
+  mid, half = modes.mid_and_half(free)
+  prior_free = fastmath.take(prior, free_t, -1)
+
+  # LM works on the angles within their box (projected Newton steps); BFGS,
+  # which has no bounds, on the sine transform (module docstring).
+  box = solver == 'lm'
+
+  def angles_of(u):
+    return modes.with_free(init, free_t, u if box else mid + half * jnp.sin(u))
+
+  def residual(u):
+    angles = angles_of(u)
+    r = residuals(angles, obs, cam, bones, spec.keypoints)
+    if smooth is None:
+      return r
+    k = smooth / cam.focal
+    return jnp.concatenate([r, k * (fastmath.take(angles, free_t, -1) - prior_free)])
+
+  def value_and_jacobian(u):
+    angles = angles_of(u)
+    r, jac = residuals_and_jacobian(angles, obs, cam, bones, spec.keypoints, free_t)
+    dm_du = jnp.ones_like(u) if box else half * jnp.cos(u)
+    if not box:
+      jac = jac * dm_du
+    if smooth is None:
+      return r, jac
+    k = smooth / cam.focal
+    return (jnp.concatenate([r, k * (fastmath.take(angles, free_t, -1) - prior_free)]),
+            jnp.concatenate([jac, jnp.diag(k * dm_du)], axis=0))
+
+  u0 = fastmath.take(starts, free_t, -1) if box else modes.to_unbounded(starts, free)  # [S, P]
+  atol = exact_fit_cost(2 * len(spec.keypoints), cam.focal)
+  if solver == 'lm':
+    run = functools.partial(solvers.levenberg_marquardt, residual,
+                            lower=modes.LOWER_LIMITS[free], upper=modes.UPPER_LIMITS[free],
+                            max_iterations=max_iterations, atol=atol, ftol=LM_FTOL,
+                            value_and_jacobian=value_and_jacobian)
+    tau = jnp.full(u0.shape[:1], LM_INITIAL_DAMPING, u0.dtype)
+    if first_damping is not None:
+      tau = tau.at[0].set(first_damping)
+    sols = jax.vmap(lambda x0, t: run(x0, initial_damping=t))(u0, tau)
+  else:
+    run = functools.partial(solvers.bfgs, residual, max_iterations=max_iterations,
+                            value_and_jacobian=value_and_jacobian)
+    sols = jax.lax.map(run, u0)           # sequential, not vmap: see solvers.bfgs
+  cost = jnp.where(jnp.isfinite(sols.cost), sols.cost, jnp.inf)
+  best = jnp.argmin(cost.at[0].multiply(keep_first))
+  sol = jax.tree.map(lambda a: a[best], sols)
+  angles = angles_of(sol.x)
+  ok = jnp.all(jnp.isfinite(angles)) & jnp.isfinite(sol.cost)
+  angles = jnp.where(ok, angles, init)
+  return angles, jnp.where(ok, sol.cost, 0.0), sol.iterations, sol.converged & ok
+
+
+def frame_cameras(cam, obs, bones, distance):
+  """[B] cameras for observations [B]: `cam` itself ('fixed'), or one per frame
+  at the observed distance ('observed', `camera.at_observed_distance`)."""
+  if distance == 'observed':
+    return camera_lib.at_observed_distance(cam, obs.trunk, bones)
+  lead = obs.trunk.shape
+  return camera_lib.Camera(jnp.broadcast_to(cam.K, lead + (3, 3)),
+                           jnp.broadcast_to(cam.R, lead + (3, 3)),
+                           jnp.broadcast_to(cam.t, lead + (3,)))
