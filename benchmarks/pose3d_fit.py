@@ -48,11 +48,10 @@ from gesture_jax.kinematics import body, camera, fit, fk, normalize, objective
 from gesture_jax.pose import skeleton
 
 NOISE_PX = 2.0
-RESTART_PX = 1.5 * NOISE_PX   # adaptive multi-start: restart frames fitting worse than this
+RESTART_PX = 1.5 * NOISE_PX  # adaptive multi-start: restart frames fitting worse than this
 DROP = 0.05
 GOAL_BATCHED_MS, GOAL_SINGLE_MS, GOAL_WITHIN = 0.1, 2.0, 0.95
 LO, HI = body.JOINT_LIMITS[:, 0].astype(np.float64), body.JOINT_LIMITS[:, 1].astype(np.float64)
-
 
 # ------------------------------------------------------------------ data --
 
@@ -105,7 +104,7 @@ def procrustes_aligned(pred, gt):
   s[:, -1] *= d
   u[:, :, -1] *= d[:, None]
   rot = np.einsum('nij,njk->nik', u, vt)
-  scale = s.sum(1) / np.maximum((p ** 2).sum((1, 2)), 1e-12)
+  scale = s.sum(1) / np.maximum((p**2).sum((1, 2)), 1e-12)
   return scale[:, None, None] * np.einsum('nki,nij->nkj', p, rot) + mg
 
 
@@ -117,7 +116,7 @@ def metrics(res, kp, clean, gt3d, mode):
   proj = np.asarray(res.projected, np.float64)[:, keys]
   seen = np.asarray(obs.weight)[:, keys] > 0
   rmse_obs = np.asarray(res.reprojection_rmse)
-  err = ((proj - clean[:, keys]) ** 2).sum(-1)
+  err = ((proj - clean[:, keys])**2).sum(-1)
   rmse_clean = np.sqrt((err * seen).sum(-1) / np.maximum(2 * seen.sum(-1), 1))
   pred = np.asarray(res.joints3d, np.float64)[:, keys]
   gt = gt3d[:, keys]
@@ -125,10 +124,15 @@ def metrics(res, kp, clean, gt3d, mode):
   pa = 1000 * np.linalg.norm(procrustes_aligned(pred, gt) - gt, axis=-1).mean(-1)
   f = fittable
   return {
-      'fittable': f.mean(), 'rmse_med': np.median(rmse_obs[f]), 'rmse_mean': rmse_obs[f].mean(),
-      'rmse_clean_med': np.median(rmse_clean[f]), 'mpjpe': np.median(mpjpe[f]),
-      'mpjpe_mean': mpjpe[f].mean(), 'pa_mpjpe': np.median(pa[f]),
-      'ok': (status[f] == fit.OK).mean(), 'within': (rmse_obs[f] <= 1.5 * NOISE_PX).mean(),
+      'fittable': f.mean(),
+      'rmse_med': np.median(rmse_obs[f]),
+      'rmse_mean': rmse_obs[f].mean(),
+      'rmse_clean_med': np.median(rmse_clean[f]),
+      'mpjpe': np.median(mpjpe[f]),
+      'mpjpe_mean': mpjpe[f].mean(),
+      'pa_mpjpe': np.median(pa[f]),
+      'ok': (status[f] == fit.OK).mean(),
+      'within': (rmse_obs[f] <= 1.5 * NOISE_PX).mean(),
       'iters': np.asarray(res.iterations)[f].mean(),
   }
 
@@ -174,20 +178,22 @@ def numpy_fk(m, b=body.DEFAULT_BONES):
   neck = spine @ [0, 0, b.trunk]
   out = np.zeros((14, 3))
   out[kp.NECK] = neck
-  out[kp.NOSE] = neck + spine @ _rx(m[body.NECK_X]) @ _ry(m[body.NECK_Y]) @ [
-      b.head_depth, 0, b.head_height]
-  for side, (s, e, w), (ax, ay, az, ae) in (
-      (1, (kp.LSHOULDER, kp.LELBOW, kp.LWRIST),
-       (body.LSHOULDER_X, body.LSHOULDER_Y, body.LSHOULDER_Z, body.LELBOW_X)),
-      (-1, (kp.RSHOULDER, kp.RELBOW, kp.RWRIST),
-       (body.RSHOULDER_X, body.RSHOULDER_Y, body.RSHOULDER_Z, body.RELBOW_X))):
+  out[kp.NOSE] = neck + spine @ _rx(m[body.NECK_X]) @ _ry(
+      m[body.NECK_Y]) @ [b.head_depth, 0, b.head_height]
+  for side, (s, e, w), (ax, ay, az, ae) in ((1, (kp.LSHOULDER, kp.LELBOW, kp.LWRIST),
+                                             (body.LSHOULDER_X, body.LSHOULDER_Y, body.LSHOULDER_Z,
+                                              body.LELBOW_X)),
+                                            (-1, (kp.RSHOULDER, kp.RELBOW, kp.RWRIST),
+                                             (body.RSHOULDER_X, body.RSHOULDER_Y, body.RSHOULDER_Z,
+                                              body.RELBOW_X))):
     out[s] = neck + spine @ [0, side * b.shoulder_half_width, 0]
     arm = spine @ _rx(side * m[ax]) @ _ry(-m[ay]) @ _rz(m[az])
     out[e] = out[s] + arm @ [0, 0, -b.upper_arm]
     out[w] = out[e] + arm @ _rx(side * m[ae]) @ [0, 0, -b.forearm]
-  for side, (h, k, a), (ax, ay, ak) in (
-      (1, (kp.LHIP, kp.LKNEE, kp.LANKLE), (body.LHIP_X, body.LHIP_Y, body.LKNEE_Y)),
-      (-1, (kp.RHIP, kp.RKNEE, kp.RANKLE), (body.RHIP_X, body.RHIP_Y, body.RKNEE_Y))):
+  for side, (h, k, a), (ax, ay, ak) in ((1, (kp.LHIP, kp.LKNEE, kp.LANKLE),
+                                         (body.LHIP_X, body.LHIP_Y, body.LKNEE_Y)),
+                                        (-1, (kp.RHIP, kp.RKNEE, kp.RANKLE),
+                                         (body.RHIP_X, body.RHIP_Y, body.RKNEE_Y))):
     out[h] = root @ [0, side * b.hip_half_width, 0]
     leg = root @ _rx(side * m[ax]) @ _ry(-m[ay])
     out[k] = out[h] + leg @ [0, 0, -b.thigh]
@@ -248,8 +254,8 @@ def check_numpy_reference(kp, cams, mode):
       continue
     m = rng.uniform(LO, HI)
     cam_i = jax.tree.map(lambda x: x[i], cams)
-    r = objective.residuals(jnp.asarray(m, jnp.float32), jax.tree.map(lambda x: x[i], obs),
-                            cam_i, bones, spec.keypoints)
+    r = objective.residuals(jnp.asarray(m, jnp.float32), jax.tree.map(lambda x: x[i], obs), cam_i,
+                            bones, spec.keypoints)
     e_jax = 0.5 * float(jnp.sum(r * r))
     e_np = numpy_objective(m[free], m, free, o.xy[i], o.weight[i], o.hip[i], float(o.trunk[i]),
                            *(np.asarray(x, np.float64) for x in cam_i), keys)
@@ -305,8 +311,7 @@ def main():
     # (row name, fit_pose_3d keyword arguments)
     fb, ms, rp, rb = args.fast_budget, args.multi_start, RESTART_PX, args.restart_budget
     short = dict(solver='lm', max_iterations=fb, restart_above_px=rp, restart_iterations=rb)
-    configs = [('lm', dict(solver='lm')),
-               ('lm 10it', dict(solver='lm', max_iterations=10)),
+    configs = [('lm', dict(solver='lm')), ('lm 10it', dict(solver='lm', max_iterations=10)),
                (f'lm {fb}it', dict(solver='lm', max_iterations=fb)),
                (f'lm>{rp:g}', dict(solver='lm', restart_above_px=rp)),
                (f'lm{fb}>{rp:g} r{rb} 1rd', dict(short, restart_rounds=1)),
@@ -323,7 +328,7 @@ def main():
       res, batch_s = timed(run, repeats=2)
       block(fit.fit_pose_3d(kp[0], mode=mode, **kw))
       lat = []
-      for i in range(30):          # 10 frames, 3 times each: this machine's timing jitter
+      for i in range(30):  # 10 frames, 3 times each: this machine's timing jitter
         frame = kp[i % 10]
         t0 = time.perf_counter()
         block(fit.fit_pose_3d(frame, mode=mode, **kw))
@@ -343,9 +348,10 @@ def main():
   print(f'\nGoals (issue 3): batched <= {GOAL_BATCHED_MS} ms/frame with >= {GOAL_WITHIN:.0%} of '
         f'fittable frames within 1.5x the noise, and single-frame <= {GOAL_SINGLE_MS} ms:')
   for mode in args.modes:
-    met = [name for (md, name), (m, per_frame, lat) in rows.items()
-           if md == mode and per_frame * 1e3 <= GOAL_BATCHED_MS and m['within'] >= GOAL_WITHIN
-           and lat * 1e3 <= GOAL_SINGLE_MS]
+    met = [
+        name for (md, name), (m, per_frame, lat) in rows.items() if md == mode and per_frame *
+        1e3 <= GOAL_BATCHED_MS and m['within'] >= GOAL_WITHIN and lat * 1e3 <= GOAL_SINGLE_MS
+    ]
     print(f'  {mode:6s} rows meeting all three: {", ".join(met) if met else "none"}')
 
   # ----------------------------------------------------- SciPy baseline --
@@ -355,7 +361,7 @@ def main():
   vcams = fit_cameras(kp[sub])
   for mode in args.modes:
     worst = check_numpy_reference(kp[sub], vcams, mode)
-    guess = fit.fit_pose_3d(kp[sub], mode=mode, max_iterations=0)   # the closed-form start
+    guess = fit.fit_pose_3d(kp[sub], mode=mode, max_iterations=0)  # the closed-form start
     starts = np.asarray(guess.angles)
     sp_angles, sp_s = scipy_baseline(kp[sub], starts, vcams, mode, args.scipy_num)
     ours = fit.fit_pose_3d(kp[sub], mode=mode)

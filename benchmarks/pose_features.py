@@ -58,7 +58,7 @@ def reference_filter_sequence(x, window=7, sigma=1.0):
   t_len, n_joints, channels = x.shape
   half = (window - 1) // 2
   offsets = np.arange(window) - half
-  weights = np.exp(-0.5 * (offsets / sigma) ** 2)
+  weights = np.exp(-0.5 * (offsets / sigma)**2)
   weights /= weights.sum()
   zero = np.zeros(channels)
   windows = [[zero.copy() for _ in range(window)] for _ in range(n_joints)]
@@ -75,7 +75,7 @@ def reference_filter_sequence(x, window=7, sigma=1.0):
       present = _ref_present(value)
       previous_present = bool(win[-1][0] != 0 or win[-1][1] != 0)
       if present:
-        if not previous_present:                      # rule (c)
+        if not previous_present:  # rule (c)
           windows[j] = [value.copy() for _ in range(window)]
         else:
           windows[j] = win[1:] + [value.copy()]
@@ -83,14 +83,14 @@ def reference_filter_sequence(x, window=7, sigma=1.0):
       elif previous_present and counters[j] < window:  # rule (a)
         windows[j] = win[1:] + [win[-1].copy()]
         counters[j] += 1
-      elif previous_present:                          # rule (b)
+      elif previous_present:  # rule (b)
         windows[j] = [zero.copy() for _ in range(window)]
         counters[j] = 0
-      else:                                           # missing after missing
+      else:  # missing after missing
         windows[j] = win[1:] + [zero.copy()]
         counters[j] = 0
     emitted.append(centre())
-  for _ in range(half):                               # flush: replicate the last entry
+  for _ in range(half):  # flush: replicate the last entry
     for j in range(n_joints):
       windows[j] = windows[j][1:] + [windows[j][-1].copy()]
     emitted.append(centre())
@@ -104,8 +104,9 @@ def _angle_between(u, v):
 
 def _reference_augmented(points, ok, links, triplets):
   n = len(points)
-  pairs = list(links) + [p for p in itertools.combinations(range(n), 2)
-                         if p not in links and p[::-1] not in links]
+  pairs = list(links) + [
+      p for p in itertools.combinations(range(n), 2) if p not in links and p[::-1] not in links
+  ]
   vecs, lengths = [], []
   for a, b in pairs:
     if ok[a] and ok[b]:
@@ -132,8 +133,9 @@ def _reference_augmented(points, ok, links, triplets):
     if direction is None or not (ok[a] and ok[b]) or not d.any():
       fit.append(0.0)
     else:
-      fit.append(math.atan2(abs(d[0] * direction[1] - d[1] * direction[0]),
-                            abs(float(np.dot(d, direction)))))
+      fit.append(
+          math.atan2(abs(d[0] * direction[1] - d[1] * direction[0]), abs(float(np.dot(d,
+                                                                                      direction)))))
   return np.array(vecs + lengths + tri + fit)
 
 
@@ -163,8 +165,10 @@ def reference_dynamic_129(seq, fps):
   frames = [_ref_points(f) for f in seq]
   out = []
   for t in range(t_len):
+
     def get(o):
       return frames[min(max(t + o, 0), t_len - 1)]
+
     static = reference_upper_body_97(seq[t])
     vel, acc = [], []
     for j in range(8):
@@ -258,10 +262,12 @@ def main():
   print(f'devices: {jax.devices()}')
   print(f'input: {args.videos} videos x {args.frames} frames x 25 joints, '
         f'{np.mean(videos[..., 0] == 0):.1%} joints missing; K=7, sigma=1, fps={fps}')
-  print(f'jax jit (filter + scale + 129 features), batched: {jax_s * 1e3:8.2f} ms / {frames} frames '
-        f'= {jax_fps:12,.0f} frames/s  (compile {compile_s:.2f} s, best of {args.repeats})')
-  print(f'numpy per-frame loop ({n_ref} videos, {n_ref * args.frames} frames):  {ref_s * 1e3:8.2f} ms '
-        f'= {ref_fps:12,.0f} frames/s')
+  print(
+      f'jax jit (filter + scale + 129 features), batched: {jax_s * 1e3:8.2f} ms / {frames} frames '
+      f'= {jax_fps:12,.0f} frames/s  (compile {compile_s:.2f} s, best of {args.repeats})')
+  print(
+      f'numpy per-frame loop ({n_ref} videos, {n_ref * args.frames} frames):  {ref_s * 1e3:8.2f} ms '
+      f'= {ref_fps:12,.0f} frames/s')
   print(f'ratio jax / numpy: {jax_fps / ref_fps:,.0f}x;  goal >= 100,000 frames/s: '
         f'{"met" if jax_fps >= 1e5 else "NOT met"}')
   scale = float(np.max(np.abs(ref)))

@@ -39,9 +39,10 @@ def parse_args(argv=None):
   p.add_argument('--keras-policy', default='float32',
                  help="Keras dtype policy, e.g. 'float32' or 'mixed_bfloat16'")
   p.add_argument('--skip-keras', action='store_true')
-  p.add_argument('--tf-python', default=sys.executable,
-                 help='Python with tensorflow + keras for the Keras-TF contestant (default: '
-                      'this one); lets TensorFlow live in its own virtualenv')
+  p.add_argument(
+      '--tf-python', default=sys.executable,
+      help='Python with tensorflow + keras for the Keras-TF contestant (default: '
+      'this one); lets TensorFlow live in its own virtualenv')
   p.add_argument('--only-keras', action='store_true', help=argparse.SUPPRESS)
   return p.parse_args(argv)
 
@@ -57,6 +58,7 @@ def make_batch(args):
 # ----------------------------------------------------------------------------
 # Our train step: a small local pure step (the engine's step does the same).
 # ----------------------------------------------------------------------------
+
 
 def ours(args):
   """Returns (step_fn() -> None (blocks), description)."""
@@ -75,12 +77,13 @@ def ours(args):
   state = (variables['params'], variables['batch_stats'], tx.init(variables['params']))
 
   def train_step(params, batch_stats, opt_state, x, y, key):
+
     def loss_fn(params):
-      (logits, _), updates = model.apply(
-          {'params': params, 'batch_stats': batch_stats}, x, train=True,
-          rngs={'dropout': key}, mutable=['batch_stats'])
+      (logits, _), updates = model.apply({'params': params, 'batch_stats': batch_stats}, x,
+                                         train=True, rngs={'dropout': key}, mutable=['batch_stats'])
       loss = optax.softmax_cross_entropy_with_integer_labels(logits, y).mean()
       return loss, updates['batch_stats']
+
     (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
     updates, opt_state = tx.update(grads, opt_state, params)
     return optax.apply_updates(params, updates), batch_stats, opt_state, loss
@@ -100,6 +103,7 @@ def ours(args):
 # ----------------------------------------------------------------------------
 # Keras 3 reference.
 # ----------------------------------------------------------------------------
+
 
 def keras_model(args):
   """Returns (step_fn, description) for Keras 3 with the configured backend."""
@@ -125,6 +129,7 @@ def keras_model(args):
 # ----------------------------------------------------------------------------
 # Timing.
 # ----------------------------------------------------------------------------
+
 
 def time_contestants(contestants, args):
   """Warm up each, then alternate rounds; returns {name: [seconds per step]}."""
@@ -158,17 +163,24 @@ def cpu_times():
 
 def summary(name, seconds, batch):
   best, median = min(seconds), statistics.median(seconds)
-  return {'name': name, 'best_img_s': batch / best, 'median_img_s': batch / median,
-          'best_ms': 1e3 * best, 'median_ms': 1e3 * median}
+  return {
+      'name': name, 'best_img_s': batch / best, 'median_img_s': batch / median,
+      'best_ms': 1e3 * best, 'median_ms': 1e3 * median
+  }
 
 
 def keras_tf_subprocess(args):
   """Keras with the TensorFlow backend in a fresh process (backend is per process)."""
   if args.tf_python == sys.executable and importlib.util.find_spec('tensorflow') is None:
     return None, 'skipped (tensorflow is not installed; see --tf-python)'
-  cmd = [args.tf_python, __file__, '--only-keras', '--batch', str(args.batch), '--size',
-         str(args.size), '--classes', str(args.classes), '--steps', str(args.steps),
-         '--rounds', str(args.rounds), '--keras-policy', args.keras_policy]
+  cmd = [
+      args.tf_python, __file__, '--only-keras', '--batch',
+      str(args.batch), '--size',
+      str(args.size), '--classes',
+      str(args.classes), '--steps',
+      str(args.steps), '--rounds',
+      str(args.rounds), '--keras-policy', args.keras_policy
+  ]
   env = dict(os.environ, KERAS_BACKEND='tensorflow')
   out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
   for line in out.stdout.splitlines():
@@ -188,9 +200,10 @@ def main(argv=None):
   if os.environ['KERAS_BACKEND'] != 'jax':
     raise SystemExit('run with KERAS_BACKEND=jax (or unset); TF runs in a subprocess')
   import jax
-  print(f'train step, batch {args.batch}, {args.size}x{args.size}, {args.classes} classes, '
-        f'SGD momentum, {jax.device_count()} x {jax.devices()[0].device_kind}, '
-        f'{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}', flush=True)
+  print(
+      f'train step, batch {args.batch}, {args.size}x{args.size}, {args.classes} classes, '
+      f'SGD momentum, {jax.device_count()} x {jax.devices()[0].device_kind}, '
+      f'{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}', flush=True)
   contestants = [ours(args)[::-1]]
   if not args.skip_keras:
     contestants.append(keras_model(args)[::-1])

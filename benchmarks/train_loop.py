@@ -52,9 +52,9 @@ def toy_task(args):
                    preprocess=toy.preprocess, class_names=('a', 'b', 'c'),
                    consts={'scale': np.float32(1.0)})
   config = toy.config()
-  config.train = ml_collections.ConfigDict(dict(
-      batch_size=batch, eval_batch_size=32, log_every_steps=args.log_every,
-      checkpoint_every_steps=0, label_smoothing=0.0))
+  config.train = ml_collections.ConfigDict(
+      dict(batch_size=batch, eval_batch_size=32, log_every_steps=args.log_every,
+           checkpoint_every_steps=0, label_smoothing=0.0))
   return task, config
 
 
@@ -107,8 +107,7 @@ def main(argv=None):
         workdir = os.path.join(root, f'{r}-{sync}')
         summary = loop.train_and_evaluate(config, workdir, task, sync_every_step=sync)
         rates[mode].append(summary['train_steps_per_s'])
-        print(f'round {r + 1} read-back on {mode:>13}: {rates[mode][-1]:8.1f} steps/s',
-              flush=True)
+        print(f'round {r + 1} read-back on {mode:>13}: {rates[mode][-1]:8.1f} steps/s', flush=True)
   device = jax.devices()[0]
   print(f'\n{args.model}: {args.steps_per_epoch * args.epochs} steps per run, log every '
         f'{args.log_every}, {device.platform} ({device.device_kind})')

@@ -48,8 +48,10 @@ def _import_file(path: str):
 def packaged_experiments() -> list[str]:
   """Names of the experiment configs that ship inside the package (``gesture_jax/configs``)."""
   folder = os.path.dirname(configs.__file__)
-  return sorted(os.path.splitext(f)[0] for f in os.listdir(folder)
-                if f.endswith('.py') and not f.startswith('_'))
+  return sorted(
+      os.path.splitext(f)[0]
+      for f in os.listdir(folder)
+      if f.endswith('.py') and not f.startswith('_'))
 
 
 def resolve_experiment(spec: str) -> tuple[str, str | None]:

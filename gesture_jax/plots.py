@@ -126,7 +126,7 @@ def save_pose3d_frame_png(path, result, index, frame_number, mode, status_name):
     ax.plot(model2d[[a, b], 0], model2d[[a, b], 1], color='tab:green', lw=2)
   ax.scatter(model2d[:, 0], model2d[:, 1], color='tab:red', s=18, zorder=3,
              label='model projection')
-  seen = np.linalg.norm(observed - hip, axis=-1) > 1e-6   # missing ones sit on the hip
+  seen = np.linalg.norm(observed - hip, axis=-1) > 1e-6  # missing ones sit on the hip
   ax.scatter(observed[seen, 0], observed[seen, 1], color='gold', edgecolor='k', s=28, zorder=4,
              label='OpenPose (normalized)')
   ax.invert_yaxis()

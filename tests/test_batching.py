@@ -8,8 +8,23 @@ from gesture_jax import batching
 
 
 @pytest.mark.parametrize('n, size', [
-    (0, 1), (1, 1), (2, 8), (8, 8), (9, 12), (12, 12), (13, 16), (16, 16), (17, 24), (25, 32),
-    (33, 48), (49, 64), (97, 128), (769, 1024), (1024, 1024), (1025, 2048), (2048, 2048),
+    (0, 1),
+    (1, 1),
+    (2, 8),
+    (8, 8),
+    (9, 12),
+    (12, 12),
+    (13, 16),
+    (16, 16),
+    (17, 24),
+    (25, 32),
+    (33, 48),
+    (49, 64),
+    (97, 128),
+    (769, 1024),
+    (1024, 1024),
+    (1025, 2048),
+    (2048, 2048),
     (2049, 3072),
 ])
 def test_bucket_size_hand_checked(n, size):
@@ -21,12 +36,13 @@ def test_buckets_pad_by_at_most_a_third():
   for n, size in zip(range(1, 3000), sizes):
     assert size >= n
     if 8 < n <= 1024:
-      assert size - n < size / 3, (n, size)       # the padding is under a third of the batch
+      assert size - n < size / 3, (n, size)  # the padding is under a third of the batch
   assert sorted(set(s for s in sizes if 8 <= s <= 1024)) == [
-      8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, 1024]
+      8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, 1024
+  ]
   assert batching.bucket_size(20, minimum=4, largest=64) == 24
   assert batching.bucket_size(3, minimum=4, largest=64) == 4
-  assert batching.bucket_size(100, minimum=4, largest=64) == 128     # multiples of `largest`
+  assert batching.bucket_size(100, minimum=4, largest=64) == 128  # multiples of `largest`
 
 
 def test_pad_to_fills_along_the_axis():
@@ -37,7 +53,7 @@ def test_pad_to_fills_along_the_axis():
   cols = batching.pad_to(x, 5, fill=-1, axis=1, dtype=np.int32)
   assert cols.dtype == np.int32
   np.testing.assert_array_equal(cols, [[0, 1, 2, -1, -1], [3, 4, 5, -1, -1]])
-  np.testing.assert_array_equal(batching.pad_to(x, 2), x)             # already that size
+  np.testing.assert_array_equal(batching.pad_to(x, 2), x)  # already that size
   with pytest.raises(ValueError, match='cannot pad 2 rows down to 1'):
     batching.pad_to(x, 1)
 
@@ -72,7 +88,7 @@ def test_compiled_cache_evicts_the_least_recently_used_first():
   traced = []
 
   def double(x, *, scale):
-    traced.append((x.shape, scale))           # runs once per compile (tracing)
+    traced.append((x.shape, scale))  # runs once per compile (tracing)
     return x * scale
 
   cache = batching.CompiledCache(max_programs=2)
@@ -83,12 +99,12 @@ def test_compiled_cache_evicts_the_least_recently_used_first():
     assert len(cache) <= cache.max_programs
     return len(traced)
 
-  assert call(1) == 1 and call(2) == 2       # programs for 1 and 2 rows
-  assert call(1) == 2                        # a hit: 1 is now the most recent
-  assert call(3) == 3 and len(cache) == 2    # evicts 2 (least recently used), keeps 1
-  assert call(1) == 3                        # still there
-  assert call(2) == 4                        # compiled again: it had been dropped
-  assert call(2, scale=3) == 5               # static options are part of the key
+  assert call(1) == 1 and call(2) == 2  # programs for 1 and 2 rows
+  assert call(1) == 2  # a hit: 1 is now the most recent
+  assert call(3) == 3 and len(cache) == 2  # evicts 2 (least recently used), keeps 1
+  assert call(1) == 3  # still there
+  assert call(2) == 4  # compiled again: it had been dropped
+  assert call(2, scale=3) == 5  # static options are part of the key
   assert traced[-1] == ((2, 3), 3)
   cache.max_programs = 1
   call(4)

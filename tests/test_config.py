@@ -32,7 +32,8 @@ def experiment(tmp_path):
 def test_arg_selects_variant_and_overrides_parse_by_type(experiment):
   cfg = config_lib.load_config(experiment + ':quick', [
       '--config.train.lr=0.5', 'config.train.augment=false', '--config.name=x y',
-      '--config.train.size=(64, 64)', '--config.seed=3'])
+      '--config.train.size=(64, 64)', '--config.seed=3'
+  ])
   assert cfg.name == 'x y' and cfg.train.batch_size == 8
   assert cfg.train.lr == 0.5 and cfg.train.augment is False
   assert cfg.train.size == (64, 64) and cfg.seed == 3
@@ -45,7 +46,8 @@ def test_int_override_of_float_becomes_float(experiment):
 
 
 @pytest.mark.parametrize('override, match', [
-    ('--config.train.bach_size=3', r"unknown config key 'train.bach_size' \(did you mean 'train.batch_size'\?\)"),
+    ('--config.train.bach_size=3',
+     r"unknown config key 'train.bach_size' \(did you mean 'train.batch_size'\?\)"),
     ('--config.nope=3', "unknown config key 'nope'"),
     ('--config.train.batch_size=abc', 'config.train.batch_size: cannot parse'),
     ('--config.train.batch_size=1.5', 'expected int'),

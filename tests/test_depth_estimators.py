@@ -31,7 +31,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXPERIMENT = 'depth_estimators'
 FOCAL = camera.KINECT_V2_FOCAL_PX
 
-
 # ----------------------------------------------------------------- world --
 
 
@@ -51,14 +50,16 @@ def _fk_videos(num_videos, frames, seed, heights=(1.7, 1.8), distances=(1.5, 5.0
   a0 = rng.uniform(-1, 1, (num_videos, 1, 19))
   a1 = rng.uniform(-1, 1, (num_videos, 1, 19))
   s = np.linspace(0.0, 1.0, frames)[None, :, None]
-  angles = np.clip(np.where(amp > 0, mid, 0.0) + half * amp * ((1 - s) * a0 + s * a1),
-                   lim[:, 0], lim[:, 1])
+  angles = np.clip(
+      np.where(amp > 0, mid, 0.0) + half * amp * ((1 - s) * a0 + s * a1), lim[:, 0], lim[:, 1])
   h = rng.uniform(*heights, num_videos)[:, None].repeat(frames, 1)
   bones = body.Bones(*(jnp.asarray(h * f, jnp.float32) for f in body.HEIGHT_FRACTIONS))
   joints = np.asarray(fk.forward_kinematics(jnp.asarray(angles, jnp.float32), bones))
   R = camera.R_FACING_SUBJECT
-  centre = np.stack([rng.uniform(*distances, num_videos), rng.uniform(-0.3, 0.3, num_videos),
-                     h[:, 0] * body.HEIGHT_FRACTIONS.trunk], -1)
+  centre = np.stack([
+      rng.uniform(*distances, num_videos),
+      rng.uniform(-0.3, 0.3, num_videos), h[:, 0] * body.HEIGHT_FRACTIONS.trunk
+  ], -1)
   t = (-(centre @ R.T))[:, None, :].repeat(frames, 1).astype(np.float32)
   K = camera.intrinsics(FOCAL, camera.KINECT_V2_PRINCIPAL_POINT)
   uv = np.asarray(camera.project(joints, K, R, t))
@@ -80,7 +81,7 @@ def write_world(root, subjects=(('train', 4), ('valid', 1), ('test', 1)), videos
   lists = collections.defaultdict(list)
   for split, count in subjects:
     for _ in range(count):
-      subject = np.int64(n // videos)             # The schema's subject index.
+      subject = np.int64(n // videos)  # The schema's subject index.
       uv, cam_joints, angles = _fk_videos(videos, frames, seed=seed + n)
       for v in range(videos):
         n += 1
@@ -93,15 +94,17 @@ def write_world(root, subjects=(('train', 4), ('valid', 1), ('test', 1)), videos
         depth = cam_joints[v, :, :, 2]
         wrist_depth = depth[:, [body.Keypoint.LWRIST, body.Keypoint.RWRIST]]
         boxes = []
-        for e, w, k in ((body.Keypoint.LELBOW, body.Keypoint.LWRIST, 0),
-                        (body.Keypoint.RELBOW, body.Keypoint.RWRIST, 1)):
+        for e, w, k in ((body.Keypoint.LELBOW, body.Keypoint.LWRIST, 0), (body.Keypoint.RELBOW,
+                                                                          body.Keypoint.RWRIST, 1)):
           c, side, ang = hands.forearm_box(uv[v, :, e], uv[v, :, w], wrist_depth[:, k], FOCAL)
-          boxes.append(np.concatenate([np.asarray(c), np.asarray(side)[:, None],
-                                       np.asarray(ang)[:, None]], -1))
+          boxes.append(
+              np.concatenate([np.asarray(c),
+                              np.asarray(side)[:, None],
+                              np.asarray(ang)[:, None]], -1))
         gt_dir = os.path.join(root, 'ground_truth', split, folder)
         os.makedirs(gt_dir, exist_ok=True)
-        np.savez(os.path.join(gt_dir, name + '.npz'), joints3d=cam_joints[v],
-                 joints2d=uv[v], neck_depth=depth[:, body.Keypoint.NECK], wrist_depth=wrist_depth,
+        np.savez(os.path.join(gt_dir, name + '.npz'), joints3d=cam_joints[v], joints2d=uv[v],
+                 neck_depth=depth[:, body.Keypoint.NECK], wrist_depth=wrist_depth,
                  hand_boxes=np.stack(boxes, 1), angles=angles[v], subject=subject, label=1,
                  label_name='wave', fps=10.0, focal_px=FOCAL, handedness='right')
         lists[split].append(f'{split}/{folder}/{name}.avi {split}/{folder}/K_{n:05d}.avi 1')
@@ -118,15 +121,15 @@ def test_standardizer_hand_computed_and_json_round_trip(tmp_path):
   x = np.array([[1.0, 10.0, 5.0], [3.0, 10.0, 7.0]], np.float32)
   s = scalers.Standardizer.fit(x)
   np.testing.assert_allclose(s.mean, [2.0, 10.0, 6.0])
-  np.testing.assert_allclose(s.std, [1.0, 1.0, 1.0])      # the constant column keeps std 1
+  np.testing.assert_allclose(s.std, [1.0, 1.0, 1.0])  # the constant column keeps std 1
   np.testing.assert_allclose(s.transform(x), [[-1.0, 0.0, -1.0], [1.0, 0.0, 1.0]])
   np.testing.assert_allclose(s.inverse(s.transform(x)), x)
   y = scalers.Standardizer.fit(np.array([[0.0], [4.0]])).transform(np.array([[6.0]]))
-  np.testing.assert_allclose(y, [[2.0]])                   # mean 2, std 2
-  t = scalers.TargetScaler.fit(np.array([1.0, math.e ** 2]), 'log_depth')   # log: 0, 2
+  np.testing.assert_allclose(y, [[2.0]])  # mean 2, std 2
+  t = scalers.TargetScaler.fit(np.array([1.0, math.e**2]), 'log_depth')  # log: 0, 2
   assert (t.mean, t.std) == pytest.approx((1.0, 1.0))
-  np.testing.assert_allclose(t.encode(np.array([1.0, math.e ** 2])), [-1.0, 1.0], atol=1e-12)
-  np.testing.assert_allclose(t.decode(jnp.asarray([-1.0, 1.0])), [1.0, math.e ** 2], rtol=1e-6)
+  np.testing.assert_allclose(t.encode(np.array([1.0, math.e**2])), [-1.0, 1.0], atol=1e-12)
+  np.testing.assert_allclose(t.decode(jnp.asarray([-1.0, 1.0])), [1.0, math.e**2], rtol=1e-6)
   lin = scalers.TargetScaler.fit(np.array([2.0, 4.0]), 'depth')
   np.testing.assert_allclose(lin.encode(np.array([2.0, 4.0, 5.0])), [-1.0, 1.0, 2.0])
   path = str(tmp_path / 'scalers.json')
@@ -153,20 +156,22 @@ def test_scaler_errors(bad, match):
 # ------------------------------------------------------------------- IoU --
 
 
-@pytest.mark.parametrize('a, b, expected', [
-    ((10, 10, 4, 0.3), (10, 10, 4, 0.3), 1.0),                  # identical
-    ((0, 0, 2, 0.0), (10, 0, 2, 0.0), 0.0),                     # disjoint
-    ((0, 0, 2, 0.0), (1, 0, 2, 0.0), 1.0 / 3.0),                # half of each: 2 / (4 + 4 - 2)
-    ((0, 0, 2, 0.0), (0, 0, 2, math.pi / 4), 1.0 / math.sqrt(2)),  # octagon 2(sqrt2-1)s^2
-    ((0, 0, 2, 0.0), (0, 0, 2, math.pi / 2), 1.0),              # a square turned by 90 deg
-    ((0, 0, 4, 0.0), (0, 0, 2, 0.7), 0.25),                     # nested: 4 / 16
-    ((0, 0, 0, 0.0), (0, 0, 2, 0.0), 0.0),                      # invalid (side 0)
-    ((np.nan, 0, 2, 0.0), (0, 0, 2, 0.0), 0.0),                 # invalid (NaN)
-])
+@pytest.mark.parametrize(
+    'a, b, expected',
+    [
+        ((10, 10, 4, 0.3), (10, 10, 4, 0.3), 1.0),  # identical
+        ((0, 0, 2, 0.0), (10, 0, 2, 0.0), 0.0),  # disjoint
+        ((0, 0, 2, 0.0), (1, 0, 2, 0.0), 1.0 / 3.0),  # half of each: 2 / (4 + 4 - 2)
+        ((0, 0, 2, 0.0), (0, 0, 2, math.pi / 4), 1.0 / math.sqrt(2)),  # octagon 2(sqrt2-1)s^2
+        ((0, 0, 2, 0.0), (0, 0, 2, math.pi / 2), 1.0),  # a square turned by 90 deg
+        ((0, 0, 4, 0.0), (0, 0, 2, 0.7), 0.25),  # nested: 4 / 16
+        ((0, 0, 0, 0.0), (0, 0, 2, 0.0), 0.0),  # invalid (side 0)
+        ((np.nan, 0, 2, 0.0), (0, 0, 2, 0.0), 0.0),  # invalid (NaN)
+    ])
 def test_rotated_box_iou_hand_computed(a, b, expected):
   # OpenCV intersects the rectangles in float32: ~1e-7 relative error.
-  assert focus.rotated_box_iou(np.array(a, float), np.array(b, float)) == pytest.approx(expected,
-                                                                                    abs=1e-6)
+  assert focus.rotated_box_iou(np.array(a, float),
+                               np.array(b, float)) == pytest.approx(expected, abs=1e-6)
 
 
 def _corners(box):
@@ -203,16 +208,24 @@ def _clip(subject, clipper):
 def test_rotated_box_iou_matches_polygon_clipping():
   # Independent reference: exact convex-polygon clipping in plain numpy.
   rng = np.random.default_rng(0)
-  a = np.stack([rng.uniform(0, 20, 200), rng.uniform(0, 20, 200), rng.uniform(3, 15, 200),
-                rng.uniform(-3, 3, 200)], -1)
-  b = a + np.stack([rng.normal(0, 3, 200), rng.normal(0, 3, 200), rng.normal(0, 2, 200),
-                    rng.normal(0, 0.5, 200)], -1)
+  a = np.stack([
+      rng.uniform(0, 20, 200),
+      rng.uniform(0, 20, 200),
+      rng.uniform(3, 15, 200),
+      rng.uniform(-3, 3, 200)
+  ], -1)
+  b = a + np.stack([
+      rng.normal(0, 3, 200),
+      rng.normal(0, 3, 200),
+      rng.normal(0, 2, 200),
+      rng.normal(0, 0.5, 200)
+  ], -1)
   b[:, 2] = np.abs(b[:, 2]) + 1.0
   ours = focus.rotated_box_iou(a, b)
   assert ours.shape == (200,)
   for i in range(200):
     inter = _area(_clip(_corners(a[i]), _corners(b[i])))
-    ref = inter / (a[i, 2] ** 2 + b[i, 2] ** 2 - inter)
+    ref = inter / (a[i, 2]**2 + b[i, 2]**2 - inter)
     assert ours[i] == pytest.approx(ref, abs=1e-4), i
 
 
@@ -224,10 +237,11 @@ def test_patch_median_depth():
   depth[1:4, 2:5] = [[1.0, 2.0, np.nan], [3.0, 0.0, 4.0], [np.inf, 5.0, 9.0]]
   # 3x3 at (3, 2): valid 1, 2, 3, 4, 5, 9 -> median 3.5 (0, NaN, inf dropped).
   assert frame_tables.patch_median_depth(depth, np.array([3.0, 2.0]), 3) == pytest.approx(3.5)
-  assert frame_tables.patch_median_depth(depth, np.array([3.4, 1.6]), 3) == pytest.approx(3.5)  # rounded
+  assert frame_tables.patch_median_depth(depth, np.array([3.4, 1.6]),
+                                         3) == pytest.approx(3.5)  # rounded
   out = frame_tables.patch_median_depth(depth, np.array([[7.0, 5.0], [np.nan, 1.0], [0.0, 0.0]]), 3)
-  assert np.isnan(out[0]) and np.isnan(out[1])               # no valid values / NaN joint
-  assert np.isnan(out[2])                                     # clipped corner: zeros only
+  assert np.isnan(out[0]) and np.isnan(out[1])  # no valid values / NaN joint
+  assert np.isnan(out[2])  # clipped corner: zeros only
   with pytest.raises(ValueError, match='odd'):
     frame_tables.patch_median_depth(depth, np.zeros(2), 4)
 
@@ -239,14 +253,14 @@ def test_read_opensign_depth_at_joints_and_counted_skips(tmp_path):
   from gesture_jax.data import opensign_io
   root = tmp_path / 'opensign'
   pose = np.zeros((25, 3), np.float32)
-  pose[1] = (40, 30, 0.9)                                      # Neck
-  pose[7] = (20, 50, 0.8)                                      # LWrist
-  pose[4] = (60, 50, 0.8)                                      # RWrist (on a hole)
-  depth = np.full((80, 100), 3000.0, np.float32)               # mm
-  depth[28:33, 38:43] = 2000.0                                  # the 5x5 at the neck
-  depth[30, 40] = np.inf                                        # one bad pixel: median ignores it
+  pose[1] = (40, 30, 0.9)  # Neck
+  pose[7] = (20, 50, 0.8)  # LWrist
+  pose[4] = (60, 50, 0.8)  # RWrist (on a hole)
+  depth = np.full((80, 100), 3000.0, np.float32)  # mm
+  depth[28:33, 38:43] = 2000.0  # the 5x5 at the neck
+  depth[30, 40] = np.inf  # one bad pixel: median ignores it
   depth[48:53, 18:23] = 1500.0
-  depth[45:56, 55:66] = 0.0                                     # no reading at the right wrist
+  depth[45:56, 55:66] = 0.0  # no reading at the right wrist
   rgb = np.zeros((80, 100, 3), np.uint8)
   frames = {('s1', 'A', 'f0'): depth, ('s1', 'A', 'f1'): np.zeros_like(depth),
             ('s2', 'L', 'f0'): depth, ('s2', 'L', 'f1'): depth, ('s3', 'A', 'f0'): depth}
@@ -255,7 +269,7 @@ def test_read_opensign_depth_at_joints_and_counted_skips(tmp_path):
     folder.mkdir(parents=True, exist_ok=True)
     opensign_io.write_bin(str(folder / f'{name}.bin'), rgb, d)
     openpose.write_frame(str(folder / f'{name}_keypoints.json'), pose)
-  with open(root / 's2' / 'L' / 'f1.bin', 'r+b') as f:         # truncated .bin
+  with open(root / 's2' / 'L' / 'f1.bin', 'r+b') as f:  # truncated .bin
     f.truncate(100)
   os.remove(root / 's3' / 'A' / 'f0_keypoints.json')
   skips = collections.Counter()
@@ -274,8 +288,8 @@ def test_read_opensign_depth_at_joints_and_counted_skips(tmp_path):
 @pytest.fixture(scope='module')
 def small_world(tmp_path_factory):
   root = str(tmp_path_factory.mktemp('small_world'))
-  return write_world(root, subjects=(('train', 2), ('valid', 1), ('test', 1)), videos=2,
-                     frames=9, seed=100)
+  return write_world(root, subjects=(('train', 2), ('valid', 1), ('test', 1)), videos=2, frames=9,
+                     seed=100)
 
 
 def test_read_synthetic_rows_match_the_ground_truth(small_world):
@@ -290,8 +304,8 @@ def test_read_synthetic_rows_match_the_ground_truth(small_world):
   # With filtering, each video is filtered on its own (eqs. 4.1-4.2).
   filtered = frame_tables.read_synthetic(small_world, 'test', filter_window=7)
   for v in (slice(0, 9), slice(9, 18)):
-    np.testing.assert_allclose(filtered['pose'][v],
-                               filtering.filter_sequence(table['pose'][v], 7), atol=1e-4)
+    np.testing.assert_allclose(filtered['pose'][v], filtering.filter_sequence(table['pose'][v], 7),
+                               atol=1e-4)
   assert np.abs(filtered['pose'] - table['pose']).max() > 0.1
 
 
@@ -308,7 +322,7 @@ def test_missing_and_corrupt_ground_truth_are_skipped_and_counted(small_world, t
   skips = collections.Counter()
   table = frame_tables.read_synthetic(root, 'train', filter_window=1, skips=skips)
   assert skips == {'missing_ground_truth': 1, 'bad_ground_truth': 2}
-  assert len(table['pose']) == 9                             # the one intact video
+  assert len(table['pose']) == 9  # the one intact video
   with pytest.raises(FileNotFoundError, match='no list file'):
     frame_tables.read_synthetic(str(tmp_path), 'train')
 
@@ -317,13 +331,13 @@ def test_frames_without_depth_or_joints_are_skipped_and_counted(small_world):
   table = frame_tables.read_synthetic(small_world, 'validation', filter_window=1)
   table['neck_depth'][[0, 1]] = [np.nan, 0.0]
   table['wrist_depth'][2, 0] = np.inf
-  table['pose'][3, 1] = np.nan                                # NaN neck: not estimable
-  table['pose'][4, 7, :2] = 0.0                               # undetected left wrist
+  table['pose'][3, 1] = np.nan  # NaN neck: not estimable
+  table['pose'][4, 7, :2] = 0.0  # undetected left wrist
   skips = collections.Counter()
   neck = de.estimator_examples(table, 'neck', skips)
   left = de.estimator_examples(table, 'left', skips)
   assert skips['neck_no_depth'] == 2 and skips['neck_joint_missing'] == 1
-  assert skips['left_no_depth'] == 1 and skips['left_joint_missing'] == 2   # rows 3 and 4
+  assert skips['left_no_depth'] == 1 and skips['left_joint_missing'] == 2  # rows 3 and 4
   assert set(neck['row']) == set(range(18)) - {0, 1, 3}
   assert set(left['row']) == set(range(18)) - {2, 3, 4}
   assert np.all(np.isfinite(neck['x'])) and neck['x'].shape == (15, 97)
@@ -332,8 +346,10 @@ def test_frames_without_depth_or_joints_are_skipped_and_counted(small_world):
 
 def test_empty_validation_split_is_a_clear_error():
   config = config_lib.load_config(EXPERIMENT + ':tiny')
-  ex = {'pose': np.ones((4, 8, 3), np.float32), 'x': np.zeros((4, 97), np.float32),
-        'y': np.ones(4, np.float32), 'row': np.arange(4)}
+  ex = {
+      'pose': np.ones((4, 8, 3), np.float32), 'x': np.zeros((4, 97), np.float32),
+      'y': np.ones(4, np.float32), 'row': np.arange(4)
+  }
   empty = {k: v[:0] for k, v in ex.items()}
   with pytest.raises(ValueError, match='validation split has no usable frames'):
     de.build_task(config, 'neck', {'train': ex, 'validation': empty})
@@ -343,20 +359,24 @@ def test_scale_augmentation_keeps_size_times_depth():
   """Pinhole (weak perspective): apparent size x depth is what identifies a person."""
   uv, cam_joints, _ = _fk_videos(2, 4, seed=3)
   pose = jnp.asarray(_body25(uv.reshape(8, 14, 2))[:, :8])
-  pose = pose.at[0, 7].set(0.0)                               # an undetected wrist
+  pose = pose.at[0, 7].set(0.0)  # an undetected wrist
   depth = jnp.asarray(cam_joints.reshape(8, 14, 3)[:, body.Keypoint.NECK, 2])
   aug, aug_depth = depth_features.augment_pose(jax.random.PRNGKey(0), pose, depth, 0.25, 0.0)
   shoulders = lambda p: np.linalg.norm(np.asarray(p[:, 2, :2] - p[:, 5, :2]), axis=-1)
   s = np.asarray(depth / aug_depth)
   assert np.all((s >= 1 / 1.25 - 1e-6) & (s <= 1.25 + 1e-6)) and np.ptp(s) > 0.05
-  np.testing.assert_allclose(shoulders(aug) * np.asarray(aug_depth),
-                             shoulders(pose) * np.asarray(depth), rtol=1e-5)
-  np.testing.assert_array_equal(np.asarray(aug[0, 7]), 0.0)   # missing stays missing
+  np.testing.assert_allclose(
+      shoulders(aug) * np.asarray(aug_depth),
+      shoulders(pose) * np.asarray(depth), rtol=1e-5)
+  np.testing.assert_array_equal(np.asarray(aug[0, 7]), 0.0)  # missing stays missing
   np.testing.assert_array_equal(np.asarray(aug[..., 2]), np.asarray(pose[..., 2]))
   # The train-time preprocess applies it; evaluation sees the plain features.
   config = config_lib.load_config(EXPERIMENT + ':tiny')
-  ex = de.estimator_examples({'pose': np.asarray(pose), 'neck_depth': np.asarray(depth),
-                              'wrist_depth': np.ones((8, 2), np.float32)}, 'neck')
+  ex = de.estimator_examples(
+      {
+          'pose': np.asarray(pose), 'neck_depth': np.asarray(depth), 'wrist_depth': np.ones(
+              (8, 2), np.float32)
+      }, 'neck')
   task, inputs, target = de.build_task(config, 'neck', {'train': ex, 'validation': ex})
   batch = task.splits['train'][np.arange(8)]
   x, t = task.preprocess(None, batch, task.consts, False)
@@ -370,21 +390,24 @@ def test_mirroring_swaps_the_hands():
   uv, cam_joints, _ = _fk_videos(1, 5, seed=4)
   pose = _body25(uv[0])
   np.testing.assert_allclose(features.hand_54(depth_features.mirror_pose(pose), 'left'),
-                             features.hand_54(pose, 'right') * features.MIRROR_SIGN_54,
-                             rtol=1e-4, atol=1e-3)
+                             features.hand_54(pose, 'right') * features.MIRROR_SIGN_54, rtol=1e-4,
+                             atol=1e-3)
   # The 28 pair lengths of the upper body are only permuted (left <-> right).
   lengths = lambda p: np.sort(np.asarray(features.upper_body_97(p))[:, 56:84], axis=-1)
-  np.testing.assert_allclose(lengths(depth_features.mirror_pose(pose[:, :8])), lengths(pose), atol=1e-3)
+  np.testing.assert_allclose(lengths(depth_features.mirror_pose(pose[:, :8])), lengths(pose),
+                             atol=1e-3)
   np.testing.assert_allclose(depth_features.mirror_pose(depth_features.mirror_pose(pose)), pose)
   depth = cam_joints[0, :, :, 2]
-  table = {'pose': pose, 'neck_depth': depth[:, body.Keypoint.NECK],
-           'wrist_depth': depth[:, [body.Keypoint.LWRIST, body.Keypoint.RWRIST]]}
+  table = {
+      'pose': pose, 'neck_depth': depth[:, body.Keypoint.NECK],
+      'wrist_depth': depth[:, [body.Keypoint.LWRIST, body.Keypoint.RWRIST]]
+  }
   left = de.training_examples(table, 'left', mirror=True)
   assert len(left['y']) == 10 and list(left['row']) == list(range(5)) + [-1] * 5
   np.testing.assert_allclose(left['y'][5:], depth[:, body.Keypoint.RWRIST])  # mirrored right arms
   np.testing.assert_allclose(left['x'][5:],
-                             features.hand_54(pose, 'right') * features.MIRROR_SIGN_54,
-                             rtol=1e-4, atol=1e-3)
+                             features.hand_54(pose, 'right') * features.MIRROR_SIGN_54, rtol=1e-4,
+                             atol=1e-3)
 
 
 # ------------------------------------------------------ train end to end --
@@ -397,10 +420,12 @@ def trained(tmp_path_factory):
   data = write_world(str(root / 'world'), frames=16)
   parser = argparse.ArgumentParser()
   depth_cli.add_parser(parser.add_subparsers())
-  args = parser.parse_args(['train-depth', '--config', EXPERIMENT + ':tiny',
-                            '--workdir', str(root / 'run')])
-  summary = args.func(args, [f'--config.data.dir={data}', '--config.phases.all.epochs=2',
-                             '--config.train.batch_size=8'])
+  args = parser.parse_args(
+      ['train-depth', '--config', EXPERIMENT + ':tiny', '--workdir',
+       str(root / 'run')])
+  summary = args.func(
+      args,
+      [f'--config.data.dir={data}', '--config.phases.all.epochs=2', '--config.train.batch_size=8'])
   return str(root / 'run'), data, summary
 
 
@@ -415,8 +440,9 @@ def test_training_beats_the_predict_the_mean_baseline(trained):
     assert r['mean_relative_error'] < 0.35 * r['baseline_mean_relative_error'], (name, r)
   assert summary['box_iou']['median_with_true_depth'] == pytest.approx(1.0, abs=0.02)
   assert summary['box_iou']['median'] > 0.6
-  assert set(summary['acceptance']) == {'neck_mean_relative_error', 'wrist_mean_relative_error',
-                                        'box_iou_median'}
+  assert set(summary['acceptance']) == {
+      'neck_mean_relative_error', 'wrist_mean_relative_error', 'box_iou_median'
+  }
   for name in ('neck', 'left', 'right'):
     for png in (f'depth_scatter_{name}.png', f'depth_error_hist_{name}.png'):
       assert os.path.getsize(os.path.join(run_dir, png)) > 1000
@@ -429,7 +455,7 @@ def test_training_beats_the_predict_the_mean_baseline(trained):
 def test_loader_is_one_jitted_function_equal_to_the_pieces(trained):
   run_dir, data, _ = trained
   predict = inference.load_depth_estimators(run_dir)
-  assert hasattr(predict.jitted, 'lower')                     # a jax.jit function
+  assert hasattr(predict.jitted, 'lower')  # a jax.jit function
   pose = frame_tables.read_synthetic(data, 'test', filter_window=1)['pose'][:20]
   out = predict(pose)
   assert len(out) == 3 and all(o.shape == (20,) for o in out)
@@ -440,17 +466,17 @@ def test_loader_is_one_jitted_function_equal_to_the_pieces(trained):
     x = (features.upper_body_97(pose) if name == 'neck' else features.hand_54(pose, name))
     h = (np.asarray(x, np.float64) - sc['input']['mean']) / np.asarray(sc['input']['std'])
     p = state['params']
-    for i in range(8):                                        # the 9-layer ReLU MLP in numpy
+    for i in range(8):  # the 9-layer ReLU MLP in numpy
       h = np.maximum(h @ p[f'dense{i}']['kernel'] + p[f'dense{i}']['bias'], 0.0)
     z = (h @ p['output']['kernel'] + p['output']['bias'])[:, 0]
-    expected = np.exp(z * sc['target']['std'] + sc['target']['mean'])   # log-depth target
+    expected = np.exp(z * sc['target']['std'] + sc['target']['mean'])  # log-depth target
     np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-4, err_msg=name)
   # UPPER_8 (x, y)-only input gives the same depths; NaN / missing anchors give NaN.
   for a, b in zip(predict(pose[:, :8, :2]), out):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5)
   bad = pose.copy()
-  bad[0, 1] = np.nan                                          # neck
-  bad[1, 4, :2] = 0.0                                         # right wrist undetected
+  bad[0, 1] = np.nan  # neck
+  bad[1, 4, :2] = 0.0  # right wrist undetected
   neck, left, right = (np.asarray(o) for o in predict(bad))
   assert np.isnan(neck[0]) and np.isnan(left[0]) and np.isnan(right[0])
   assert np.isfinite(neck[1]) and np.isfinite(left[1]) and np.isnan(right[1])

@@ -127,16 +127,19 @@ def _private_uses(path: str) -> list[str]:
   aliases, out = set(), []
   for node in ast.walk(tree):
     if isinstance(node, ast.ImportFrom) and (node.module or '').startswith('gesture_jax'):
-      out += [f'{node.module}.{a.name}' for a in node.names
-              if a.name.startswith('_') and not a.name.startswith('__')]
+      out += [
+          f'{node.module}.{a.name}' for a in node.names
+          if a.name.startswith('_') and not a.name.startswith('__')
+      ]
       aliases.update(a.asname or a.name for a in node.names)
     elif isinstance(node, ast.Import):
-      aliases.update((a.asname or a.name).split('.')[0] for a in node.names
+      aliases.update((a.asname or a.name).split('.')[0]
+                     for a in node.names
                      if a.name.startswith('gesture_jax'))
   for node in ast.walk(tree):
-    if (isinstance(node, ast.Attribute) and node.attr.startswith('_')
-        and not node.attr.startswith('__') and isinstance(node.value, ast.Name)
-        and node.value.id in aliases):
+    if (isinstance(node, ast.Attribute) and node.attr.startswith('_') and
+        not node.attr.startswith('__') and isinstance(node.value, ast.Name) and
+        node.value.id in aliases):
       out.append(f'{node.value.id}.{node.attr}')
   return out
 

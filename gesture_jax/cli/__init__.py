@@ -26,8 +26,8 @@ from gesture_jax.config import ConfigError
 # Commands that take --config.key=value overrides.
 CONFIG_COMMANDS = ('train', 'demo', 'train-depth')
 # The errors a user can act on: reported in one line, exit status 2.
-USER_ERRORS = (ConfigError, FileNotFoundError, NotADirectoryError, PermissionError,
-               FileExistsError, ValueError)
+USER_ERRORS = (ConfigError, FileNotFoundError, NotADirectoryError, PermissionError, FileExistsError,
+               ValueError)
 
 
 def build_parser() -> argparse.ArgumentParser:

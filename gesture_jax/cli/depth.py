@@ -26,7 +26,7 @@ PNGs. Any number of --config.key=value overrides may follow.
 def add_parser(sub) -> None:
   """Adds the ``train-depth`` subcommand to an argparse subparsers object."""
   p = sub.add_parser('train-depth', help='train the depth estimators f_n, f_l, f_r',
-                            description=DESCRIPTION)
+                     description=DESCRIPTION)
   p.add_argument('--config', default='depth_estimators:quick',
                  help='experiment file and optional arg (default: %(default)s)')
   p.add_argument('--workdir', required=True, help='run directory (checkpoints, summary, plots)')

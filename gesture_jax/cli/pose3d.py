@@ -35,13 +35,13 @@ cannot be fitted (no person, neck or hips missing, unreadable file) get the
 status NOT_FITTABLE; the run goes on.
 """
 
-CHUNK_FRAMES = 32   # frames per jitted call (one compile; the progress bar's step)
+CHUNK_FRAMES = 32  # frames per jitted call (one compile; the progress bar's step)
 
 
 def add_parser(sub) -> None:
   """Adds the `pose3d` subcommand to an argparse subparsers object."""
   p = sub.add_parser('pose3d', help='3D body pose from OpenPose JSON (thesis ch. 5)',
-                            description=DESCRIPTION)
+                     description=DESCRIPTION)
   p.add_argument('--keypoints', required=True,
                  help='folder of OpenPose <video>_<12 digits>_keypoints.json files')
   p.add_argument('--video', default=None, help='which video, if the folder holds several')
@@ -63,8 +63,8 @@ def add_parser(sub) -> None:
   p.set_defaults(func=run)
 
 
-def fit_clip(keypoints, *, mode, solver='lm', smoothness=0.0, multi_start=True,
-             distance='observed', camera=None, bones=None, progress=True):
+def fit_clip(keypoints, *, mode, solver='lm', smoothness=0.0, multi_start=True, distance='observed',
+             camera=None, bones=None, progress=True):
   """`fit_sequence` over a clip in CHUNK_FRAMES pieces, with a progress bar.
 
   Each chunk starts from the last fitted pose of the one before, so the
@@ -85,9 +85,9 @@ def fit_clip(keypoints, *, mode, solver='lm', smoothness=0.0, multi_start=True,
       n = chunk.shape[0]
       # Pad to a full chunk with empty frames (they come last, so they change
       # nothing before them) to reuse one compiled program.
-      res = fit.fit_sequence(batching.pad_to(chunk, CHUNK_FRAMES), mode=mode, init=init, solver=solver,
-                             smoothness=smoothness, multi_start=multi_start, camera=camera,
-                             bones=bones, distance=distance)
+      res = fit.fit_sequence(batching.pad_to(chunk, CHUNK_FRAMES), mode=mode, init=init,
+                             solver=solver, smoothness=smoothness, multi_start=multi_start,
+                             camera=camera, bones=bones, distance=distance)
       res = jax.tree.map(lambda a: np.asarray(a)[:n], res)
       fitted = np.nonzero(res.status != fit.NOT_FITTABLE)[0]
       if fitted.size:
@@ -136,11 +136,19 @@ def run(args, overrides=()) -> dict:
     })
   counts = {name: names.count(name) for name in fit.STATUS_NAMES}
   document = {
-      'video': seq.video, 'mode': args.mode, 'solver': args.solver,
-      'angle_names': list(body.ANGLE_NAMES), 'keypoint_names': list(body.KEYPOINT_NAMES),
-      'units': {'angles': 'radians', 'joints3d': 'metres, body frame: x forward, y left, '
-                'z up, origin at the hip centre', 'reprojection_rmse_px': 'input pixels'},
-      'status_counts': counts, 'bad_files': list(seq.bad_files), 'frames': frames,
+      'video': seq.video,
+      'mode': args.mode,
+      'solver': args.solver,
+      'angle_names': list(body.ANGLE_NAMES),
+      'keypoint_names': list(body.KEYPOINT_NAMES),
+      'units': {
+          'angles': 'radians', 'joints3d': 'metres, body frame: x forward, y left, '
+                                           'z up, origin at the hip centre',
+          'reprojection_rmse_px': 'input pixels'
+      },
+      'status_counts': counts,
+      'bad_files': list(seq.bad_files),
+      'frames': frames,
   }
   json_path = os.path.join(args.out, 'pose3d.json')
   with files.atomic_write(json_path) as f:
@@ -165,12 +173,14 @@ def run(args, overrides=()) -> dict:
     os.makedirs(plot_dir, exist_ok=True)
   for i in chosen:
     number = int(seq.frame_index[i])
-    plots.save_pose3d_frame_png(os.path.join(plot_dir, f'frame_{number:012d}.png'), res, i, number, args.mode,
-               names[i])
+    plots.save_pose3d_frame_png(os.path.join(plot_dir, f'frame_{number:012d}.png'), res, i, number,
+                                args.mode, names[i])
 
-  summary = {'frames': len(frames), 'status_counts': counts, 'bad_files': len(seq.bad_files),
-             'plots': int(chosen.size), 'json': os.path.abspath(json_path),
-             'npz': os.path.abspath(npz_path)}
+  summary = {
+      'frames': len(frames), 'status_counts': counts, 'bad_files': len(seq.bad_files),
+      'plots': int(chosen.size), 'json': os.path.abspath(json_path),
+      'npz': os.path.abspath(npz_path)
+  }
   ok_rmse = res.reprojection_rmse[res.status == fit.OK]
   rmse = f', median reprojection RMSE {np.median(ok_rmse):.2f} px' if ok_rmse.size else ''
   print(f'pose3d: {len(frames)} frames: {counts["OK"]} OK, {counts["NOT_CONVERGED"]} not '

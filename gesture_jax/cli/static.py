@@ -46,15 +46,16 @@ def add_parser(sub) -> None:
       description='Trains from <file>.py:get_config(arg) or a built-in config name '
       '(static_synthetic). Any number of --config.key=value overrides may follow (unknown '
       'keys are an error). Re-running the same command resumes from the last checkpoint.')
-  p.add_argument('--config', required=True,
-                 help='experiment file or built-in name and optional arg, e.g. '
-                 'experiments/static_opensign.py or static_synthetic:quick')
+  p.add_argument(
+      '--config', required=True, help='experiment file or built-in name and optional arg, e.g. '
+      'experiments/static_opensign.py or static_synthetic:quick')
   p.add_argument('--workdir', required=True, help='run directory (checkpoints, metrics, plots)')
   p.set_defaults(func=run_train)
 
-  p = sub.add_parser('eval', help='evaluate a static-gesture run directory',
-                     description='Restores the best (or latest) checkpoint of a run and writes '
-                     'accuracy, per-class accuracy and confusion matrices for the chosen splits.')
+  p = sub.add_parser(
+      'eval', help='evaluate a static-gesture run directory',
+      description='Restores the best (or latest) checkpoint of a run and writes '
+      'accuracy, per-class accuracy and confusion matrices for the chosen splits.')
   p.add_argument('--workdir', required=True)
   p.add_argument('--which', choices=('best', 'latest'), default='best')
   p.add_argument('--split', action='append', default=None,
@@ -107,8 +108,8 @@ def run_eval(args, overrides=()) -> dict:
                      f'{args.workdir}` with its config to evaluate it again')
   task = static_gestures.build_task(config)
   state, meta = loop.restore_for_eval(config, args.workdir, task, args.which)
-  result = loop.evaluate_splits(config, args.workdir, task, state,
-                                splits=args.split or ('validation', 'test'))
+  result = loop.evaluate_splits(config, args.workdir, task, state, splits=args.split or
+                                ('validation', 'test'))
   result = {'checkpoint_step': int(meta['step']), 'which': args.which, **result}
   out = os.path.join(args.workdir, f'eval_{args.which}.json')
   files.write_json(out, result)
@@ -132,8 +133,10 @@ def run_demo(args, overrides=()) -> dict:
     raise ValueError(f'--epochs must be >= 1, got {args.epochs}')
   out = args.out or os.path.join('checkpoints', 'demo-' + time.strftime('%Y%m%d-%H%M%S'))
   raw = os.path.join(out, 'data', 'static')
-  overrides = [f'--config.data.manual_dir={raw}', f'--config.data.data_dir={os.path.join(out, "tfds")}',
-               f'--config.seed={args.seed}', *overrides]
+  overrides = [
+      f'--config.data.manual_dir={raw}', f'--config.data.data_dir={os.path.join(out, "tfds")}',
+      f'--config.seed={args.seed}', *overrides
+  ]
   if args.epochs is not None:
     overrides.append(f'--config.phases.all.epochs={args.epochs}')
   # Config, overrides and the output folder are checked before any data is written.
@@ -145,17 +148,18 @@ def run_demo(args, overrides=()) -> dict:
     # overwrite=True only replaces a partial set the generator itself left.
     static_hands.generate_static_dataset(raw, subjects=args.subjects,
                                          frames_per_class=args.frames_per_class, seed=args.seed,
-                                         num_workers=min(2, os.cpu_count() or 1), overwrite=True)
+                                         num_workers=min(2,
+                                                         os.cpu_count() or 1), overwrite=True)
   t_gen = time.perf_counter() - t0
   result = static_gestures.train_static(config, run)
   summary = {
-      'static': {'test_accuracy': result['test']['accuracy'],
-                 'num_test': result['test']['num_examples'],
-                 'validation_accuracy': result['validation']['accuracy'],
-                 'per_class_test_accuracy': {k: v['accuracy'] for k, v in
-                                             result['test']['per_class'].items()},
-                 'classes': result['classes'], 'run_dir': os.path.abspath(run),
-                 'bad_samples': result.get('bad_samples', 0)},
+      'static': {
+          'test_accuracy': result['test']['accuracy'], 'num_test': result['test']['num_examples'],
+          'validation_accuracy': result['validation']['accuracy'], 'per_class_test_accuracy': {
+              k: v['accuracy'] for k, v in result['test']['per_class'].items()
+          }, 'classes': result['classes'], 'run_dir': os.path.abspath(run),
+          'bad_samples': result.get('bad_samples', 0)
+      },
       'seconds': {'generate': round(t_gen, 1), 'total': round(time.perf_counter() - t0, 1)},
   }
   files.write_json(os.path.join(out, 'summary.json'), summary)

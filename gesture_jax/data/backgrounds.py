@@ -89,7 +89,7 @@ def _blobs(rng, height, width):
   amplitude = 1.0
   # Two or three octaves of value noise: large blobs with some detail.
   for octave in range(int(rng.integers(2, 4))):
-    cells = int(rng.integers(2, 6)) * (2 ** octave)
+    cells = int(rng.integers(2, 6)) * (2**octave)
     field += amplitude * _smooth_noise(rng, height, width, cells)
     amplitude *= 0.5
   field = (field - field.min()) / max(float(np.ptp(field)), 1e-6)
@@ -158,8 +158,7 @@ def _indoor(rng, height, width):
           bx += bw + int(rng.integers(0, 3))
     elif style < 0.75:
       # Door handle.
-      cv2.circle(image, (x0 + int(0.85 * w), y0 + h // 2), max(1, w // 20),
-                 frame, -1)
+      cv2.circle(image, (x0 + int(0.85 * w), y0 + h // 2), max(1, w // 20), frame, -1)
   return image
 
 
@@ -172,8 +171,7 @@ def _clutter(rng, height, width):
     cx, cy = int(rng.integers(0, width)), int(rng.integers(0, height))
     size = int(rng.uniform(0.03, 0.25) * min(height, width)) + 1
     if kind == 0:
-      cv2.circle(image, (cx, cy), size, colour, -1 if rng.random() < 0.7 else 2,
-                 cv2.LINE_AA)
+      cv2.circle(image, (cx, cy), size, colour, -1 if rng.random() < 0.7 else 2, cv2.LINE_AA)
     elif kind == 1:
       points = rng.normal(0, size, (int(rng.integers(3, 7)), 2)) + (cx, cy)
       cv2.fillPoly(image, [points.astype(np.int32)], colour, cv2.LINE_AA)
@@ -183,8 +181,10 @@ def _clutter(rng, height, width):
   return image
 
 
-_MAKERS = {'stripes': _stripes, 'checkers': _checkers, 'blobs': _blobs,
-           'gradient': _gradient, 'indoor': _indoor, 'clutter': _clutter}
+_MAKERS = {
+    'stripes': _stripes, 'checkers': _checkers, 'blobs': _blobs, 'gradient': _gradient,
+    'indoor': _indoor, 'clutter': _clutter
+}
 # Indoor scenes come up most often: the thesis pool is "random pattern and
 # indoor architecture" images (ch. 3.3.2).
 _WEIGHTS = np.array([0.15, 0.12, 0.18, 0.1, 0.3, 0.15])

@@ -45,17 +45,18 @@ log = logging.getLogger(__name__)
 DEPTH_PATCH = 5
 
 TABLE_KEYS = ('pose', 'hand_left', 'hand_right', 'neck_depth', 'wrist_depth', 'hand_boxes',
-               'focal_px', 'subject', 'video')
+              'focal_px', 'subject', 'video')
 GT_KEYS = ('neck_depth', 'wrist_depth', 'hand_boxes', 'focal_px', 'subject')
 
 
 def empty_table() -> dict[str, np.ndarray]:
-  return {'pose': np.zeros((0, 25, 3), np.float32),
-          'hand_left': np.zeros((0, 21, 3), np.float32),
-          'hand_right': np.zeros((0, 21, 3), np.float32),
-          'neck_depth': np.zeros((0,), np.float32), 'wrist_depth': np.zeros((0, 2), np.float32),
-          'hand_boxes': np.zeros((0, 2, 4), np.float32), 'focal_px': np.zeros((0,), np.float32),
-          'subject': np.zeros((0,), str), 'video': np.zeros((0,), str)}
+  return {
+      'pose': np.zeros((0, 25, 3), np.float32), 'hand_left': np.zeros((0, 21, 3), np.float32),
+      'hand_right': np.zeros((0, 21, 3), np.float32), 'neck_depth': np.zeros(
+          (0,), np.float32), 'wrist_depth': np.zeros((0, 2), np.float32), 'hand_boxes': np.zeros(
+              (0, 2, 4), np.float32), 'focal_px': np.zeros((0,), np.float32), 'subject': np.zeros(
+                  (0,), str), 'video': np.zeros((0,), str)
+  }
 
 
 def concat_tables(tables: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -124,7 +125,7 @@ def read_synthetic(root: str, split: str, filter_window: int = filtering.DEFAULT
     count_skip(skips, 'bad_list_line', f'{list_path}:{bad.line_number}: {bad.reason}')
   videos = []
   for entry in listing.entries:
-    stem = isogd.video_stem(entry.rgb)                   # train/001/M_00001
+    stem = isogd.video_stem(entry.rgb)  # train/001/M_00001
     kp_dir = isogd.openpose_dir(root, entry.rgb)
     gt_path = isogd.ground_truth_path(root, entry.rgb)
     if not os.path.exists(gt_path):
@@ -145,17 +146,21 @@ def read_synthetic(root: str, split: str, filter_window: int = filtering.DEFAULT
       skips['bad_keypoint_files'] += len(seq.bad_files)
     idx = seq.frame_index
     if len(idx) and (idx.min() < 0 or idx.max() >= t_gt):
-      count_skip(skips, 'frame_mismatch', f'{kp_dir}: frame numbers {idx.min()}..{idx.max()} '
-            f'outside the {t_gt} ground-truth frames of {gt_path}')
+      count_skip(
+          skips, 'frame_mismatch', f'{kp_dir}: frame numbers {idx.min()}..{idx.max()} '
+          f'outside the {t_gt} ground-truth frames of {gt_path}')
       continue
     t = len(idx)
     videos.append({
         'pose': seq.pose, 'hand_left': seq.hand_left, 'hand_right': seq.hand_right,
-        'neck_depth': gt['neck_depth'][idx].astype(np.float32),
-        'wrist_depth': gt['wrist_depth'][idx].astype(np.float32),
-        'hand_boxes': gt['hand_boxes'][idx].astype(np.float32),
-        'focal_px': np.full(t, float(gt['focal_px']), np.float32),
-        'subject': np.full(t, str(gt['subject'])), 'video': np.full(t, stem)})
+        'neck_depth': gt['neck_depth']
+                      [idx].astype(np.float32), 'wrist_depth': gt['wrist_depth']
+                                                               [idx].astype(np.float32),
+        'hand_boxes': gt['hand_boxes']
+                      [idx].astype(np.float32), 'focal_px': np.full(t, float(gt['focal_px']),
+                                                                    np.float32),
+        'subject': np.full(t, str(gt['subject'])), 'video': np.full(t, stem)
+    })
   _filter_videos(videos, int(filter_window))
   return concat_tables(videos)
 
@@ -237,16 +242,19 @@ def read_opensign(manual_dir: str, patch: int = DEPTH_PATCH, min_confidence: flo
     if not np.any(valid_depth(d)):
       count_skip(skips, 'no_valid_depth', f'{frame.bin_path}: no valid depth at the neck or wrists')
       continue
-    rows.append({'pose': pose[None], 'hand_left': hand_left[None], 'hand_right': hand_right[None],
-                 'neck_depth': np.float32([d[0]]), 'wrist_depth': np.float32([[d[1], d[2]]]),
-                 'hand_boxes': np.full((1, 2, 4), np.nan, np.float32),
-                 'focal_px': np.float32([focal]), 'subject': np.array([frame.subject]),
-                 'video': np.array([os.path.dirname(frame.bin_path)])})
+    rows.append({
+        'pose': pose[None], 'hand_left': hand_left[None], 'hand_right': hand_right[None],
+        'neck_depth': np.float32([d[0]]), 'wrist_depth': np.float32([[d[1], d[2]]]),
+        'hand_boxes': np.full((1, 2, 4), np.nan, np.float32), 'focal_px': np.float32([focal]),
+        'subject': np.array([frame.subject]), 'video': np.array([os.path.dirname(frame.bin_path)])
+    })
   return concat_tables(rows)
 
 
-def split_by_subject(table: Mapping[str, np.ndarray], assignment: Mapping[str, Sequence[str]]
-                     ) -> dict[str, dict[str, np.ndarray]]:
+def split_by_subject(table: Mapping[str, np.ndarray],
+                     assignment: Mapping[str, Sequence[str]]) -> dict[str, dict[str, np.ndarray]]:
   """{split: sub-table} of the rows whose subject is listed under that split."""
-  return {split: {k: v[np.isin(table['subject'], list(subjects))] for k, v in table.items()}
-          for split, subjects in assignment.items()}
+  return {
+      split: {k: v[np.isin(table['subject'], list(subjects))] for k, v in table.items()}
+      for split, subjects in assignment.items()
+  }

@@ -50,7 +50,6 @@ VIDEOS_PER_FOLDER = 200
 # Labels in list files start at 1 (IsoGD); the .npz `label` is 0-based.
 LABEL_BASE = 1
 
-
 # ---------------------------------------------------------------- layout --
 
 
@@ -206,8 +205,7 @@ def write_video(path: str | os.PathLike, frames: np.ndarray, fps: float) -> None
                              not grey_input)
     if not writer.isOpened():
       grey_input = False
-      writer = cv2.VideoWriter(tmp, cv2.CAP_OPENCV_MJPEG, fourcc, float(fps), (width, height),
-                               True)
+      writer = cv2.VideoWriter(tmp, cv2.CAP_OPENCV_MJPEG, fourcc, float(fps), (width, height), True)
     try:
       if not writer.isOpened():
         raise RuntimeError(f'{path}: OpenCV cannot open an MJPG video writer')
@@ -225,7 +223,7 @@ def write_video(path: str | os.PathLike, frames: np.ndarray, fps: float) -> None
 # 0.5 m (255) to 6.85 m (1); 0 = no reading.
 DEPTH_NEAR_M = 0.5
 DEPTH_STEP_M = 0.025
-DEPTH_FAR_M = DEPTH_NEAR_M + 254 * DEPTH_STEP_M   # 6.85 m, grey level 1
+DEPTH_FAR_M = DEPTH_NEAR_M + 254 * DEPTH_STEP_M  # 6.85 m, grey level 1
 DEPTH_FORMULA = ('grey = 255 - round((depth_m - near_m) / step_m), clipped to 1..255; '
                  '0 = no reading')
 
@@ -283,33 +281,54 @@ HEAD_POINTS = 5
 # y down, z forward (metres); keypoints in `body.KEYPOINT_NAMES` order;
 # (left, right) pairs in that order.
 GROUND_TRUTH = {
-    'joints3d': Field(('T', _J, 3), 'float32', 'model keypoints, camera frame, metres'),
-    'joints2d': Field(('T', _J, 2), 'float32', 'clean projected keypoints, pixels'),
-    'neck_depth': Field(('T',), 'float32', 'joints3d[:, Neck, 2]'),
-    'wrist_depth': Field(('T', 2), 'float32', '(left, right) camera z of the wrists'),
-    'hand_boxes': Field(('T', 2, 4), 'float32',
-                        '(left, right) x (cx, cy, side_px, angle_rad): centre = mean of the '
-                        '21 true hand joints (eq. 4.4), side = focal_px x 0.25 m / wrist '
-                        'depth (SPEC 3), angle = atan2 of wrist - elbow in the image '
-                        '(`hands.forearm_box` convention)'),
-    'angles': Field(('T', _A), 'float32', 'joint angles of the body model (Table 5.1)'),
-    'subject': Field((), 'int64', 'subject index'),
-    'label': Field((), 'int64', 'class label, 0-based (list files: label + 1)'),
-    'label_name': Field((), 'str', 'class name (classes.txt)'),
-    'fps': Field((), 'float64', 'frame rate'),
-    'focal_px': Field((), 'float64', 'focal length, pixels'),
-    'handedness': Field((), 'str', "the gesturing hand, 'left' or 'right'"),
-    'hand_joints2d': Field(('T', 2, _H, 2), 'float32', '(left, right) true hand joints, pixels'),
-    'hand_shape': Field(('T', 2), 'str',
-                        "(left, right) OpenSign label each hand shows, 'None' when relaxed"),
-    'head3d': Field(('T', HEAD_POINTS, 3), 'float32', 'head points, camera frame'),
-    'head2d': Field(('T', HEAD_POINTS, 2), 'float32', 'head points, pixels'),
-    'camera_K': Field((3, 3), 'float32', 'intrinsics'),
-    'camera_R': Field((3, 3), 'float32', 'rotation body -> camera (P_cam = R P + t)'),
-    'camera_t': Field((3,), 'float32', 'translation body -> camera, metres'),
-    'height_m': Field((), 'float64', "the subject's stature"),
-    'keypoint_jitter_px': Field((), 'float64', 'sigma of the OpenPose JSON pixel jitter'),
-    'envelope': Field(('T',), 'float32', '0 rest .. 1 gesturing'),
+    'joints3d':
+        Field(('T', _J, 3), 'float32', 'model keypoints, camera frame, metres'),
+    'joints2d':
+        Field(('T', _J, 2), 'float32', 'clean projected keypoints, pixels'),
+    'neck_depth':
+        Field(('T',), 'float32', 'joints3d[:, Neck, 2]'),
+    'wrist_depth':
+        Field(('T', 2), 'float32', '(left, right) camera z of the wrists'),
+    'hand_boxes':
+        Field(('T', 2, 4), 'float32',
+              '(left, right) x (cx, cy, side_px, angle_rad): centre = mean of the '
+              '21 true hand joints (eq. 4.4), side = focal_px x 0.25 m / wrist '
+              'depth (SPEC 3), angle = atan2 of wrist - elbow in the image '
+              '(`hands.forearm_box` convention)'),
+    'angles':
+        Field(('T', _A), 'float32', 'joint angles of the body model (Table 5.1)'),
+    'subject':
+        Field((), 'int64', 'subject index'),
+    'label':
+        Field((), 'int64', 'class label, 0-based (list files: label + 1)'),
+    'label_name':
+        Field((), 'str', 'class name (classes.txt)'),
+    'fps':
+        Field((), 'float64', 'frame rate'),
+    'focal_px':
+        Field((), 'float64', 'focal length, pixels'),
+    'handedness':
+        Field((), 'str', "the gesturing hand, 'left' or 'right'"),
+    'hand_joints2d':
+        Field(('T', 2, _H, 2), 'float32', '(left, right) true hand joints, pixels'),
+    'hand_shape':
+        Field(('T', 2), 'str', "(left, right) OpenSign label each hand shows, 'None' when relaxed"),
+    'head3d':
+        Field(('T', HEAD_POINTS, 3), 'float32', 'head points, camera frame'),
+    'head2d':
+        Field(('T', HEAD_POINTS, 2), 'float32', 'head points, pixels'),
+    'camera_K':
+        Field((3, 3), 'float32', 'intrinsics'),
+    'camera_R':
+        Field((3, 3), 'float32', 'rotation body -> camera (P_cam = R P + t)'),
+    'camera_t':
+        Field((3,), 'float32', 'translation body -> camera, metres'),
+    'height_m':
+        Field((), 'float64', "the subject's stature"),
+    'keypoint_jitter_px':
+        Field((), 'float64', 'sigma of the OpenPose JSON pixel jitter'),
+    'envelope':
+        Field(('T',), 'float32', '0 rest .. 1 gesturing'),
 }
 
 

@@ -46,12 +46,11 @@ import tensorflow_datasets as tfds
 
 from gesture_jax import config as config_lib
 from gesture_jax.data import opensign_io, splits
+from gesture_jax.kinematics import camera
 from gesture_jax.pose import hands, openpose, skeleton
 
 log = logging.getLogger(__name__)
 
-# libfreenect2's default Kinect V2 colour intrinsics (fx for 1920x1080).
-KINECT_V2_COLOR_FOCAL_PX = 1081.37
 # ch. 3.2.3: joints below this confidence are not trusted.
 MIN_CONFIDENCE = 0.5
 SIDES = {'right': (skeleton.RELBOW, skeleton.RWRIST), 'left': (skeleton.LELBOW, skeleton.LWRIST)}
@@ -65,11 +64,9 @@ class Frame:
   label: str
 
 
-def find_frames(manual_dir: str) -> list[Frame]:
-  """Lists `<subject>/<label>/*.bin` frames with their keypoint files, sorted."""
-  if not os.path.isdir(manual_dir):
-    raise FileNotFoundError(f'OpenSign manual_dir does not exist: {manual_dir}')
-  frames = []
+def frame_files(manual_dir: str, suffixes: tuple[str, ...] = ('.bin',)):
+  """Yields (subject, label, name) of the files `<subject>/<label>/<name>` ending in
+  one of `suffixes`, sorted; other files and folders are ignored."""
   for subject in sorted(os.listdir(manual_dir)):
     sdir = os.path.join(manual_dir, subject)
     if not os.path.isdir(sdir):
@@ -79,9 +76,18 @@ def find_frames(manual_dir: str) -> list[Frame]:
       if not os.path.isdir(ldir):
         continue
       for name in sorted(os.listdir(ldir)):
-        if name.endswith('.bin'):
-          stem = os.path.join(ldir, name[:-4])
-          frames.append(Frame(stem + '.bin', stem + '_keypoints.json', subject, label))
+        if name.endswith(suffixes):
+          yield subject, label, name
+
+
+def find_frames(manual_dir: str) -> list[Frame]:
+  """Lists `<subject>/<label>/*.bin` frames with their keypoint files, sorted."""
+  if not os.path.isdir(manual_dir):
+    raise FileNotFoundError(f'OpenSign manual_dir does not exist: {manual_dir}')
+  frames = []
+  for subject, label, name in frame_files(manual_dir):
+    stem = os.path.join(manual_dir, subject, label, name[:-4])
+    frames.append(Frame(stem + '.bin', stem + '_keypoints.json', subject, label))
   if not frames:
     raise FileNotFoundError(f'no <subject>/<label>/*.bin frames under {manual_dir}')
   return frames
@@ -90,7 +96,7 @@ def find_frames(manual_dir: str) -> list[Frame]:
 def read_focal(manual_dir: str) -> float:
   path = os.path.join(manual_dir, 'camera.json')
   if not os.path.exists(path):
-    return KINECT_V2_COLOR_FOCAL_PX
+    return camera.KINECT_V2_FOCAL_PX  # The recordings' Kinect V2 colour camera.
   with open(path) as f:
     try:
       return float(json.load(f)['focal_px'])
@@ -130,8 +136,8 @@ def extract_hands(rgb: np.ndarray, depth_mm: np.ndarray, pose: np.ndarray, focal
     if not np.isfinite(d_mm) or d_mm <= 0:
       skipped.append(f'{side}: no valid depth at the wrist')
       continue
-    center, side_px, angle = (np.asarray(v) for v in hands.forearm_box(
-        elbow[:2], wrist[:2], d_mm / 1000.0, focal_px))
+    center, side_px, angle = (
+        np.asarray(v) for v in hands.forearm_box(elbow[:2], wrist[:2], d_mm / 1000.0, focal_px))
     if side_px < 4:
       skipped.append(f'{side}: hand box too small ({float(side_px):.1f} px)')
       continue
@@ -139,8 +145,8 @@ def extract_hands(rgb: np.ndarray, depth_mm: np.ndarray, pose: np.ndarray, focal
     depth = hands.crop_rotated(depth_mm, center, float(side_px), float(angle), crop_size,
                                interpolation='nearest', border_value=0.0)
     depth = np.where(opensign_io.valid_depth_mask(depth), depth / 1000.0, 0.0).astype(np.float32)
-    out.append({'image': image, 'depth': depth, 'wrist_depth': np.float32(d_mm / 1000.0),
-                'side': side})
+    out.append(
+        {'image': image, 'depth': depth, 'wrist_depth': np.float32(d_mm / 1000.0), 'side': side})
   return out, skipped
 
 
@@ -205,8 +211,9 @@ class OpenSign(tfds.core.GeneratorBasedBuilder):
     elif cfg.split_by == 'frame':
       order = np.random.default_rng(cfg.split_seed).permutation(len(frames))
       n_tr, n_va = round(len(frames) * 0.6), round(len(frames) * 0.2)
-      idx = {'train': order[:n_tr], 'validation': order[n_tr:n_tr + n_va],
-             'test': order[n_tr + n_va:]}
+      idx = {
+          'train': order[:n_tr], 'validation': order[n_tr:n_tr + n_va], 'test': order[n_tr + n_va:]
+      }
       splits = {k: [frames[i] for i in sorted(v)] for k, v in idx.items()}
       log.warning('OpenSign split_by=frame: the same subjects appear in train and test '
                   '(the thesis protocol); accuracy is not subject-independent.')
@@ -236,11 +243,18 @@ class OpenSign(tfds.core.GeneratorBasedBuilder):
         key = f'{os.path.relpath(frame.bin_path, root)}:{h["side"]}'
         # Pre-encoded PNG: TFDS encodes arrays with TensorFlow, which we avoid.
         png = cv2.imencode('.png', np.ascontiguousarray(h['image'][..., ::-1]))[1].tobytes()
-        yield key, {'image': png,
-                    'depth': h['depth'], 'wrist_depth': h['wrist_depth'],
-                    'label': frame.label, 'subject': frame.subject, 'side': h['side'],
-                    'source': os.path.relpath(frame.bin_path, os.path.dirname(
-                        os.path.dirname(os.path.dirname(frame.bin_path))))}
+        yield key, {
+            'image':
+                png, 'depth':
+                    h['depth'], 'wrist_depth':
+                        h['wrist_depth'], 'label':
+                            frame.label, 'subject':
+                                frame.subject, 'side':
+                                    h['side'],
+            'source':
+                os.path.relpath(frame.bin_path,
+                                os.path.dirname(os.path.dirname(os.path.dirname(frame.bin_path))))
+        }
     self._write_bad_report()
 
   def _record_bad(self, split: str, reason: str) -> None:
@@ -252,7 +266,8 @@ class OpenSign(tfds.core.GeneratorBasedBuilder):
     # Saved in the prepared data set's metadata.json; see `bad_sample_report`.
     self.info.metadata['bad_samples'] = {
         'skipped': dict(self._bad), 'total': int(sum(self._bad.values())),
-        'reasons': self._bad_examples[:1000]}
+        'reasons': self._bad_examples[:1000]
+    }
 
 
 def bad_sample_report(builder: OpenSign) -> dict:
@@ -304,23 +319,19 @@ def source_fingerprint(manual_dir: str, builder_config: OpenSignConfig) -> dict:
     ``*_keypoints.json`` (the files `find_frames` and `read_focal` read).
   """
   paths = ['camera.json'] if os.path.isfile(os.path.join(manual_dir, 'camera.json')) else []
-  for subject in sorted(os.listdir(manual_dir)):
-    sdir = os.path.join(manual_dir, subject)
-    if not os.path.isdir(sdir):
-      continue
-    for label in sorted(os.listdir(sdir)):
-      ldir = os.path.join(sdir, label)
-      if not os.path.isdir(ldir):
-        continue
-      paths += [os.path.join(subject, label, name) for name in sorted(os.listdir(ldir))
-                if name.endswith(('.bin', '_keypoints.json'))]
+  paths += [
+      os.path.join(subject, label, name)
+      for subject, label, name in frame_files(manual_dir, ('.bin', '_keypoints.json'))
+  ]
   files = {}
   for path in paths:
     stat = os.stat(os.path.join(manual_dir, path))
     files[path.replace(os.sep, '/')] = [int(stat.st_size), int(stat.st_mtime_ns)]
-  config = {'name': builder_config.name, 'crop_size': builder_config.crop_size,
-            'split_by': builder_config.split_by, 'split_seed': builder_config.split_seed,
-            'version': str(OpenSign.VERSION)}
+  config = {
+      'name': builder_config.name, 'crop_size': builder_config.crop_size,
+      'split_by': builder_config.split_by, 'split_seed': builder_config.split_seed,
+      'version': str(OpenSign.VERSION)
+  }
   return {'config': config, 'files': files}
 
 
@@ -336,9 +347,12 @@ def describe_change(prepared: Mapping | None, current: Mapping) -> str | None:
   changed = sorted(k for k in set(old) & set(new) if list(old[k]) != list(new[k]))
   if not (added or removed or changed):
     return None
-  parts = [f'{len(names)} files {what} (e.g. {names[0]})'
-           for names, what in ((added, 'added'), (removed, 'removed'), (changed, 'changed'))
-           if names]
+  parts = [
+      f'{len(names)} files {what} (e.g. {names[0]})' for names, what in ((added, 'added'),
+                                                                         (removed, 'removed'),
+                                                                         (changed, 'changed'))
+      if names
+  ]
   return ', '.join(parts)
 
 
@@ -373,10 +387,10 @@ def prepare(builder_kwargs: Mapping[str, Any], manual_dir: str, on_change: str =
       raise ValueError(f'{builder.data_dir}: was prepared from other source files than '
                        f'{what}={manual_dir} holds now ({change}); delete it to prepare again')
     if change:
-      log.warning('OpenSign: the source files under %s changed since %s was prepared (%s): '
-                  'rebuilding it', manual_dir, builder.data_dir, change)
+      log.warning(
+          'OpenSign: the source files under %s changed since %s was prepared (%s): '
+          'rebuilding it', manual_dir, builder.data_dir, change)
       shutil.rmtree(os.fspath(builder.data_dir))
       builder = OpenSign(**builder_kwargs)
-  builder.download_and_prepare(
-      download_config=tfds.download.DownloadConfig(manual_dir=manual_dir))
+  builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=manual_dir))
   return builder

@@ -39,6 +39,8 @@ import os
 
 import numpy as np
 
+from gesture_jax import files
+
 # SPEC 2.1 / ch. 3.3: the OpenSign labels (9 ASL letters / numbers + None), in label order.
 CLASSES = ('A', 'F', 'D', 'L', '7', '5', '2', 'W', 'Y', 'None')
 DEPTH_UNIT = 'mm'
@@ -83,29 +85,25 @@ def read_bin_raw(path) -> tuple[np.ndarray, np.ndarray]:
   with open(path, 'rb') as f:
     header = np.fromfile(f, dtype=_HEADER_DTYPE, count=2)
     if header.size != 2:
-      raise BinFormatError(
-          f'{path}: truncated .bin: {actual} bytes, too short for the '
-          f'{HEADER_BYTES}-byte {{rows, cols}} header')
+      raise BinFormatError(f'{path}: truncated .bin: {actual} bytes, too short for the '
+                           f'{HEADER_BYTES}-byte {{rows, cols}} header')
     rows, cols = int(header[0]), int(header[1])
     if not (3 <= rows <= _MAX_SIDE and 1 <= cols <= _MAX_SIDE):
-      raise BinFormatError(
-          f'{path}: bad .bin header {{rows={rows}, cols={cols}}}: expected '
-          f'3 <= rows <= {_MAX_SIDE} and 1 <= cols <= {_MAX_SIDE} '
-          f'(real OpenSign frames: rows={KINECT_ROWS}, cols={KINECT_COLS})')
+      raise BinFormatError(f'{path}: bad .bin header {{rows={rows}, cols={cols}}}: expected '
+                           f'3 <= rows <= {_MAX_SIDE} and 1 <= cols <= {_MAX_SIDE} '
+                           f'(real OpenSign frames: rows={KINECT_ROWS}, cols={KINECT_COLS})')
     expected = expected_size(rows, cols)
     if actual != expected:
       kind = 'truncated' if actual < expected else 'oversized'
-      raise BinFormatError(
-          f'{path}: {kind} .bin: header {{rows={rows}, cols={cols}}} needs '
-          f'{expected} bytes, file has {actual} bytes')
+      raise BinFormatError(f'{path}: {kind} .bin: header {{rows={rows}, cols={cols}}} needs '
+                           f'{expected} bytes, file has {actual} bytes')
     bgra = np.fromfile(f, dtype=np.uint8, count=(rows - 2) * cols * 4)
     depth = np.fromfile(f, dtype=_DEPTH_DTYPE, count=rows * cols)
   if bgra.size != (rows - 2) * cols * 4 or depth.size != rows * cols:
     # The file shrank between the size check and the read.
     raise BinFormatError(f'{path}: truncated .bin while reading '
                          f'(expected {expected} bytes)')
-  return (bgra.reshape(rows - 2, cols, 4),
-          depth.astype(np.float32, copy=False).reshape(rows, cols))
+  return (bgra.reshape(rows - 2, cols, 4), depth.astype(np.float32, copy=False).reshape(rows, cols))
 
 
 def read_bin(path, *, flip: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -169,19 +167,10 @@ def write_bin(path, rgb: np.ndarray, depth: np.ndarray) -> None:
   big[0] = np.inf
   big[-1] = np.inf
   big[1:-1] = depth[:, ::-1]
-  # A per-process temporary name in the same folder (so that the rename is
-  # atomic); open() honours the umask, unlike tempfile.mkstemp.
-  tmp = f'{path}.tmp{os.getpid()}'
-  try:
-    with open(tmp, 'wb') as f:
-      f.write(np.array([rows, width], _HEADER_DTYPE).tobytes())
-      f.write(bgra.tobytes())
-      f.write(big.tobytes())
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.unlink(tmp)
-    raise
+  with files.atomic_write(path, 'wb') as f:
+    f.write(np.array([rows, width], _HEADER_DTYPE).tobytes())
+    f.write(bgra.tobytes())
+    f.write(big.tobytes())
 
 
 def valid_depth_mask(depth: np.ndarray) -> np.ndarray:

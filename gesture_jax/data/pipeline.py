@@ -72,14 +72,14 @@ def epoch_order(num_examples: int, seed: int, epoch: int, shuffle: bool = True) 
 
 def num_batches(num_examples: int, batch_size: int, drop_remainder: bool = True) -> int:
   """Batches per epoch (the last partial one dropped, or counted)."""
-  if (isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer))
-      or batch_size < 1):
+  if (isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or
+      batch_size < 1):
     raise ValueError(f'batch_size must be an integer >= 1, got {batch_size!r}')
   return num_examples // batch_size if drop_remainder else -(-num_examples // batch_size)
 
 
-def iterate_batches(source, batch_size: int, *, seed: int = 0, epoch: int = 0,
-                    start_batch: int = 0, shuffle: bool = True, drop_remainder: bool = True,
+def iterate_batches(source, batch_size: int, *, seed: int = 0, epoch: int = 0, start_batch: int = 0,
+                    shuffle: bool = True, drop_remainder: bool = True,
                     prefetch: int = 2) -> Iterator[dict[str, np.ndarray]]:
   """Yields the batches of one epoch from `start_batch` on, prefetched in a thread.
 

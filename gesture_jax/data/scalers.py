@@ -49,8 +49,9 @@ class Standardizer:
     if not np.all(np.isfinite(x)):
       raise ValueError('Standardizer.fit: features contain NaN/inf')
     std = x.std(axis=0)
-    return cls(x.mean(axis=0).astype(np.float32),
-               np.where(std < MIN_STD, 1.0, std).astype(np.float32))
+    return cls(
+        x.mean(axis=0).astype(np.float32),
+        np.where(std < MIN_STD, 1.0, std).astype(np.float32))
 
   def transform(self, x):
     return (x - self.mean) / self.std

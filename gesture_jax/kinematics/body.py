@@ -46,15 +46,24 @@ from gesture_jax.pose import skeleton
 
 # The 19 entries of the pose vector m, in this order (SPEC 6, Table 5.1).
 ANGLE_NAMES = (
-    'Trunk X', 'Trunk Y', 'Trunk Z',
-    'Neck X', 'Neck Y',
-    'LShoulder X', 'LShoulder Y', 'LShoulder Z',
+    'Trunk X',
+    'Trunk Y',
+    'Trunk Z',
+    'Neck X',
+    'Neck Y',
+    'LShoulder X',
+    'LShoulder Y',
+    'LShoulder Z',
     'LElbow X',
-    'RShoulder X', 'RShoulder Y', 'RShoulder Z',
+    'RShoulder X',
+    'RShoulder Y',
+    'RShoulder Z',
     'RElbow X',
-    'LHip X', 'LHip Y',
+    'LHip X',
+    'LHip Y',
     'LKnee Y',
-    'RHip X', 'RHip Y',
+    'RHip X',
+    'RHip Y',
     'RKnee Y',
 )
 NUM_ANGLES = len(ANGLE_NAMES)
@@ -74,27 +83,29 @@ RKNEE_Y = 18
 # literally (row order of ANGLE_NAMES). Note the asymmetric hip flexion
 # (LHip Y up to 2.7925 = 160 deg, RHip Y up to 1.5708 = 90 deg): that is what
 # the table says, and it is kept.
-JOINT_LIMITS = np.array([
-    [-0.3491, 0.3491],   # Trunk X
-    [-0.1745, 0.3491],   # Trunk Y
-    [-1.5708, 1.5708],   # Trunk Z
-    [-1.0472, 1.0472],   # Neck X
-    [-0.1745, 0.7854],   # Neck Y
-    [-2.3562, 2.3562],   # LShoulder X
-    [0.0, 2.3562],       # LShoulder Y
-    [-2.3562, 0.7854],   # LShoulder Z
-    [0.0, 1.5708],       # LElbow X
-    [-2.3562, 2.3562],   # RShoulder X
-    [0.0, 2.3562],       # RShoulder Y
-    [-0.7854, 2.3562],   # RShoulder Z
-    [0.0, 1.5708],       # RElbow X
-    [-1.0472, 1.0472],   # LHip X
-    [0.0, 2.7925],       # LHip Y
-    [0.0, 2.3562],       # LKnee Y
-    [-1.0472, 1.0472],   # RHip X
-    [0.0, 1.5708],       # RHip Y
-    [0.0, 2.3562],       # RKnee Y
-], np.float64)
+JOINT_LIMITS = np.array(
+    [
+        [-0.3491, 0.3491],  # Trunk X
+        [-0.1745, 0.3491],  # Trunk Y
+        [-1.5708, 1.5708],  # Trunk Z
+        [-1.0472, 1.0472],  # Neck X
+        [-0.1745, 0.7854],  # Neck Y
+        [-2.3562, 2.3562],  # LShoulder X
+        [0.0, 2.3562],  # LShoulder Y
+        [-2.3562, 0.7854],  # LShoulder Z
+        [0.0, 1.5708],  # LElbow X
+        [-2.3562, 2.3562],  # RShoulder X
+        [0.0, 2.3562],  # RShoulder Y
+        [-0.7854, 2.3562],  # RShoulder Z
+        [0.0, 1.5708],  # RElbow X
+        [-1.0472, 1.0472],  # LHip X
+        [0.0, 2.7925],  # LHip Y
+        [0.0, 2.3562],  # LKnee Y
+        [-1.0472, 1.0472],  # RHip X
+        [0.0, 1.5708],  # RHip Y
+        [0.0, 2.3562],  # RKnee Y
+    ],
+    np.float64)
 JOINT_LIMITS.setflags(write=False)
 
 
@@ -117,17 +128,14 @@ JOINT_LIMITS_F32.setflags(write=False)
 # Angle groups per joint, for the fitting modes.
 TRUNK_ANGLES = (TRUNK_X, TRUNK_Y, TRUNK_Z)
 NECK_ANGLES = (NECK_X, NECK_Y)
-ARM_ANGLES = (LSHOULDER_X, LSHOULDER_Y, LSHOULDER_Z, LELBOW_X,
-              RSHOULDER_X, RSHOULDER_Y, RSHOULDER_Z, RELBOW_X)
+ARM_ANGLES = (LSHOULDER_X, LSHOULDER_Y, LSHOULDER_Z, LELBOW_X, RSHOULDER_X, RSHOULDER_Y,
+              RSHOULDER_Z, RELBOW_X)
 LEG_ANGLES = (LHIP_X, LHIP_Y, LKNEE_Y, RHIP_X, RHIP_Y, RKNEE_Y)
 
 # --------------------------------------------------------------- keypoints --
 
-# The 14 model keypoints (ch. 5.2), in BODY_25 order without MidHip.
-KEYPOINT_NAMES = (
-    'Nose', 'Neck', 'RShoulder', 'RElbow', 'RWrist', 'LShoulder', 'LElbow',
-    'LWrist', 'RHip', 'RKnee', 'RAnkle', 'LHip', 'LKnee', 'LAnkle',
-)
+# The 14 model keypoints (ch. 5.2): BODY_25's first 15 without MidHip, in that order.
+KEYPOINT_NAMES = tuple(n for n in skeleton.BODY_25[:15] if n != 'MidHip')
 NUM_KEYPOINTS = len(KEYPOINT_NAMES)
 
 
@@ -156,10 +164,18 @@ BODY25_INDEX = tuple(skeleton.BODY_25.index(name) for name in KEYPOINT_NAMES)
 # Bones drawn between keypoints (plots): (parent, child) model indices.
 _K = Keypoint
 SKELETON_EDGES = (
-    (_K.NECK, _K.NOSE), (_K.NECK, _K.RSHOULDER), (_K.RSHOULDER, _K.RELBOW),
-    (_K.RELBOW, _K.RWRIST), (_K.NECK, _K.LSHOULDER), (_K.LSHOULDER, _K.LELBOW),
-    (_K.LELBOW, _K.LWRIST), (_K.RHIP, _K.LHIP), (_K.RHIP, _K.RKNEE), (_K.RKNEE, _K.RANKLE),
-    (_K.LHIP, _K.LKNEE), (_K.LKNEE, _K.LANKLE),
+    (_K.NECK, _K.NOSE),
+    (_K.NECK, _K.RSHOULDER),
+    (_K.RSHOULDER, _K.RELBOW),
+    (_K.RELBOW, _K.RWRIST),
+    (_K.NECK, _K.LSHOULDER),
+    (_K.LSHOULDER, _K.LELBOW),
+    (_K.LELBOW, _K.LWRIST),
+    (_K.RHIP, _K.LHIP),
+    (_K.RHIP, _K.RKNEE),
+    (_K.RKNEE, _K.RANKLE),
+    (_K.LHIP, _K.LKNEE),
+    (_K.LKNEE, _K.LANKLE),
 )
 
 # ---------------------------------------------------------------- bones --
@@ -198,13 +214,13 @@ class Bones(NamedTuple):
 # eyes 0.936 H; shoulder width 0.259 H, hip width 0.191 H, upper arm 0.186 H,
 # forearm 0.146 H.
 HEIGHT_FRACTIONS = Bones(
-    trunk=0.818 - 0.530,               # shoulder height - hip height = 0.288
+    trunk=0.818 - 0.530,  # shoulder height - hip height = 0.288
     shoulder_half_width=0.259 / 2,
     upper_arm=0.186,
     forearm=0.146,
     hip_half_width=0.191 / 2,
-    thigh=0.530 - 0.285,               # 0.245
-    shank=0.285 - 0.039,               # 0.246
+    thigh=0.530 - 0.285,  # 0.245
+    shank=0.285 - 0.039,  # 0.246
     # Winter has no nose landmark: the nose tip is taken midway between chin
     # (0.870 H) and eyes (0.936 H), i.e. 0.903 H - 0.818 H above the neck, and
     # 0.05 H (about 9 cm at 1.75 m) in front of it: our estimate, not Winter's.
@@ -243,8 +259,8 @@ def bone_lengths(height_m: float = DEFAULT_HEIGHT_M, scale=None) -> Bones:
   for name, factor in factors.items():
     if not np.isfinite(factor) or factor <= 0:
       raise ValueError(f'scale for {name} must be a positive number, got {factor}')
-  return Bones(*(float(height_m * f * factors[name])
-                 for name, f in zip(Bones._fields, HEIGHT_FRACTIONS)))
+  return Bones(
+      *(float(height_m * f * factors[name]) for name, f in zip(Bones._fields, HEIGHT_FRACTIONS)))
 
 
 DEFAULT_BONES = bone_lengths()

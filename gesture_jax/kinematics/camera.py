@@ -31,9 +31,7 @@ KINECT_V2_IMAGE_SIZE = (1920, 1080)
 
 # Rows are the camera axes in body coordinates: image right = subject's left
 # (+y), image down = -z, optical axis = -x (towards the subject).
-R_FACING_SUBJECT = np.array([[0.0, 1.0, 0.0],
-                             [0.0, 0.0, -1.0],
-                             [-1.0, 0.0, 0.0]], np.float32)
+R_FACING_SUBJECT = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]], np.float32)
 R_FACING_SUBJECT.setflags(write=False)
 
 # The smallest depth a point may have before projection divides by it.
@@ -102,13 +100,17 @@ def _apply(M, v, axis=-1):
   multiply-adds per row: a sum over a broadcast axis becomes a reduction
   that XLA:CPU runs several times slower for these tiny shapes."""
   if axis == -1:
-    m = M[..., None, :, :]                                  # [..., 1, 3, 3]
-    rows = [m[..., i, 0] * v[..., 0] + m[..., i, 1] * v[..., 1] + m[..., i, 2] * v[..., 2]
-            for i in range(3)]
+    m = M[..., None, :, :]  # [..., 1, 3, 3]
+    rows = [
+        m[..., i, 0] * v[..., 0] + m[..., i, 1] * v[..., 1] + m[..., i, 2] * v[..., 2]
+        for i in range(3)
+    ]
     return jnp.stack(rows, axis=-1)
-  m = M[..., None, :, :, None]                              # [..., 1, 3, 3, 1]
-  rows = [m[..., i, 0, :] * v[..., 0, :] + m[..., i, 1, :] * v[..., 1, :]
-          + m[..., i, 2, :] * v[..., 2, :] for i in range(3)]
+  m = M[..., None, :, :, None]  # [..., 1, 3, 3, 1]
+  rows = [
+      m[..., i, 0, :] * v[..., 0, :] + m[..., i, 1, :] * v[..., 1, :] +
+      m[..., i, 2, :] * v[..., 2, :] for i in range(3)
+  ]
   return jnp.stack(rows, axis=-2)
 
 
@@ -139,10 +141,9 @@ def depth(points, R, t):
   return jnp.einsum('...j,...nj->...n', R[..., 2, :], points) + t[..., None, 2]
 
 
-def default_camera(bones: body.Bones = body.DEFAULT_BONES, *,
-                   focal: float = KINECT_V2_FOCAL_PX,
-                   image_size: tuple[int, int] = KINECT_V2_IMAGE_SIZE,
-                   margin: float = 1.05) -> Camera:
+def default_camera(bones: body.Bones = body.DEFAULT_BONES, *, focal: float = KINECT_V2_FOCAL_PX,
+                   image_size: tuple[int,
+                                     int] = KINECT_V2_IMAGE_SIZE, margin: float = 1.05) -> Camera:
   """The virtual camera of ch. 5.3.
 
   It faces the model at neck level (the camera centre is at height
@@ -180,8 +181,7 @@ def default_camera(bones: body.Bones = body.DEFAULT_BONES, *,
   return Camera(jnp.asarray(K), jnp.asarray(R), jnp.asarray(t))
 
 
-def at_observed_distance(cam: Camera, trunk_px, bones: body.Bones = body.DEFAULT_BONES
-                         ) -> Camera:
+def at_observed_distance(cam: Camera, trunk_px, bones: body.Bones = body.DEFAULT_BONES) -> Camera:
   """The virtual camera moved to where the model looks as large as the subject.
 
   Same intrinsics and orientation, at neck level, at the distance
@@ -207,8 +207,7 @@ def at_observed_distance(cam: Camera, trunk_px, bones: body.Bones = body.DEFAULT
   return Camera(K, R, t)
 
 
-def kinect_v2_camera(distance_m: float = 3.5, height_m: float | None = None,
-                     lateral_m: float = 0.0,
+def kinect_v2_camera(distance_m: float = 3.5, height_m: float | None = None, lateral_m: float = 0.0,
                      bones: body.Bones = body.DEFAULT_BONES) -> Camera:
   """A realistic 1080p camera (Kinect V2 colour intrinsics) facing the subject.
 

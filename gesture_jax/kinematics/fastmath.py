@@ -38,12 +38,13 @@ def atan2(y, x):
   """
   ax, ay = jnp.abs(x), jnp.abs(y)
   hi, lo = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
-  a = lo / jnp.where(hi > 0, hi, 1.0)                       # [0, 1]
+  a = lo / jnp.where(hi > 0, hi, 1.0)  # [0, 1]
   big = a > _TAN_PI_8
   z = jnp.where(big, (a - 1.0) / (a + 1.0), a)
   z2 = z * z
-  r = ((((8.05374449538e-2 * z2 - 1.38776856032e-1) * z2 + 1.99777106478e-1) * z2
-        - 3.33329491539e-1) * z2 * z + z)
+  r = (((
+      (8.05374449538e-2 * z2 - 1.38776856032e-1) * z2 + 1.99777106478e-1) * z2 - 3.33329491539e-1) *
+       z2 * z + z)
   r = jnp.where(big, r + 0.25 * jnp.pi, r)
   r = jnp.where(ay > ax, 0.5 * jnp.pi - r, r)
   r = jnp.where(x < 0, jnp.pi - r, r)
@@ -60,9 +61,10 @@ def rotation(axis: int, a):
   """[..., 3, 3] rotations by angles a [...] (radians, right-handed) about axis 0, 1 or 2."""
   c, s = jnp.cos(a), jnp.sin(a)
   o, z = jnp.ones_like(a), jnp.zeros_like(a)
-  rows = {0: ((o, z, z), (z, c, -s), (z, s, c)),
-          1: ((c, z, s), (z, o, z), (-s, z, c)),
-          2: ((c, -s, z), (s, c, z), (z, z, o))}[axis]
+  rows = {
+      0: ((o, z, z), (z, c, -s), (z, s, c)), 1: ((c, z, s), (z, o, z), (-s, z, c)),
+      2: ((c, -s, z), (s, c, z), (z, z, o))
+  }[axis]
   return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
@@ -112,8 +114,10 @@ def solve_2x2(a, b):
   """
   det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
   det = jnp.where(jnp.abs(det) > 1e-12, det, 1e-12)
-  return jnp.stack([a[..., 1, 1] * b[..., 0] - a[..., 0, 1] * b[..., 1],
-                    a[..., 0, 0] * b[..., 1] - a[..., 1, 0] * b[..., 0]], axis=-1) / det[..., None]
+  return jnp.stack([
+      a[..., 1, 1] * b[..., 0] - a[..., 0, 1] * b[..., 1],
+      a[..., 0, 0] * b[..., 1] - a[..., 1, 0] * b[..., 0]
+  ], axis=-1) / det[..., None]
 
 
 def unit(v):
@@ -128,8 +132,7 @@ def take(x, indices, axis: int = 0):
   (and, measured, than slicing runs of consecutive indices at once).
   """
   axis = axis % x.ndim
-  return jnp.stack([jax.lax.index_in_dim(x, i, axis, keepdims=False) for i in indices],
-                   axis=axis)
+  return jnp.stack([jax.lax.index_in_dim(x, i, axis, keepdims=False) for i in indices], axis=axis)
 
 
 def smallest_two(values):
@@ -150,7 +153,7 @@ def rank_order(values):
   k-th smallest (no sort: see `smallest_two`)."""
   n = values.shape[-1]
   i = jnp.arange(n)
-  before = (values[None, :] < values[:, None]) | ((values[None, :] == values[:, None])
-                                                  & (i[None, :] < i[:, None]))
-  rank = jnp.sum(before, axis=-1)                           # rank of each value
+  before = (values[None, :] < values[:, None]) | ((values[None, :] == values[:, None]) &
+                                                  (i[None, :] < i[:, None]))
+  rank = jnp.sum(before, axis=-1)  # rank of each value
   return jnp.argmax(rank[None, :] == i[:, None], axis=-1)

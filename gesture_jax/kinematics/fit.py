@@ -36,6 +36,10 @@ The host-side wrappers (`fit_pose_3d`, `evaluate_pose`, `fit_sequence`) pad
 each batch to a bucket size (`gesture_jax.batching`) and run it through
 `PROGRAMS`, a bounded cache of compiled programs; `fit_batch` is the pure
 jitted core, for use inside other JAX code.
+
+Why one module: `fit_pose_3d`, `evaluate_pose` and `fit_sequence` share the
+argument checks, the packed result layout and the program cache; apart,
+those private pieces would have to become public API.
 """
 
 from __future__ import annotations
@@ -63,15 +67,42 @@ from gesture_jax.kinematics.starts import (MAX_STARTS, NUM_ALTERNATIVES, START_P
 
 __all__ = [
     # Defined here.
-    'OK', 'NOT_FITTABLE', 'NOT_CONVERGED', 'STATUS_NAMES', 'SOLVERS', 'DEFAULT_MAX_ITERATIONS',
-    'DISTANCES', 'REFIT_ROUNDS', 'MAX_RESTART_ROUNDS', 'SEQUENCE_KEEP_WARM_START', 'PROGRAMS',
-    'PoseFit', 'fit_pose_3d', 'fit_sequence', 'evaluate_pose', 'fit_batch', 'finish',
-    'bones_and_camera', 'compiler_options',
+    'OK',
+    'NOT_FITTABLE',
+    'NOT_CONVERGED',
+    'STATUS_NAMES',
+    'SOLVERS',
+    'DEFAULT_MAX_ITERATIONS',
+    'DISTANCES',
+    'REFIT_ROUNDS',
+    'MAX_RESTART_ROUNDS',
+    'SEQUENCE_KEEP_WARM_START',
+    'PROGRAMS',
+    'PoseFit',
+    'fit_pose_3d',
+    'fit_sequence',
+    'evaluate_pose',
+    'fit_batch',
+    'finish',
+    'bones_and_camera',
+    'compiler_options',
     # The building blocks' public names, importable from here too.
-    'MODES', 'NEUTRAL_ANGLES', 'Mode', 'clip_to_limits', 'from_unbounded', 'to_unbounded',
-    'LM_FTOL', 'LM_INITIAL_DAMPING', 'LM_WARM_DAMPING',
-    'MAX_STARTS', 'NUM_ALTERNATIVES', 'START_POSES', 'initial_guesses', 'limb_alternatives',
-    'mirrored_trunk', 'sagittal_flips',
+    'MODES',
+    'NEUTRAL_ANGLES',
+    'Mode',
+    'clip_to_limits',
+    'from_unbounded',
+    'to_unbounded',
+    'LM_FTOL',
+    'LM_INITIAL_DAMPING',
+    'LM_WARM_DAMPING',
+    'MAX_STARTS',
+    'NUM_ALTERNATIVES',
+    'START_POSES',
+    'initial_guesses',
+    'limb_alternatives',
+    'mirrored_trunk',
+    'sagittal_flips',
 ]
 
 OK, NOT_FITTABLE, NOT_CONVERGED = 0, 1, 2
@@ -137,18 +168,17 @@ def finish(angles, cost, iterations, converged, obs, cam, bones, mode):
   projected = normalize_lib.denormalize(p, obs, hip, trunk)
   kp = jnp.asarray(MODES[mode].keypoints)
   seen = (obs.weight[..., kp] > 0).astype(p.dtype)
-  err = jnp.sum((projected[..., kp, :] - obs.xy[..., kp, :]) ** 2, axis=-1)
+  err = jnp.sum((projected[..., kp, :] - obs.xy[..., kp, :])**2, axis=-1)
   count = jnp.sum(seen, axis=-1)
   rmse = jnp.sqrt(jnp.sum(err * seen, axis=-1) / jnp.maximum(2.0 * count, 1.0))
-  status = jnp.where(~obs.fittable, NOT_FITTABLE,
-                     jnp.where(converged, OK, NOT_CONVERGED)).astype(jnp.int32)
+  status = jnp.where(~obs.fittable, NOT_FITTABLE, jnp.where(converged, OK,
+                                                            NOT_CONVERGED)).astype(jnp.int32)
   fittable = obs.fittable
-  return PoseFit(
-      angles=angles, joints3d=joints, projected=projected,
-      loss=jnp.where(fittable, cost, 0.0),
-      iterations=jnp.where(fittable, iterations, 0).astype(jnp.int32),
-      status=status, reprojection_rmse=jnp.where(fittable, rmse, 0.0),
-      normalized=normalized, model2d=p)
+  return PoseFit(angles=angles, joints3d=joints, projected=projected,
+                 loss=jnp.where(fittable, cost, 0.0), iterations=jnp.where(fittable, iterations,
+                                                                           0).astype(jnp.int32),
+                 status=status, reprojection_rmse=jnp.where(fittable, rmse,
+                                                            0.0), normalized=normalized, model2d=p)
 
 
 # ---------------------------------------------------------- jitted cores --
@@ -202,7 +232,7 @@ def _fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solv
       # `guess` is traced (one compiled program with and without `init`).
       first = jnp.where(guess, guesses[0], m0)
       pool = jnp.where(guess, jnp.concatenate([guesses[1:], fixed], axis=0),
-                       jnp.concatenate([guesses, fixed[:-1]], axis=0))    # [MAX_STARTS, 19]
+                       jnp.concatenate([guesses, fixed[:-1]], axis=0))  # [MAX_STARTS, 19]
       tries = jnp.concatenate([first[None], pool[:num_starts - 1]], axis=0)
     angles, cost, its, conv = objective.solve(o, m0, tries, m0, None, c, bones, mode=mode,
                                               solver=solver, max_iterations=max_iterations)
@@ -221,7 +251,6 @@ REFIT_ROUNDS = (0, 1, 2)
 MAX_RESTART_ROUNDS = len(REFIT_ROUNDS) - 1
 _STATIC = ('mode', 'solver', 'num_starts', 'distance', 'refit')
 fit_batch = jax.jit(_fit_batch, static_argnames=_STATIC)
-
 
 # Per-frame shapes of the PoseFit fields; `iterations` and `status` are int32.
 _FIELD_SHAPES = dict(angles=(body.NUM_ANGLES,), joints3d=(body.NUM_KEYPOINTS, 3),
@@ -266,8 +295,8 @@ def compiler_options() -> dict:
   this jaxlib knows them, else none."""
   if jax.default_backend() == 'cpu':
     try:
-      jax.jit(lambda x: jnp.sum(x, -1), compiler_options=_CPU_OPTIONS).lower(
-          jnp.zeros((2, 2))).compile()
+      jax.jit(lambda x: jnp.sum(x, -1), compiler_options=_CPU_OPTIONS).lower(jnp.zeros(
+          (2, 2))).compile()
       return _CPU_OPTIONS
     except Exception:  # noqa: BLE001  (an unknown option: any XLA error type)
       pass
@@ -281,7 +310,6 @@ def compiler_options() -> dict:
 # would run out of them). A dropped program compiles again (~15 s) when it
 # is needed again. Set `PROGRAMS.max_programs` to change the bound.
 PROGRAMS = batching.CompiledCache(max_programs=24, compiler_options=compiler_options)
-
 
 # ------------------------------------------------------ argument checks --
 
@@ -333,7 +361,7 @@ def bones_and_camera(bones: body.Bones | None = None, camera: camera_lib.Camera 
   bones = body.DEFAULT_BONES if bones is None else bones
   try:
     bones_tree, cam = _defaults(bones)
-  except TypeError:          # unhashable (array-valued) bones
+  except TypeError:  # unhashable (array-valued) bones
     bones_tree, cam = _bones_tree(bones), camera_lib.default_camera(bones)
   return bones_tree, (cam if camera is None else camera)
 
@@ -341,10 +369,8 @@ def bones_and_camera(bones: body.Bones | None = None, camera: camera_lib.Camera 
 def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *,
                 camera: camera_lib.Camera | None = None, bones: body.Bones | None = None,
                 max_iterations: int | None = None, multi_start: int = 0,
-                restart_above_px: float | None = None,
-                restart_iterations: int | None = None,
-                restart_rounds: int = MAX_RESTART_ROUNDS,
-                distance: str = 'observed') -> PoseFit:
+                restart_above_px: float | None = None, restart_iterations: int | None = None,
+                restart_rounds: int = MAX_RESTART_ROUNDS, distance: str = 'observed') -> PoseFit:
   """Fits the body model to every frame independently (thesis ch. 5.5).
 
   Args:
@@ -402,29 +428,29 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
   n = int(np.prod(lead, dtype=np.int64))
   if n == 0:
     return _empty(lead)
-  if restart_above_px is not None and not float(restart_above_px) >= 0.0:   # NaN too
+  if restart_above_px is not None and not float(restart_above_px) >= 0.0:  # NaN too
     raise ValueError(f'restart_above_px must be >= 0 pixels, got {restart_above_px}')
   if restart_iterations is not None and restart_above_px is None:
     raise ValueError('restart_iterations needs restart_above_px (the frames to refit)')
   budget = _budget(max_iterations, solver)
-  restart_budget = (budget if restart_iterations is None
-                    else _budget(restart_iterations, solver, 'restart_iterations'))
-  if not (isinstance(restart_rounds, (int, np.integer))
-          and 1 <= restart_rounds <= MAX_RESTART_ROUNDS):
+  restart_budget = (budget if restart_iterations is None else _budget(restart_iterations, solver,
+                                                                      'restart_iterations'))
+  if not (isinstance(restart_rounds,
+                     (int, np.integer)) and 1 <= restart_rounds <= MAX_RESTART_ROUNDS):
     raise ValueError(f'restart_rounds must be an int in [1, {MAX_RESTART_ROUNDS}], '
                      f'got {restart_rounds!r}')
   rounds = int(restart_rounds)
   flat = keypoints.reshape((n, 25, 3))
   m0 = _init(init, lead).reshape((n, body.NUM_ANGLES))
-  run = functools.partial(_fit_padded, guess=init is None, cam=cam, bones=bones_tree,
-                          mode=mode, solver=solver, distance=distance)
+  run = functools.partial(_fit_padded, guess=init is None, cam=cam, bones=bones_tree, mode=mode,
+                          solver=solver, distance=distance)
   if restart_above_px is None:
     out = run(flat, m0, num_starts=1 + int(multi_start), budget=budget)
   else:
     out = run(flat, m0, num_starts=1, budget=budget)
     for refit in range(1, rounds + 1):
-      redo = np.nonzero((out.status != NOT_FITTABLE)
-                        & (out.reprojection_rmse > restart_above_px))[0]
+      redo = np.nonzero((out.status != NOT_FITTABLE) &
+                        (out.reprojection_rmse > restart_above_px))[0]
       if not redo.size:
         break
       again = run(flat[redo], out.angles[redo], num_starts=1 + int(multi_start), refit=refit,
@@ -435,16 +461,17 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
   return jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), out)
 
 
-def _fit_padded(keypoints, m0, *, num_starts, guess, cam, bones, budget, mode, solver,
-                distance, refit=0) -> PoseFit:
+def _fit_padded(keypoints, m0, *, num_starts, guess, cam, bones, budget, mode, solver, distance,
+                refit=0) -> PoseFit:
   """`fit_batch` on [n] frames padded to a bucket size; NumPy results [n]."""
   n = keypoints.shape[0]
   # Padded frames are empty (unfittable); their results are dropped.
   size = batching.bucket_size(n)
-  floats, ints = jax.device_get(PROGRAMS(
-      'fit', _fit_batch_packed, batching.pad_to(keypoints, size),
-      batching.pad_to(m0, size, NEUTRAL_ANGLES), np.asarray(guess), cam, bones, np.int32(budget),
-      mode=mode, solver=solver, num_starts=num_starts, distance=distance, refit=refit))
+  floats, ints = jax.device_get(
+      PROGRAMS('fit', _fit_batch_packed, batching.pad_to(keypoints, size),
+               batching.pad_to(m0, size, NEUTRAL_ANGLES), np.asarray(guess), cam, bones,
+               np.int32(budget), mode=mode, solver=solver, num_starts=num_starts, distance=distance,
+               refit=refit))
   return _unpack(np.array(floats[:n]), np.array(ints[:n]))
 
 
@@ -460,11 +487,11 @@ def _evaluate(keypoints, angles, cam, bones, *, mode, distance):
   obs = normalize_lib.observe(keypoints)
   cams = objective.frame_cameras(cam, obs, bones, distance)
   angles = clip_to_limits(angles)
-  cost = jax.vmap(lambda m, o, c: 0.5 * jnp.sum(
-      objective.residuals(m, o, c, bones, MODES[mode].keypoints) ** 2))(angles, obs, cams)
+  cost = jax.vmap(
+      lambda m, o, c: 0.5 * jnp.sum(objective.residuals(m, o, c, bones, MODES[mode].keypoints)**2))(
+          angles, obs, cams)
   n = angles.shape[0]
-  return finish(angles, cost, jnp.zeros(n, jnp.int32), jnp.ones(n, bool), obs, cams, bones,
-                mode)
+  return finish(angles, cost, jnp.zeros(n, jnp.int32), jnp.ones(n, bool), obs, cams, bones, mode)
 
 
 def evaluate_pose(keypoints, angles, mode: str = 'upper', *,
@@ -489,18 +516,20 @@ def evaluate_pose(keypoints, angles, mode: str = 'upper', *,
   m = np.broadcast_to(np.asarray(angles, np.float32), lead + (body.NUM_ANGLES,))
   if n == 0:
     return _empty(lead)
-  size = batching.bucket_size(n)         # padded with empty frames: fewer programs
-  out = jax.device_get(PROGRAMS('evaluate', _evaluate,
-                                batching.pad_to(keypoints.reshape((n, 25, 3)), size),
-                                batching.pad_to(m.reshape((n, body.NUM_ANGLES)), size), cam,
-                                bones_tree, mode=mode, distance=distance))
+  size = batching.bucket_size(n)  # padded with empty frames: fewer programs
+  out = jax.device_get(
+      PROGRAMS('evaluate', _evaluate, batching.pad_to(keypoints.reshape((n, 25, 3)), size),
+               batching.pad_to(m.reshape((n, body.NUM_ANGLES)), size), cam, bones_tree, mode=mode,
+               distance=distance))
   return jax.tree.map(lambda a: np.asarray(a)[:n].reshape(lead + a.shape[1:]), out)
 
 
 def _empty(lead) -> PoseFit:
-  return PoseFit(**{f: np.zeros(lead + _FIELD_SHAPES[f],
-                                np.int32 if f in _INT_FIELDS else np.float32)
-                    for f in PoseFit._fields})
+  return PoseFit(
+      **{
+          f: np.zeros(lead + _FIELD_SHAPES[f], np.int32 if f in _INT_FIELDS else np.float32)
+          for f in PoseFit._fields
+      })
 
 
 # ------------------------------------------------------------- sequences --
@@ -575,13 +604,13 @@ def fit_sequence(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', 
   if init is not None and np.shape(init) != (body.NUM_ANGLES,):
     raise ValueError(f'init must be [{body.NUM_ANGLES}] angles, got {np.shape(init)}')
   n = int(np.prod(lead, dtype=np.int64))
-  size = batching.bucket_size(t)   # padded with empty (unfittable) frames at the end
+  size = batching.bucket_size(t)  # padded with empty (unfittable) frames at the end
   flat = batching.pad_to(keypoints.reshape((n, t, 25, 3)), size, axis=1)
   dynamic = (m0, np.asarray(init is None), np.float32(smoothness), cam, bones_tree,
              np.int32(_budget(max_iterations, solver)))
-  outs = jax.device_get([PROGRAMS('track', _fit_track, flat[i], *dynamic, mode=mode,
-                                  solver=solver, multi_start=bool(multi_start),
-                                  distance=distance)
-                         for i in range(n)])
+  outs = jax.device_get([
+      PROGRAMS('track', _fit_track, flat[i], *dynamic, mode=mode, solver=solver,
+               multi_start=bool(multi_start), distance=distance) for i in range(n)
+  ])
   out = jax.tree.map(lambda *xs: np.stack(xs)[:, :t], *outs)
   return jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), out)

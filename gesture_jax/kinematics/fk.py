@@ -132,9 +132,8 @@ def _fk(angles, bones, with_jacobian: bool, columns=None):
     c, s = cs(k, sign)
     return (_times_rx, _times_ry, _times_rz)[local_axis](rot, c, s)
 
-  K, KP = body, body.Keypoint    # angle indices, model keypoint indices
-  upper = (KP.NOSE, KP.NECK, KP.RSHOULDER, KP.RELBOW, KP.RWRIST,
-           KP.LSHOULDER, KP.LELBOW, KP.LWRIST)
+  K, KP = body, body.Keypoint  # angle indices, model keypoint indices
+  upper = (KP.NOSE, KP.NECK, KP.RSHOULDER, KP.RELBOW, KP.RWRIST, KP.LSHOULDER, KP.LELBOW, KP.LWRIST)
   # Trunk: Rz(Z) turns everything about the hip centre, Rx(X) Ry(Y) bend the upper body.
   root = rotate(identity, K.TRUNK_Z, 2, 1.0, zero, tuple(range(K.NUM_KEYPOINTS)))
   spine = rotate(root, K.TRUNK_X, 0, 1.0, zero, upper)
@@ -148,11 +147,11 @@ def _fk(angles, bones, with_jacobian: bool, columns=None):
   def arm(side, shoulder_kp, elbow_kp, wrist_kp, ax, ay, az, ae):
     shoulder = neck + side * length(b.shoulder_half_width) * spine[1]
     moved = (elbow_kp, wrist_kp)
-    rot = rotate(spine, ax, 0, side, shoulder, moved)       # abduction
-    rot = rotate(rot, ay, 1, -1.0, shoulder, moved)         # flexion
-    rot = rotate(rot, az, 2, 1.0, shoulder, moved)          # axial rotation
+    rot = rotate(spine, ax, 0, side, shoulder, moved)  # abduction
+    rot = rotate(rot, ay, 1, -1.0, shoulder, moved)  # flexion
+    rot = rotate(rot, az, 2, 1.0, shoulder, moved)  # axial rotation
     elbow = shoulder - length(b.upper_arm) * rot[2]
-    rot = rotate(rot, ae, 0, side, elbow, (wrist_kp,))      # elbow
+    rot = rotate(rot, ae, 0, side, elbow, (wrist_kp,))  # elbow
     p[shoulder_kp], p[elbow_kp] = shoulder, elbow
     p[wrist_kp] = elbow - length(b.forearm) * rot[2]
 
@@ -163,10 +162,10 @@ def _fk(angles, bones, with_jacobian: bool, columns=None):
 
   def leg(side, hip_kp, knee_kp, ankle_kp, ax, ay, ak):
     hip = side * length(b.hip_half_width) * root[1]
-    rot = rotate(root, ax, 0, side, hip, (knee_kp, ankle_kp))    # abduction
-    rot = rotate(rot, ay, 1, -1.0, hip, (knee_kp, ankle_kp))     # flexion
+    rot = rotate(root, ax, 0, side, hip, (knee_kp, ankle_kp))  # abduction
+    rot = rotate(rot, ay, 1, -1.0, hip, (knee_kp, ankle_kp))  # flexion
     knee = hip - length(b.thigh) * rot[2]
-    rot = rotate(rot, ak, 1, 1.0, knee, (ankle_kp,))             # knee flexion
+    rot = rotate(rot, ak, 1, 1.0, knee, (ankle_kp,))  # knee flexion
     p[hip_kp], p[knee_kp] = hip, knee
     p[ankle_kp] = knee - length(b.shank) * rot[2]
 
@@ -179,13 +178,13 @@ def _fk(angles, bones, with_jacobian: bool, columns=None):
   # All requested columns at once (a few large ops compile far faster than
   # one small op per (keypoint, angle) pair).
   cols = tuple(range(K.NUM_ANGLES)) if columns is None else columns
-  axes = jnp.stack([joints_of[k][0] for k in cols], axis=-2)       # [..., C, 3]
-  pivots = jnp.stack([joints_of[k][1] for k in cols], axis=-2)     # [..., C, 3]
-  moves = jnp.asarray([[j in joints_of[k][2] for j in range(K.NUM_KEYPOINTS)]
-                       for k in cols], angles.dtype)                # [C, 14]
-  arm_ = joints[..., None, :, :] - pivots[..., :, None, :]          # [..., C, 14, 3]
+  axes = jnp.stack([joints_of[k][0] for k in cols], axis=-2)  # [..., C, 3]
+  pivots = jnp.stack([joints_of[k][1] for k in cols], axis=-2)  # [..., C, 3]
+  moves = jnp.asarray([[j in joints_of[k][2] for j in range(K.NUM_KEYPOINTS)] for k in cols],
+                      angles.dtype)  # [C, 14]
+  arm_ = joints[..., None, :, :] - pivots[..., :, None, :]  # [..., C, 14, 3]
   jac = jnp.cross(axes[..., :, None, :], arm_) * moves[..., None]
-  return joints, jnp.moveaxis(jac, -3, -1)                          # [..., 14, 3, C]
+  return joints, jnp.moveaxis(jac, -3, -1)  # [..., 14, 3, C]
 
 
 def forward_kinematics(angles, bones: body.Bones | None = None):

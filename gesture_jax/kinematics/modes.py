@@ -38,10 +38,10 @@ class Mode(NamedTuple):
 
 
 _K = body.Keypoint
-_UPPER_KEYPOINTS = (_K.NOSE, _K.NECK, _K.RSHOULDER, _K.RELBOW, _K.RWRIST,
-                    _K.LSHOULDER, _K.LELBOW, _K.LWRIST, _K.RHIP, _K.LHIP)
-_LOWER_KEYPOINTS = (_K.NECK, _K.RSHOULDER, _K.LSHOULDER, _K.RHIP, _K.RKNEE,
-                    _K.RANKLE, _K.LHIP, _K.LKNEE, _K.LANKLE)
+_UPPER_KEYPOINTS = (_K.NOSE, _K.NECK, _K.RSHOULDER, _K.RELBOW, _K.RWRIST, _K.LSHOULDER, _K.LELBOW,
+                    _K.LWRIST, _K.RHIP, _K.LHIP)
+_LOWER_KEYPOINTS = (_K.NECK, _K.RSHOULDER, _K.LSHOULDER, _K.RHIP, _K.RKNEE, _K.RANKLE, _K.LHIP,
+                    _K.LKNEE, _K.LANKLE)
 MODES = {
     'upper': Mode(_UPPER_KEYPOINTS, body.TRUNK_ANGLES + body.NECK_ANGLES + body.ARM_ANGLES),
     'lower': Mode(_LOWER_KEYPOINTS, body.TRUNK_ANGLES + body.LEG_ANGLES),
@@ -53,11 +53,9 @@ MODES = {
 # bent, so that no angle sits on a limit (where the sine transform's
 # gradient vanishes).
 NEUTRAL_ANGLES = np.zeros(body.NUM_ANGLES, np.float32)
-for _i, _v in ((body.LSHOULDER_X, 0.2), (body.RSHOULDER_X, 0.2),
-               (body.LSHOULDER_Y, 0.2), (body.RSHOULDER_Y, 0.2),
-               (body.LELBOW_X, 0.3), (body.RELBOW_X, 0.3),
-               (body.LHIP_Y, 0.1), (body.RHIP_Y, 0.1),
-               (body.LKNEE_Y, 0.1), (body.RKNEE_Y, 0.1)):
+for _i, _v in ((body.LSHOULDER_X, 0.2), (body.RSHOULDER_X, 0.2), (body.LSHOULDER_Y, 0.2),
+               (body.RSHOULDER_Y, 0.2), (body.LELBOW_X, 0.3), (body.RELBOW_X, 0.3),
+               (body.LHIP_Y, 0.1), (body.RHIP_Y, 0.1), (body.LKNEE_Y, 0.1), (body.RKNEE_Y, 0.1)):
   NEUTRAL_ANGLES[_i] = _v
 NEUTRAL_ANGLES.setflags(write=False)
 
@@ -79,8 +77,8 @@ def with_free(init, free, values):
   lead = jnp.broadcast_shapes(init.shape[:-1], values.shape[:-1])
   init = jnp.broadcast_to(init, lead + init.shape[-1:])
   values = jnp.broadcast_to(values, lead + values.shape[-1:])
-  return jnp.stack([values[..., pos[k]] if k in pos else init[..., k]
-                    for k in range(body.NUM_ANGLES)], axis=-1)
+  return jnp.stack(
+      [values[..., pos[k]] if k in pos else init[..., k] for k in range(body.NUM_ANGLES)], axis=-1)
 
 
 def mid_and_half(free):

@@ -71,8 +71,8 @@ def residuals(angles, obs, cam, bones, keypoints):
   hip, trunk = normalize_lib.model_frame(p)
   target = normalize_lib.normalize(obs, hip, trunk)
   w = jnp.sqrt(fastmath.take(obs.weight, keypoints))
-  return ((fastmath.take(p, keypoints) - fastmath.take(target, keypoints))
-          * (w / cam.focal)[:, None]).reshape(-1)
+  return ((fastmath.take(p, keypoints) - fastmath.take(target, keypoints)) *
+          (w / cam.focal)[:, None]).reshape(-1)
 
 
 def residuals_and_jacobian(angles, obs, cam, bones, keypoints, free):
@@ -86,13 +86,13 @@ def residuals_and_jacobian(angles, obs, cam, bones, keypoints, free):
   p, jp = camera_lib.project_and_jacobian(joints, j3, cam.K, cam.R, cam.t)
   kp = body.Keypoint
   hip = 0.5 * (p[kp.RHIP] + p[kp.LHIP])
-  jhip = 0.5 * (jp[kp.RHIP] + jp[kp.LHIP])                      # [2, P]
+  jhip = 0.5 * (jp[kp.RHIP] + jp[kp.LHIP])  # [2, P]
   d = p[kp.NECK] - hip
   trunk = jnp.sqrt(jnp.sum(d * d) + 1e-12)
-  jtrunk = (d @ (jp[kp.NECK] - jhip)) / trunk                   # [P]
+  jtrunk = (d @ (jp[kp.NECK] - jhip)) / trunk  # [P]
   weight = fastmath.take(obs.weight, keypoints)
   seen = weight > 0
-  q = (fastmath.take(obs.xy, keypoints) - obs.hip) / obs.trunk           # [K, 2]
+  q = (fastmath.take(obs.xy, keypoints) - obs.hip) / obs.trunk  # [K, 2]
   target = jnp.where(seen[:, None], q * trunk + hip, hip)
   jtarget = jnp.where(seen[:, None, None], q[:, :, None] * jtrunk + jhip, jhip)
   w = (jnp.sqrt(weight) / cam.focal)[:, None]
@@ -104,7 +104,7 @@ def residuals_and_jacobian(angles, obs, cam, bones, keypoints, free):
 def exact_fit_cost(num_residuals, focal):
   """The cost at which a solve stops: a fit exact to 0.01 virtual pixels RMS
   (noiseless input), for `num_residuals` residuals and focal length `focal`."""
-  return 0.5 * num_residuals * (0.01 / focal) ** 2
+  return 0.5 * num_residuals * (0.01 / focal)**2
 
 
 def solve(obs, init, starts, prior, smooth, cam, bones, *, mode, solver, max_iterations,
@@ -166,10 +166,9 @@ def solve(obs, init, starts, prior, smooth, cam, bones, *, mode, solver, max_ite
   u0 = fastmath.take(starts, free_t, -1) if box else modes.to_unbounded(starts, free)  # [S, P]
   atol = exact_fit_cost(2 * len(spec.keypoints), cam.focal)
   if solver == 'lm':
-    run = functools.partial(solvers.levenberg_marquardt, residual,
-                            lower=modes.LOWER_LIMITS[free], upper=modes.UPPER_LIMITS[free],
-                            max_iterations=max_iterations, atol=atol, ftol=LM_FTOL,
-                            value_and_jacobian=value_and_jacobian)
+    run = functools.partial(solvers.levenberg_marquardt, residual, lower=modes.LOWER_LIMITS[free],
+                            upper=modes.UPPER_LIMITS[free], max_iterations=max_iterations,
+                            atol=atol, ftol=LM_FTOL, value_and_jacobian=value_and_jacobian)
     tau = jnp.full(u0.shape[:1], LM_INITIAL_DAMPING, u0.dtype)
     if first_damping is not None:
       tau = tau.at[0].set(first_damping)
@@ -177,7 +176,7 @@ def solve(obs, init, starts, prior, smooth, cam, bones, *, mode, solver, max_ite
   else:
     run = functools.partial(solvers.bfgs, residual, max_iterations=max_iterations,
                             value_and_jacobian=value_and_jacobian)
-    sols = jax.lax.map(run, u0)           # sequential, not vmap: see solvers.bfgs
+    sols = jax.lax.map(run, u0)  # sequential, not vmap: see solvers.bfgs
   cost = jnp.where(jnp.isfinite(sols.cost), sols.cost, jnp.inf)
   best = jnp.argmin(cost.at[0].multiply(keep_first))
   sol = jax.tree.map(lambda a: a[best], sols)

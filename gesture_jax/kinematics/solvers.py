@@ -73,12 +73,10 @@ class _LMState(NamedTuple):
   converged: jnp.ndarray
 
 
-def levenberg_marquardt(residual_fn: Callable, x0, *, max_iterations=50,
-                        ftol: float = 1e-4, xtol: float = 1e-6, gtol: float = 1e-12,
-                        atol: float = 0.0, initial_damping: float = 1e-2,
-                        scaling: str = 'levenberg',
-                        max_step: float | None = None,
-                        lower=None, upper=None,
+def levenberg_marquardt(residual_fn: Callable, x0, *, max_iterations=50, ftol: float = 1e-4,
+                        xtol: float = 1e-6, gtol: float = 1e-12, atol: float = 0.0,
+                        initial_damping: float = 1e-2, scaling: str = 'levenberg',
+                        max_step: float | None = None, lower=None, upper=None,
                         value_and_jacobian: Callable | None = None) -> SolverResult:
   """Minimizes 0.5 ||r(x)||^2 by Levenberg-Marquardt.
 
@@ -176,8 +174,7 @@ def levenberg_marquardt(residual_fn: Callable, x0, *, max_iterations=50,
     actual = s.cost - cost_new
     rho = actual / jnp.maximum(predicted, 1e-30)
     accept = (actual > 0) & (predicted > 0)
-    damping = jnp.where(accept,
-                        s.damping * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3),
+    damping = jnp.where(accept, s.damping * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0)**3),
                         s.damping * s.nu)
     nu = jnp.where(accept, 2.0, 2.0 * s.nu)
     small_step = jnp.linalg.norm(step) <= xtol * (jnp.linalg.norm(s.x) + xtol)
@@ -188,16 +185,16 @@ def levenberg_marquardt(residual_fn: Callable, x0, *, max_iterations=50,
     cost = jnp.where(accept, cost_new, s.cost)
     grad_small = (jnp.max(jnp.abs(g)) <= gtol) | (cost <= atol)
     stop = small_step | no_progress | grad_small | (damping > 1e16)
-    return _LMState(x=x, jtj=jtj, g=g, cost=cost, damping=damping, nu=nu,
-                    iteration=s.iteration + 1, done=stop, converged=stop)
+    return _LMState(x=x, jtj=jtj, g=g, cost=cost, damping=damping, nu=nu, iteration=s.iteration + 1,
+                    done=stop, converged=stop)
 
   state = jax.lax.while_loop(cond, body, state)
   return SolverResult(x=state.x, cost=state.cost, iterations=state.iteration,
                       converged=state.converged)
 
 
-def bfgs(residual_fn: Callable, x0, *, max_iterations=100,
-         gtol: float = 1e-6, value_and_jacobian: Callable | None = None) -> SolverResult:
+def bfgs(residual_fn: Callable, x0, *, max_iterations=100, gtol: float = 1e-6,
+         value_and_jacobian: Callable | None = None) -> SolverResult:
   """Minimizes 0.5 ||r(x)||^2 with `jax.scipy.optimize.minimize` (BFGS).
 
   Batch it with `jax.lax.map`, not vmap: under vmap every problem keeps
@@ -218,10 +215,12 @@ def bfgs(residual_fn: Callable, x0, *, max_iterations=100,
     SolverResult (`iterations` = BFGS iterations).
   """
   if value_and_jacobian is None:
+
     def cost(x):
       r = residual_fn(x)
       return 0.5 * jnp.sum(r * r)
   else:
+
     @jax.custom_vjp
     def cost(x):
       r = residual_fn(x)

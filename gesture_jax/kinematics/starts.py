@@ -54,21 +54,20 @@ def _pose(**angles) -> np.ndarray:
 START_POSES = np.stack([
     _pose(trunk_z=0.8),
     _pose(trunk_z=-0.8),
-    _pose(lshoulder_y=1.2, rshoulder_y=1.2, lshoulder_z=-1.2, rshoulder_z=1.2,
-          lelbow_x=0.8, relbow_x=0.8, lhip_y=0.8, rhip_y=0.8, lknee_y=1.0, rknee_y=1.0),
-    _pose(lshoulder_x=1.6, rshoulder_x=1.6, lshoulder_z=0.4, rshoulder_z=-0.4,
-          lelbow_x=0.8, relbow_x=0.8, lhip_x=0.4, rhip_x=0.4),
-    _pose(trunk_z=0.5, lshoulder_y=0.9, rshoulder_x=1.0, lshoulder_z=-0.8,
-          relbow_x=1.0, lhip_y=1.5, lknee_y=1.5),
-    _pose(trunk_z=-0.5, rshoulder_y=0.9, lshoulder_x=1.0, rshoulder_z=0.8,
-          lelbow_x=1.0, rhip_y=1.2, rknee_y=1.5),
-    _pose(lshoulder_x=-0.6, rshoulder_x=-0.6, lshoulder_y=1.0, rshoulder_y=1.0,
-          lelbow_x=1.2, relbow_x=1.2),
+    _pose(lshoulder_y=1.2, rshoulder_y=1.2, lshoulder_z=-1.2, rshoulder_z=1.2, lelbow_x=0.8,
+          relbow_x=0.8, lhip_y=0.8, rhip_y=0.8, lknee_y=1.0, rknee_y=1.0),
+    _pose(lshoulder_x=1.6, rshoulder_x=1.6, lshoulder_z=0.4, rshoulder_z=-0.4, lelbow_x=0.8,
+          relbow_x=0.8, lhip_x=0.4, rhip_x=0.4),
+    _pose(trunk_z=0.5, lshoulder_y=0.9, rshoulder_x=1.0, lshoulder_z=-0.8, relbow_x=1.0, lhip_y=1.5,
+          lknee_y=1.5),
+    _pose(trunk_z=-0.5, rshoulder_y=0.9, lshoulder_x=1.0, rshoulder_z=0.8, lelbow_x=1.0, rhip_y=1.2,
+          rknee_y=1.5),
+    _pose(lshoulder_x=-0.6, rshoulder_x=-0.6, lshoulder_y=1.0, rshoulder_y=1.0, lelbow_x=1.2,
+          relbow_x=1.2),
 ]).astype(np.float32)
 START_POSES.setflags(write=False)
 # Closed-form guesses (`initial_guesses`) + START_POSES.
 MAX_STARTS = 3 + len(START_POSES)
-
 
 # ------------------------------------------------- closed-form guesses --
 
@@ -85,20 +84,20 @@ def _pixel_rays(K, pix):
 # The four limbs: (proximal, middle, distal keypoint), angle indices (the
 # legs' fourth is a placeholder), side (+1 left, -1 right), is an arm.
 _K = body.Keypoint
-_LIMB_KEYPOINTS = ((_K.LSHOULDER, _K.LELBOW, _K.LWRIST),
-                   (_K.RSHOULDER, _K.RELBOW, _K.RWRIST),
-                   (_K.LHIP, _K.LKNEE, _K.LANKLE),
-                   (_K.RHIP, _K.RKNEE, _K.RANKLE))
-_LIMB_ANGLES = ((body.LSHOULDER_X, body.LSHOULDER_Y, body.LSHOULDER_Z, body.LELBOW_X),
-                (body.RSHOULDER_X, body.RSHOULDER_Y, body.RSHOULDER_Z, body.RELBOW_X),
-                (body.LHIP_X, body.LHIP_Y, body.LKNEE_Y, None),
+_LIMB_KEYPOINTS = ((_K.LSHOULDER, _K.LELBOW, _K.LWRIST), (_K.RSHOULDER, _K.RELBOW, _K.RWRIST),
+                   (_K.LHIP, _K.LKNEE, _K.LANKLE), (_K.RHIP, _K.RKNEE, _K.RANKLE))
+_LIMB_ANGLES = ((body.LSHOULDER_X, body.LSHOULDER_Y, body.LSHOULDER_Z,
+                 body.LELBOW_X), (body.RSHOULDER_X, body.RSHOULDER_Y, body.RSHOULDER_Z,
+                                  body.RELBOW_X), (body.LHIP_X, body.LHIP_Y, body.LKNEE_Y, None),
                 (body.RHIP_X, body.RHIP_Y, body.RKNEE_Y, None))
 _LIMB_SIDE = np.array([1.0, -1.0, 1.0, -1.0], np.float32)
 _LIMB_IS_ARM = np.array([True, True, False, False])
-_LIMB_LO = np.array([[body.JOINT_LIMITS_F32[i, 0] if i is not None else -np.inf for i in a]
-                     for a in _LIMB_ANGLES], np.float32)
-_LIMB_HI = np.array([[body.JOINT_LIMITS_F32[i, 1] if i is not None else np.inf for i in a]
-                     for a in _LIMB_ANGLES], np.float32)
+_LIMB_LO = np.array(
+    [[body.JOINT_LIMITS_F32[i, 0] if i is not None else -np.inf for i in a] for a in _LIMB_ANGLES],
+    np.float32)
+_LIMB_HI = np.array(
+    [[body.JOINT_LIMITS_F32[i, 1] if i is not None else np.inf for i in a] for a in _LIMB_ANGLES],
+    np.float32)
 
 
 def _sphere_points(centre, origin, ray, radius):
@@ -110,7 +109,7 @@ def _sphere_points(centre, origin, ray, radius):
   oc = origin - centre
   a = jnp.sum(ray * ray, axis=-1)
   b = jnp.sum(ray * oc, axis=-1)
-  c = jnp.sum(oc * oc, axis=-1) - radius ** 2
+  c = jnp.sum(oc * oc, axis=-1) - radius**2
   root = jnp.sqrt(jnp.maximum(b * b - a * c, 0.0))
   s = jnp.stack([(-b - root) / a, (-b + root) / a], axis=-1)
   return origin[..., None, :] + s[..., None] * ray[..., None, :]
@@ -148,36 +147,36 @@ def initial_guesses(obs: normalize_lib.Observation, bones: body.Bones, fallback,
   seen = obs.weight > 0
   # Observed offsets from the hip centre in metres, body axes (y left, z up).
   q = (obs.xy - obs.hip) / obs.trunk * b.trunk
-  yz = jnp.stack([q[:, 0], -q[:, 1]], axis=-1)                       # [14, 2]
+  yz = jnp.stack([q[:, 0], -q[:, 1]], axis=-1)  # [14, 2]
   lo, hi = modes.LOWER_LIMITS, modes.UPPER_LIMITS
   neck = yz[_K.NECK]
   tx = jnp.clip(jnp.arctan2(-neck[0], neck[1]), lo[body.TRUNK_X], hi[body.TRUNK_X])
   sh = seen[_K.LSHOULDER] & seen[_K.RSHOULDER]
   hp = seen[_K.LHIP] & seen[_K.RHIP]
-  ratio = jnp.where(sh, (yz[_K.LSHOULDER, 0] - yz[_K.RSHOULDER, 0])
-                    / (2 * b.shoulder_half_width * jnp.cos(tx)),
-                    jnp.where(hp, (yz[_K.LHIP, 0] - yz[_K.RHIP, 0]) / (2 * b.hip_half_width),
-                              1.0))
+  ratio = jnp.where(sh, (yz[_K.LSHOULDER, 0] - yz[_K.RSHOULDER, 0]) /
+                    (2 * b.shoulder_half_width * jnp.cos(tx)),
+                    jnp.where(hp, (yz[_K.LHIP, 0] - yz[_K.RHIP, 0]) / (2 * b.hip_half_width), 1.0))
   yaw = jnp.arccos(jnp.clip(ratio, 0.0, 1.0))
   sign = jnp.where(seen[_K.NOSE] & (yz[_K.NOSE, 0] < neck[0]), -1.0, 1.0)
   tz = jnp.clip(jnp.stack([sign * yaw, -sign * yaw]), lo[body.TRUNK_Z], hi[body.TRUNK_Z])
-  spine = fastmath.matmul(fastmath.rotation(2, tz), fastmath.rotation(0, tx))   # [2, 3, 3]
+  spine = fastmath.matmul(fastmath.rotation(2, tz), fastmath.rotation(0, tx))  # [2, 3, 3]
 
   # Head: (hd, 0, hh) turned by Rx(X) Ry(Y) in the trunk frame. The nose's
   # depth in that frame is about hd; solve the seen (y, z) for the rest.
-  seen_yz = yz[_K.NOSE] - neck - b.head_depth * spine[:, 1:, 0]     # [2, 2]
+  seen_yz = yz[_K.NOSE] - neck - b.head_depth * spine[:, 1:, 0]  # [2, 2]
   head_yz = fastmath.solve_2x2(spine[:, 1:, 1:], seen_yz)
   up = jnp.hypot(head_yz[:, 0], head_yz[:, 1])
   nx = jnp.arctan2(-head_yz[:, 0], head_yz[:, 1])
-  ny = (jnp.arccos(jnp.clip(up / jnp.hypot(b.head_depth, b.head_height), -1.0, 1.0))
-        - jnp.arctan2(b.head_depth, b.head_height))
+  ny = (jnp.arccos(jnp.clip(up / jnp.hypot(b.head_depth, b.head_height), -1.0, 1.0)) -
+        jnp.arctan2(b.head_depth, b.head_height))
   nx = jnp.where(seen[_K.NOSE], nx, fallback[body.NECK_X])
   ny = jnp.where(seen[_K.NOSE], ny, fallback[body.NECK_Y])
 
-  trunk_pose = modes.with_free(fallback, body.TRUNK_ANGLES + body.NECK_ANGLES,
-                               jnp.stack([jnp.broadcast_to(tx, (2,)), jnp.zeros((2,), dt), tz,
-                                          nx, ny], axis=-1))            # [2, 19]
-  picks = _limb_solutions(obs, bones, trunk_pose, cam)                # [2, 4, 2alt, 4]
+  trunk_pose = modes.with_free(
+      fallback, body.TRUNK_ANGLES + body.NECK_ANGLES,
+      jnp.stack(
+          [jnp.broadcast_to(tx, (2,)), jnp.zeros((2,), dt), tz, nx, ny], axis=-1))  # [2, 19]
+  picks = _limb_solutions(obs, bones, trunk_pose, cam)  # [2, 4, 2alt, 4]
   # [tz, alt, 19]: every limb's best (alt 0) or every limb's other depth (1).
   m = _with_limbs(trunk_pose[:, None], jnp.swapaxes(picks, 1, 2), seen)
   return modes.clip_to_limits(jnp.stack([m[0, 0], m[1, 0], m[0, 1], m[1, 1]]))
@@ -200,43 +199,43 @@ def _limb_solutions(obs, bones, trunk_pose, cam):
   b = bones
   dt = trunk_pose.dtype
   t = trunk_pose.shape[0]
-  root = fastmath.rotation(2, trunk_pose[:, body.TRUNK_Z])             # [T, 3, 3]
+  root = fastmath.rotation(2, trunk_pose[:, body.TRUNK_Z])  # [T, 3, 3]
   spine = fastmath.matmul(fastmath.matmul(root, fastmath.rotation(0, trunk_pose[:, body.TRUNK_X])),
                           fastmath.rotation(1, trunk_pose[:, body.TRUNK_Y]))
   # The trunk's model projection, and the observation normalized onto it.
-  joints = fk.forward_kinematics(trunk_pose, bones)                    # [T, 14, 3]
+  joints = fk.forward_kinematics(trunk_pose, bones)  # [T, 14, 3]
   model2d = camera_lib.project(joints, cam.K, cam.R, cam.t)
   hip_m, trunk_m = normalize_lib.model_frame(model2d)
   target = normalize_lib.normalize(jax.tree.map(lambda x: x[None], obs), hip_m, trunk_m)
   # Camera rays (body frame) through the normalized keypoints.
   pix = jnp.concatenate([target, jnp.ones(target.shape[:-1] + (1,), dt)], axis=-1)
-  rays = fastmath.matvec(fastmath.transpose(cam.R), _pixel_rays(cam.K, pix))   # [T, 14, 3]
+  rays = fastmath.matvec(fastmath.transpose(cam.R), _pixel_rays(cam.K, pix))  # [T, 14, 3]
   centre = camera_lib.camera_centre(cam)
 
   # Limbs, all at once: [T, limb 4, ...].
   kps = np.array(_LIMB_KEYPOINTS)
   upper_len = jnp.stack([b.upper_arm, b.upper_arm, b.thigh, b.thigh]).astype(dt)
   lower_len = jnp.stack([b.forearm, b.forearm, b.shank, b.shank]).astype(dt)
-  p0 = joints[:, kps[:, 0]]                                            # [T, 4, 3]
-  p1 = _sphere_points(p0, centre, rays[:, kps[:, 1]], upper_len)       # [T, 4, 2, 3]
+  p0 = joints[:, kps[:, 0]]  # [T, 4, 3]
+  p1 = _sphere_points(p0, centre, rays[:, kps[:, 1]], upper_len)  # [T, 4, 2, 3]
   p2 = _sphere_points(p1, centre, rays[:, kps[:, 2]][:, :, None], lower_len[:, None])
-  v = fastmath.unit(p1 - p0[:, :, None])                               # [T, 4, 2vd, 3]
-  w = fastmath.unit(p2 - p1[..., None, :])                             # [T, 4, 2vd, 2wd, 3]
-  parent = jnp.stack([spine, spine, root, root], axis=1)               # [T, 4, 3, 3]
-  side = jnp.asarray(_LIMB_SIDE, dt)[:, None]                          # [4, 1]
-  local = fastmath.matvec(fastmath.transpose(parent)[:, :, None], v)   # [T, 4, 2vd, 3]
+  v = fastmath.unit(p1 - p0[:, :, None])  # [T, 4, 2vd, 3]
+  w = fastmath.unit(p2 - p1[..., None, :])  # [T, 4, 2vd, 2wd, 3]
+  parent = jnp.stack([spine, spine, root, root], axis=1)  # [T, 4, 3, 3]
+  side = jnp.asarray(_LIMB_SIDE, dt)[:, None]  # [4, 1]
+  local = fastmath.matvec(fastmath.transpose(parent)[:, :, None], v)  # [T, 4, 2vd, 3]
   # Rx(side X) Ry(-Y) (0, 0, -1) = (sin Y, side cos Y sin X, -cos Y cos X):
   # Y and pi - Y.
   sin_y = jnp.clip(local[..., 0], -1.0, 1.0)
   cos_y = jnp.sqrt(jnp.maximum(1.0 - sin_y * sin_y, 0.0))
   y1 = fastmath.atan2(sin_y, cos_y)
   x1 = fastmath.atan2(side * local[..., 1], -local[..., 2])
-  x2 = jnp.where(x1 > 0, x1 - jnp.pi, x1 + jnp.pi)       # atan2 of (-y, -x)
-  ax = jnp.stack([x1, x2], axis=-1)                                    # [T, 4, 2vd, 2sol]
+  x2 = jnp.where(x1 > 0, x1 - jnp.pi, x1 + jnp.pi)  # atan2 of (-y, -x)
+  ax = jnp.stack([x1, x2], axis=-1)  # [T, 4, 2vd, 2sol]
   ay = jnp.stack([y1, jnp.pi - y1], axis=-1)
   # Their cosines and sines, from the same vectors (no trigonometry): X + pi
   # flips both, pi - Y flips the cosine.
-  norm = jnp.sqrt(local[..., 1] ** 2 + local[..., 2] ** 2)
+  norm = jnp.sqrt(local[..., 1]**2 + local[..., 2]**2)
   ok = norm > 1e-12
   cos_x = jnp.where(ok, -local[..., 2] / jnp.where(ok, norm, 1.0), 1.0)
   sin_x = jnp.where(ok, side * local[..., 1] / jnp.where(ok, norm, 1.0), 0.0)
@@ -245,7 +244,7 @@ def _limb_solutions(obs, bones, trunk_pose, cam):
   # [T, 4, 2vd, 2sol, 2wd, 3]: the forearm / shank in the upper segment's
   # frame parent Rx(side X) Ry(-Y), i.e. Ry(Y) Rx(-side X) parent^T w.
   pw = fastmath.matvec(fastmath.transpose(parent)[:, :, None, None], w)[:, :, :, None]
-  sd = side[..., None, None]                                           # pw: [T, 4, 2vd, 1, 2wd, 3]
+  sd = side[..., None, None]  # pw: [T, 4, 2vd, 1, 2wd, 3]
   wl = fastmath.rotate(1, cy[..., None], sy[..., None],
                        fastmath.rotate(0, cx[..., None], -sd * sx[..., None], pw))
   s3 = side[..., None, None]
@@ -253,25 +252,28 @@ def _limb_solutions(obs, bones, trunk_pose, cam):
   # Limbs 0, 1 are the arms, 2, 3 the legs (_LIMB_KEYPOINTS).
   is_arm = jnp.asarray(_LIMB_IS_ARM)[:, None, None, None]
   wa, wg = wl[:, :2], wl[:, 2:]
-  a3 = jnp.concatenate([fastmath.atan2(-s3[:2] * wa[..., 0], s3[:2] * wa[..., 1]),
-                        fastmath.atan2(-wg[..., 0], -wg[..., 2])], axis=1)
+  a3 = jnp.concatenate([
+      fastmath.atan2(-s3[:2] * wa[..., 0], s3[:2] * wa[..., 1]),
+      fastmath.atan2(-wg[..., 0], -wg[..., 2])
+  ], axis=1)
   a4 = jnp.concatenate([fastmath.arccos(-wa[..., 2]), jnp.zeros_like(wg[..., 2])], axis=1)
-  shape = a3.shape                                                     # [T, 4, 2, 2, 2]
-  options = jnp.stack([jnp.broadcast_to(ax[..., None], shape),
-                       jnp.broadcast_to(ay[..., None], shape), a3, a4], axis=-1)
+  shape = a3.shape  # [T, 4, 2, 2, 2]
+  options = jnp.stack(
+      [jnp.broadcast_to(ax[..., None], shape),
+       jnp.broadcast_to(ay[..., None], shape), a3, a4], axis=-1)
   options = options.reshape(t, 4, 8, 4)
   lo, hi = jnp.asarray(_LIMB_LO)[:, None], jnp.asarray(_LIMB_HI)[:, None]
   bad = jnp.sum(jnp.maximum(lo - options, 0.0) + jnp.maximum(options - hi, 0.0), axis=-1)
   bad = bad + jnp.where(is_arm[..., 0, 0], 0.0, jnp.abs(wl[..., 1]).reshape(t, 4, 8))
   # Per geometry (middle depth vd, end depth wd) its better Euler solution.
-  bad = bad.reshape(t, 4, 2, 2, 2)                                     # [T, 4, vd, sol, wd]
-  second = bad[:, :, :, 1] < bad[:, :, :, 0]                           # [T, 4, 2vd, 2wd]
+  bad = bad.reshape(t, 4, 2, 2, 2)  # [T, 4, vd, sol, wd]
+  second = bad[:, :, :, 1] < bad[:, :, :, 0]  # [T, 4, 2vd, 2wd]
   options = options.reshape(t, 4, 2, 2, 2, 4)
   options = jnp.where(second[..., None], options[:, :, :, 1], options[:, :, :, 0])
   options = options.reshape(t, 4, 4, 4)
   bad = jnp.minimum(bad[:, :, :, 0], bad[:, :, :, 1]).reshape(t, 4, 4)
-  order = fastmath.smallest_two(bad)                                   # [T, 4, 2alt]
-  return jnp.take_along_axis(options, order[..., None], axis=2)        # [T, 4, 2alt, 4]
+  order = fastmath.smallest_two(bad)  # [T, 4, 2alt]
+  return jnp.take_along_axis(options, order[..., None], axis=2)  # [T, 4, 2alt, 4]
 
 
 def _with_limbs(pose, limbs, seen):
@@ -315,8 +317,8 @@ def limb_alternatives(obs: normalize_lib.Observation, bones: body.Bones, angles,
     angles: [19] the frame's fit (its trunk and neck are kept).
     cam: the frame's virtual camera.
   """
-  picks = _limb_solutions(obs, bones, angles[None], cam)[0]           # [4, 2alt, 4]
-  chosen = picks[np.arange(4)[None, :], _ALTERNATIVES]                # [4 alternatives, 4, 4]
+  picks = _limb_solutions(obs, bones, angles[None], cam)[0]  # [4, 2alt, 4]
+  chosen = picks[np.arange(4)[None, :], _ALTERNATIVES]  # [4 alternatives, 4, 4]
   return modes.clip_to_limits(_with_limbs(angles, chosen, obs.weight > 0))
 
 
@@ -333,8 +335,9 @@ def mirrored_trunk(angles):
   angles are kept as they are.
   """
   a = jnp.asarray(angles)
-  return modes.clip_to_limits(a.at[..., body.TRUNK_Y].multiply(-1.0)
-                              .at[..., body.TRUNK_Z].multiply(-1.0))
+  return modes.clip_to_limits(a.at[...,
+                                   body.TRUNK_Y].multiply(-1.0).at[...,
+                                                                   body.TRUNK_Z].multiply(-1.0))
 
 
 # --------------------------------------------------------------- ranking --
@@ -367,8 +370,8 @@ def ranked_guesses(obs, bones, init, cam, mode):
   """
   spec = modes.MODES[mode]
   guesses = initial_guesses(obs, bones, init, cam)
-  return ranked(modes.with_free(init, spec.angles, fastmath.take(guesses, spec.angles, -1)),
-                obs, bones, cam, mode)
+  return ranked(modes.with_free(init, spec.angles, fastmath.take(guesses, spec.angles, -1)), obs,
+                bones, cam, mode)
 
 
 # ------------------------------------------------------------ sequences --
@@ -388,6 +391,10 @@ def sagittal_flips(angles):
   a = jnp.asarray(angles)
   flip_trunk = a.at[..., body.TRUNK_Z].multiply(-1.0)
   flip_arms = a.at[..., body.LSHOULDER_Z].multiply(-1.0).at[..., body.RSHOULDER_Z].multiply(-1.0)
-  flip_legs = (a.at[..., body.LKNEE_Y].set(2 * a[..., body.LHIP_Y] - a[..., body.LKNEE_Y])
-               .at[..., body.RKNEE_Y].set(2 * a[..., body.RHIP_Y] - a[..., body.RKNEE_Y]))
+  flip_legs = (
+      a.at[...,
+           body.LKNEE_Y].set(2 * a[..., body.LHIP_Y] -
+                             a[..., body.LKNEE_Y]).at[...,
+                                                      body.RKNEE_Y].set(2 * a[..., body.RHIP_Y] -
+                                                                        a[..., body.RKNEE_Y]))
   return modes.clip_to_limits(jnp.stack([flip_trunk, flip_arms, flip_legs], axis=-2))

@@ -61,8 +61,10 @@ class ParamsMismatchError(ValueError):
 
   def describe(self, name=lambda path: path) -> str:
     """The message, with each path shown as name(path) (e.g. a checkpoint's own names)."""
-    lines = [f'{len(self.missing)} missing, {len(self.unexpected)} unexpected and '
-             f'{len(self.mismatched)} mis-shaped parameters (not covered by dont_load):']
+    lines = [
+        f'{len(self.missing)} missing, {len(self.unexpected)} unexpected and '
+        f'{len(self.mismatched)} mis-shaped parameters (not covered by dont_load):'
+    ]
     lines += [f'  missing {name(p)}' for p in self.missing]
     lines += [f'  unexpected {name(p)}' for p in self.unexpected]
     lines += [f'  {name(p)} has shape {got}, expected {want}' for p, got, want in self.mismatched]
@@ -135,7 +137,8 @@ def merge_params(loaded, initialized, dont_load: Sequence[str] = ()):
   unexpected = [n for n in extra if not skipped(n)]
   if missing or unexpected or mismatched:
     raise ParamsMismatchError(sorted(missing), sorted(unexpected), sorted(mismatched))
-  log.info('merge_params: %d leaves (%d values) loaded, %d leaves (%d values) kept at '
-           'their initial value, %d loaded leaves dropped (dont_load)', *counts['loaded'],
-           *counts['kept'], len(extra))
+  log.info(
+      'merge_params: %d leaves (%d values) loaded, %d leaves (%d values) kept at '
+      'their initial value, %d loaded leaves dropped (dont_load)', *counts['loaded'],
+      *counts['kept'], len(extra))
   return merged

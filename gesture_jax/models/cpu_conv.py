@@ -50,8 +50,7 @@ def matmul_bf16(a: jax.Array, b: jax.Array) -> jax.Array:
 
   The backward pass uses the same canonical dot form (see `_materialize`).
   """
-  return jnp.dot(a.astype(jnp.bfloat16), b.astype(jnp.bfloat16),
-                 preferred_element_type=jnp.float32)
+  return jnp.dot(a.astype(jnp.bfloat16), b.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
 
 
 def _matmul_bf16_fwd(a, b):
@@ -94,8 +93,7 @@ def im2col(x: jax.Array, kernel_size: Sequence[int], strides: Sequence[int],
   kh, kw = kernel_size
   sh, sw = strides
   if padding == 'SAME':
-    x = jnp.pad(x, ((0, 0), _same_pads(x.shape[1], kh, sh), _same_pads(x.shape[2], kw, sw),
-                    (0, 0)))
+    x = jnp.pad(x, ((0, 0), _same_pads(x.shape[1], kh, sh), _same_pads(x.shape[2], kw, sw), (0, 0)))
   n, c = x.shape[0], x.shape[-1]
   ho = (x.shape[1] - kh) // sh + 1
   wo = (x.shape[2] - kw) // sw + 1
@@ -200,14 +198,13 @@ def _conv_im2col_bwd(strides, padding, dtype, res, g):
 
 conv_im2col.defvjp(_conv_im2col_fwd, _conv_im2col_bwd)
 
-
 # float32 convolutions with fewer input channels stay on XLA's convolution:
 # their patch matrices are narrow and the matmul gains little (measured).
 MIN_IM2COL_CHANNELS_F32 = 32
 
 
-def conv2d(x: jax.Array, kernel: jax.Array, strides: Sequence[int] = (1, 1),
-           padding: str = 'SAME', dtype: Dtype = jnp.float32) -> jax.Array:
+def conv2d(x: jax.Array, kernel: jax.Array, strides: Sequence[int] = (1, 1), padding: str = 'SAME',
+           dtype: Dtype = jnp.float32) -> jax.Array:
   """NHWC convolution with an HWIO kernel, computed in `dtype`.
 
   Same result as ``lax.conv_general_dilated`` (Keras 'same'/'valid'

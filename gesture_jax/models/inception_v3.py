@@ -48,9 +48,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from gesture_jax.models.common import ParamsMismatchError, merge_params
-from gesture_jax.models.layers import (EMBEDDING_DIM, ConvBN, Dtype,
-                                       avg_pool_same, check_image_batch, classification_head,
-                                       concat_channels, fused_conv_bn, max_pool)
+from gesture_jax.models.layers import (EMBEDDING_DIM, ConvBN, Dtype, avg_pool_same,
+                                       check_image_batch, classification_head, concat_channels,
+                                       fused_conv_bn, max_pool)
 
 BLOCKS = ('stem',) + tuple(f'mixed{i}' for i in range(11))
 HEAD = ('embedding', 'classifier')
@@ -168,8 +168,8 @@ class InceptionD(nn.Module):
   dtype: Dtype = jnp.float32
   fuse_1x1: bool = True
 
-  KERAS_ORDER = ('branch3x3_1', 'branch3x3_2', 'branch7x7x3_1', 'branch7x7x3_2',
-                 'branch7x7x3_3', 'branch7x7x3_4')
+  KERAS_ORDER = ('branch3x3_1', 'branch3x3_2', 'branch7x7x3_1', 'branch7x7x3_2', 'branch7x7x3_3',
+                 'branch7x7x3_4')
 
   @nn.compact
   def __call__(self, x, *, use_running_average: bool):
@@ -219,20 +219,22 @@ class InceptionE(nn.Module):
       y1x1, y3, yd3 = b1x1(x, **bn), b3_1(x, **bn), d3_1(x, **bn)
       ypool = pool(avg_pool_same(x), **bn)
     yd3 = d3_2(yd3, **bn)
-    return concat_channels([y1x1, b3_2a(y3, **bn), b3_2b(y3, **bn), d3_3a(yd3, **bn),
-                            d3_3b(yd3, **bn), ypool])
+    return concat_channels(
+        [y1x1, b3_2a(y3, **bn),
+         b3_2b(y3, **bn),
+         d3_3a(yd3, **bn),
+         d3_3b(yd3, **bn), ypool])
 
 
 def _backbone_blocks(dtype: Dtype, fuse_1x1: bool) -> list[nn.Module]:
   """The 12 top-level blocks, unbound, in network (= Keras creation) order."""
   kw = dict(dtype=dtype, fuse_1x1=fuse_1x1)
-  return ([Stem(dtype=dtype, name='stem')]
-          + [InceptionA(p, **kw, name=f'mixed{i}') for i, p in enumerate((32, 64, 64))]
-          + [InceptionB(**kw, name='mixed3')]
-          + [InceptionC(c7, **kw, name=f'mixed{4 + i}')
-             for i, c7 in enumerate((128, 160, 160, 192))]
-          + [InceptionD(**kw, name='mixed8')]
-          + [InceptionE(**kw, name=f'mixed{9 + i}') for i in range(2)])
+  return ([Stem(dtype=dtype, name='stem')] +
+          [InceptionA(p, **kw, name=f'mixed{i}') for i, p in enumerate((32, 64, 64))] +
+          [InceptionB(**kw, name='mixed3')] +
+          [InceptionC(c7, **kw, name=f'mixed{4 + i}') for i, c7 in enumerate((128, 160, 160, 192))
+          ] + [InceptionD(**kw, name='mixed8')] +
+          [InceptionE(**kw, name=f'mixed{9 + i}') for i in range(2)])
 
 
 def keras_unit_order() -> list[tuple[str, str]]:
@@ -262,8 +264,9 @@ class InceptionV3(nn.Module):
   fuse_1x1: bool = True
 
   @nn.compact
-  def __call__(self, x: jax.Array, train: bool = False,
-               frozen: frozenset[str] = frozenset()) -> tuple[jax.Array, dict[str, jax.Array]]:
+  def __call__(
+      self, x: jax.Array, train: bool = False, frozen: frozenset[str] = frozenset()
+  ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Classifies a batch of images.
 
     Args:
@@ -295,13 +298,16 @@ class InceptionV3(nn.Module):
 # Keras .h5 weight import.
 # ----------------------------------------------------------------------------
 
+
 class KerasWeightsError(ValueError):
   """A Keras weights file that does not fit our Inception V3."""
 
 
 _KERAS_LAYER = re.compile(r'^(conv2d|batch_normalization)(?:_(\d+))?$')
-_BN_MAP = {'beta': ('params', 'bias'), 'moving_mean': ('batch_stats', 'mean'),
-           'moving_variance': ('batch_stats', 'var')}
+_BN_MAP = {
+    'beta': ('params', 'bias'), 'moving_mean': ('batch_stats', 'mean'),
+    'moving_variance': ('batch_stats', 'var')
+}
 
 
 def _attr_list(group: h5py.Group, name: str) -> list[str] | None:
@@ -321,10 +327,13 @@ def _attr_list(group: h5py.Group, name: str) -> list[str] | None:
 @functools.lru_cache(maxsize=1)
 def _backbone_shapes() -> dict[str, dict]:
   """Shapes of the backbone variables (as InceptionV3.init makes them), head removed."""
-  shapes = jax.eval_shape(InceptionV3(1).init, jax.random.key(0),
-                          jax.ShapeDtypeStruct((1, MIN_SIZE, MIN_SIZE, 3), jnp.float32))
-  return {'params': {k: v for k, v in shapes['params'].items() if k not in HEAD},
-          'batch_stats': dict(shapes['batch_stats'])}
+  shapes = jax.eval_shape(
+      InceptionV3(1).init, jax.random.key(0),
+      jax.ShapeDtypeStruct((1, MIN_SIZE, MIN_SIZE, 3), jnp.float32))
+  return {
+      'params': {k: v for k, v in shapes['params'].items() if k not in HEAD},
+      'batch_stats': dict(shapes['batch_stats'])
+  }
 
 
 def _keras_name(prefix: str, number: int) -> str:
@@ -406,8 +415,8 @@ def _ordered(path: str, prefix: str, layers: Mapping[str, dict], count: int,
       parts.append('unexpected ' + ', '.join(_keras_name(prefix, n) for n in extra))
     first, last = _keras_name(prefix, start), _keras_name(prefix, start + count - 1)
     raise KerasWeightsError(f'{path}: expected {count} {prefix} layers {first}..{last} of '
-                            f'InceptionV3(include_top=False), found {len(numbers)}: '
-                            + '; '.join(parts))
+                            f'InceptionV3(include_top=False), found {len(numbers)}: ' +
+                            '; '.join(parts))
   return [by_number[n] for n in numbers]
 
 
@@ -452,8 +461,8 @@ def load_keras_weights(h5_path: str | os.PathLike, num_classes: int, *,
   def put(collection, block, unit, ours, layer, key, value):
     if not np.all(np.isfinite(value)):
       raise KerasWeightsError(f'{path}: weight {layer}/{key} contains NaN or inf')
-    loaded[collection].setdefault(block, {}).setdefault(unit, {})[ours] = (
-        jnp.asarray(value, jnp.float32))
+    loaded[collection].setdefault(block,
+                                  {}).setdefault(unit, {})[ours] = (jnp.asarray(value, jnp.float32))
     keras_names[f'{collection}/{block}/{unit}/{ours}'] = f'{layer}/{key}'
 
   for (block, unit), conv, bn in zip(order, conv_names, bn_names):
@@ -464,17 +473,19 @@ def load_keras_weights(h5_path: str | os.PathLike, num_classes: int, *,
     missing, extra = set(_BN_MAP) - set(bn_w), set(bn_w) - set(_BN_MAP)
     if missing or extra:
       raise KerasWeightsError(
-          f'{path}: layer {bn} ({block}/{unit}): '
-          + (f'missing {", ".join(f"{bn}/{k}" for k in sorted(missing))} ' if missing else '')
-          + (f'unexpected {", ".join(f"{bn}/{k}" for k in sorted(extra))} ' if extra else '')
-          + '(expected beta, moving_mean, moving_variance: BatchNorm(scale=False))')
+          f'{path}: layer {bn} ({block}/{unit}): ' +
+          (f'missing {", ".join(f"{bn}/{k}" for k in sorted(missing))} ' if missing else '') +
+          (f'unexpected {", ".join(f"{bn}/{k}" for k in sorted(extra))} ' if extra else '') +
+          '(expected beta, moving_mean, moving_variance: BatchNorm(scale=False))')
     put('params', block, unit, 'kernel', conv, 'kernel', conv_w['kernel'])
     for key, (collection, ours) in _BN_MAP.items():
       put(collection, block, unit, ours, bn, key, bn_w[key])
 
   shapes = _backbone_shapes()
-  initialized = {'params': {**shapes['params'], **fresh_head(num_classes, seed)},
-                 'batch_stats': shapes['batch_stats']}
+  initialized = {
+      'params': {**shapes['params'], **fresh_head(num_classes, seed)},
+      'batch_stats': shapes['batch_stats']
+  }
   try:
     return merge_params(loaded, initialized, dont_load=[f'params/{h}/.*' for h in HEAD])
   except ParamsMismatchError as e:
@@ -497,7 +508,12 @@ def fresh_head(num_classes: int, seed: int = 0) -> dict[str, dict[str, jax.Array
     limit = np.sqrt(6.0 / (fan_in + fan_out))
     return jnp.asarray(rng.uniform(-limit, limit, (fan_in, fan_out)).astype(np.float32))
 
-  return {'embedding': {'kernel': glorot(FEATURE_DIM, EMBEDDING_DIM),
-                        'bias': jnp.zeros((EMBEDDING_DIM,), jnp.float32)},
-          'classifier': {'kernel': glorot(EMBEDDING_DIM, num_classes),
-                         'bias': jnp.zeros((num_classes,), jnp.float32)}}
+  return {
+      'embedding': {
+          'kernel': glorot(FEATURE_DIM, EMBEDDING_DIM), 'bias': jnp.zeros((EMBEDDING_DIM,),
+                                                                          jnp.float32)
+      }, 'classifier': {
+          'kernel': glorot(EMBEDDING_DIM, num_classes), 'bias': jnp.zeros((num_classes,),
+                                                                          jnp.float32)
+      }
+  }

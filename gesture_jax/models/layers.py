@@ -69,13 +69,14 @@ def xla_conv2d(x: jax.Array, kernel: jax.Array, strides: Sequence[int] = (1, 1),
   Returns:
     [N, H', W', C_out] float32.
   """
-  return jax.lax.conv_general_dilated(
-      x.astype(dtype), kernel.astype(dtype), window_strides=tuple(strides), padding=padding,
-      dimension_numbers=('NHWC', 'HWIO', 'NHWC'), preferred_element_type=jnp.float32)
+  return jax.lax.conv_general_dilated(x.astype(dtype), kernel.astype(dtype),
+                                      window_strides=tuple(strides), padding=padding,
+                                      dimension_numbers=('NHWC', 'HWIO', 'NHWC'),
+                                      preferred_element_type=jnp.float32)
 
 
-def conv2d(x: jax.Array, kernel: jax.Array, strides: Sequence[int] = (1, 1),
-           padding: str = 'SAME', dtype: Dtype = jnp.float32) -> jax.Array:
+def conv2d(x: jax.Array, kernel: jax.Array, strides: Sequence[int] = (1, 1), padding: str = 'SAME',
+           dtype: Dtype = jnp.float32) -> jax.Array:
   """NHWC convolution with an HWIO kernel, computed in `dtype`, for this backend.
 
   On the CPU backend `cpu_conv.conv2d` (im2col matmuls with cheap gradients on
@@ -103,10 +104,12 @@ def conv2d(x: jax.Array, kernel: jax.Array, strides: Sequence[int] = (1, 1),
 def _window_reduce(x: jax.Array, op, window: int, stride: int, axis: int) -> jax.Array:
   """op-reduction of `window` strided slices of x along `axis` ('valid' windows)."""
   out = (x.shape[axis] - window) // stride + 1
+
   def tap(i):
     index = [slice(None)] * x.ndim
     index[axis] = slice(i, i + (out - 1) * stride + 1, stride)
     return x[tuple(index)]
+
   acc = tap(0)
   for i in range(1, window):
     acc = op(acc, tap(i))
@@ -132,7 +135,7 @@ def _max3_stride2(x: jax.Array, axis: int) -> jax.Array:
   """
   out = (x.shape[axis] - 3) // 2 + 1
   even = _slice_axis(x, axis, 0, 2 * out + 1, 2)  # out + 1 entries
-  odd = _slice_axis(x, axis, 1, 2 * out, 2)       # out entries
+  odd = _slice_axis(x, axis, 1, 2 * out, 2)  # out entries
   return jnp.maximum(jnp.maximum(_slice_axis(even, axis, 0, out), odd),
                      _slice_axis(even, axis, 1, out + 1))
 
@@ -154,8 +157,8 @@ def _max3_stride2_bwd(axis, res, g):
   first = _slice_axis(even, axis, 0, out) == y
   middle = (odd == y) & ~first
   last = ~(first | middle)
-  d_even = (_pad_axis(jnp.where(first, g, zero), axis, 0, 1)
-            + _pad_axis(jnp.where(last, g, zero), axis, 1, 0))
+  d_even = (_pad_axis(jnp.where(first, g, zero), axis, 0, 1) +
+            _pad_axis(jnp.where(last, g, zero), axis, 1, 0))
   d_odd = _pad_axis(jnp.where(middle, g, zero), axis, 0, 1)
   # Interleave the phases back: stack on a non-minor axis (a fused copy).
   dx = jnp.stack([d_even, d_odd], axis=axis + 1)
@@ -236,8 +239,7 @@ def avg_pool_same(x: jax.Array, window: int = 3) -> jax.Array:
   pad = window // 2
   h, w = x.shape[1], x.shape[2]
   xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
-  total = _window_reduce(_window_reduce(xp, jnp.add, window, 1, axis=1), jnp.add, window, 1,
-                         axis=2)
+  total = _window_reduce(_window_reduce(xp, jnp.add, window, 1, axis=1), jnp.add, window, 1, axis=2)
   # Valid pixels per window: a constant of the static shape.
   rows = np.minimum(np.arange(h) + pad, h - 1) - np.maximum(np.arange(h) - pad, 0) + 1
   cols = np.minimum(np.arange(w) + pad, w - 1) - np.maximum(np.arange(w) - pad, 0) + 1
@@ -348,9 +350,9 @@ class ConvBN(nn.Module):
 
   def normalize(self, y: jax.Array, use_running_average: bool) -> jax.Array:
     """BN + ReLU of this unit's convolution output y: [N, H, W, C_out]."""
-    out, batch_mean, batch_var = batch_norm_relu(
-        y, self.bias, self.mean.value, self.var.value,
-        use_running_average=use_running_average, epsilon=self.epsilon, dtype=self.dtype)
+    out, batch_mean, batch_var = batch_norm_relu(y, self.bias, self.mean.value, self.var.value,
+                                                 use_running_average=use_running_average,
+                                                 epsilon=self.epsilon, dtype=self.dtype)
     if not use_running_average:
       self.update_stats(batch_mean, batch_var)
     return out
@@ -396,10 +398,11 @@ def fused_conv_bn(x: jax.Array, units: Sequence[ConvBN], *, use_running_average:
   if units:
     n_main = sum(u.features for u in units)
     cat = lambda get: jnp.concatenate([get(u) for u in units])
-    main, batch_mean, batch_var = batch_norm_relu(
-        y[..., :n_main], cat(lambda u: u.bias), cat(lambda u: u.mean.value),
-        cat(lambda u: u.var.value),
-        use_running_average=use_running_average, epsilon=units[0].epsilon, dtype=units[0].dtype)
+    main, batch_mean, batch_var = batch_norm_relu(y[..., :n_main], cat(lambda u: u.bias),
+                                                  cat(lambda u: u.mean.value),
+                                                  cat(lambda u: u.var.value),
+                                                  use_running_average=use_running_average,
+                                                  epsilon=units[0].epsilon, dtype=units[0].dtype)
     cuts = splits[:len(units) - 1]
     outs = jnp.split(main, cuts, axis=-1)
     if not use_running_average:
@@ -428,11 +431,11 @@ def classification_head(features: jax.Array, num_classes: int, dropout_rate: flo
     (logits [N, num_classes] float32, embedding [N, 1024] float32 after ReLU).
   """
   features = features.astype(jnp.float32)
-  embedding = nn.relu(nn.Dense(EMBEDDING_DIM, kernel_init=KERNEL_INIT, bias_init=BIAS_INIT,
-                               name='embedding')(features))
+  embedding = nn.relu(
+      nn.Dense(EMBEDDING_DIM, kernel_init=KERNEL_INIT, bias_init=BIAS_INIT,
+               name='embedding')(features))
   h = nn.Dropout(dropout_rate, deterministic=not train, name='dropout')(embedding)
-  logits = nn.Dense(num_classes, kernel_init=KERNEL_INIT, bias_init=BIAS_INIT,
-                    name='classifier')(h)
+  logits = nn.Dense(num_classes, kernel_init=KERNEL_INIT, bias_init=BIAS_INIT, name='classifier')(h)
   return logits, embedding
 
 

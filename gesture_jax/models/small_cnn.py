@@ -122,7 +122,7 @@ class SmallCNN(nn.Module):
       (D = H*W*widths[-1]/(stem_block*2**len(widths))**2 for 'flatten',
       widths[-1] for 'avg'), 'embedding': [N, 1024] after ReLU}).
     """
-    min_size = self.stem_block * 2 ** len(self.widths)
+    min_size = self.stem_block * 2**len(self.widths)
     layers.check_image_batch(x, min_size, 'SmallCNN')
     blocks = {f'block{k}' for k in range(1, len(self.widths) + 1)}
     unknown = set(frozen) - blocks - {'embedding', 'classifier'}
@@ -130,15 +130,15 @@ class SmallCNN(nn.Module):
       raise ValueError(f'SmallCNN: unknown block names in frozen: {sorted(unknown)}; '
                        f'blocks are {sorted(blocks)}')
     if x.shape[1] % min_size or x.shape[2] % min_size:
-      raise ValueError(f'SmallCNN: input {x.shape[1]}x{x.shape[2]} must be a multiple of {min_size}')
+      raise ValueError(
+          f'SmallCNN: input {x.shape[1]}x{x.shape[2]} must be a multiple of {min_size}')
     if self.stem_block > 1:
       x = space_to_depth(x, self.stem_block)
     channels = x.shape[-1]
     for k, features in enumerate(self.widths, start=1):
       name = f'block{k}'
       x = ConvBlock(features, channels, self.convs_per_block, self.batch_norm, self.dtype,
-                    name=name)(
-          x, use_running_average=not train or name in frozen)
+                    name=name)(x, use_running_average=not train or name in frozen)
       channels = features
     x = x.astype(jnp.float32)
     if self.pooling == 'flatten':
@@ -147,6 +147,6 @@ class SmallCNN(nn.Module):
       features = x.mean(axis=(1, 2))
     else:
       raise ValueError(f"SmallCNN: pooling must be 'flatten' or 'avg', got {self.pooling!r}")
-    logits, embedding = layers.classification_head(features, self.num_classes,
-                                                   self.dropout_rate, train)
+    logits, embedding = layers.classification_head(features, self.num_classes, self.dropout_rate,
+                                                   train)
     return logits, {'features': features, 'embedding': embedding}

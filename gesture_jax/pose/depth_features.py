@@ -28,8 +28,10 @@ ESTIMATORS = ('neck', 'left', 'right')
 FEATURE_DIM = {'neck': 97, 'left': 54, 'right': 54}
 FEATURE_NAME = {'neck': 'upper_body_97', 'left': 'hand_54_left', 'right': 'hand_54_right'}
 # BODY_25 / UPPER_8 joints an estimate is anchored on.
-REQUIRED_JOINTS = {'neck': (skeleton.NECK,), 'left': (skeleton.NECK, skeleton.LWRIST),
-                   'right': (skeleton.NECK, skeleton.RWRIST)}
+REQUIRED_JOINTS = {
+    'neck': (skeleton.NECK,), 'left': (skeleton.NECK, skeleton.LWRIST),
+    'right': (skeleton.NECK, skeleton.RWRIST)
+}
 SIDE_INDEX = {'left': 0, 'right': 1}  # In wrist_depth [.., 2] and hand_boxes [.., 2, 4].
 
 

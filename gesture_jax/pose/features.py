@@ -100,10 +100,10 @@ def _layout(links, triplets, joints):
 
 
 # ch. 4.3.1 / SPEC 4: the 97-vector over UPPER_8.
-_LINKS_97 = ((_NECK, _NOSE), (_NECK, _RSH), (_RSH, _REL), (_REL, _RWR),
-             (_NECK, _LSH), (_LSH, _LEL), (_LEL, _LWR))
-_TRIPLETS_97 = ((_NOSE, _NECK, _RSH), (_NOSE, _NECK, _LSH), (_NECK, _RSH, _REL),
-                (_RSH, _REL, _RWR), (_NECK, _LSH, _LEL), (_LSH, _LEL, _LWR))
+_LINKS_97 = ((_NECK, _NOSE), (_NECK, _RSH), (_RSH, _REL), (_REL, _RWR), (_NECK, _LSH), (_LSH, _LEL),
+             (_LEL, _LWR))
+_TRIPLETS_97 = ((_NOSE, _NECK, _RSH), (_NOSE, _NECK, _LSH), (_NECK, _RSH, _REL), (_RSH, _REL, _RWR),
+                (_NECK, _LSH, _LEL), (_LSH, _LEL, _LWR))
 _LAYOUT_97 = _layout(_LINKS_97, _TRIPLETS_97, range(8))
 
 # ch. 4.3.2 / SPEC 4: the 54-vector over 6 joints, local order
@@ -114,7 +114,9 @@ _HAND_JOINTS = {
 }
 _LINKS_54 = ((1, 0), (1, 2), (2, 3), (3, 4), (1, 5))
 _TRIPLETS_54 = ((0, 1, 2), (0, 1, 5), (1, 2, 3), (2, 3, 4))
-_LAYOUT_54 = {side: _layout(_LINKS_54, _TRIPLETS_54, joints) for side, joints in _HAND_JOINTS.items()}
+_LAYOUT_54 = {
+    side: _layout(_LINKS_54, _TRIPLETS_54, joints) for side, joints in _HAND_JOINTS.items()
+}
 
 
 def _names(layout, joint_names=UPPER_8_NAMES):
@@ -138,7 +140,6 @@ MIRROR_SIGN_54 = np.array([-1.0 if n.endswith(':x') else 1.0 for n in HAND_54_NA
 
 assert len(UPPER_BODY_97_NAMES) == 97 and len(DYNAMIC_129_NAMES) == 129
 assert len(HAND_54_NAMES['right']) == 54
-
 
 # ---------------------------------------------------------------------------
 # Guarded primitives (finite values and gradients everywhere)
@@ -188,7 +189,7 @@ def _fit_direction(x, y, m):
   diff, twice = sxx - syy, 2.0 * sxy
   aniso_sq = diff * diff + twice * twice
   trace = sxx + syy
-  valid = (n >= 2) & (trace > 0) & (aniso_sq > (_FIT_ANISOTROPY * trace) ** 2)
+  valid = (n >= 2) & (trace > 0) & (aniso_sq > (_FIT_ANISOTROPY * trace)**2)
   theta = 0.5 * _safe_atan2(twice, diff, valid)
   return jnp.cos(theta), jnp.sin(theta), valid
 
@@ -200,16 +201,16 @@ def _augmented(xy, present, layout):
   x, y = xy[..., 0], xy[..., 1]
   m = present.astype(xy.dtype)
   # Columns: pair vectors b - a, then triplet arms a - b and c - b.
-  vectors = _matrix([((a, -1.0), (b, 1.0)) for a, b in pairs]
-                    + [((a, 1.0), (b, -1.0)) for a, b, _ in triplets]
-                    + [((c, 1.0), (b, -1.0)) for _, b, c in triplets], num_joints)
+  vectors = _matrix([((a, -1.0), (b, 1.0)) for a, b in pairs] +
+                    [((a, 1.0), (b, -1.0)) for a, b, _ in triplets] +
+                    [((c, 1.0), (b, -1.0)) for _, b, c in triplets], num_joints)
   # Columns: how many of the joints each component uses are present.
-  counts = _matrix([((a, 1.0), (b, 1.0)) for a, b in pairs]
-                   + [((a, 1.0), (b, 1.0), (c, 1.0)) for a, b, c in triplets], num_joints)
+  counts = _matrix([((a, 1.0), (b, 1.0)) for a, b in pairs] +
+                   [((a, 1.0), (b, 1.0), (c, 1.0)) for a, b, c in triplets], num_joints)
   vx_all, vy_all = _mix(x, vectors), _mix(y, vectors)
   count = _mix(m, counts)
-  pair_ok = count[..., :num_pairs] > 1.5                                  # [..., P]
-  tri_ok = count[..., num_pairs:] > 2.5                                   # [..., 3-angles]
+  pair_ok = count[..., :num_pairs] > 1.5  # [..., P]
+  tri_ok = count[..., num_pairs:] > 2.5  # [..., 3-angles]
 
   vx = jnp.where(pair_ok, vx_all[..., :num_pairs], 0.0)
   vy = jnp.where(pair_ok, vy_all[..., :num_pairs], 0.0)
@@ -222,13 +223,13 @@ def _augmented(xy, present, layout):
   tri_angle = _safe_atan2(_abs(ux * wy - uy * wx), ux * wx + uy * wy, tri_ok)
 
   dx, dy, fit_ok = _fit_direction(x, y, m * fit_mask)
-  lx, ly = vx[..., :num_links], vy[..., :num_links]                       # links come first
+  lx, ly = vx[..., :num_links], vy[..., :num_links]  # links come first
   link_ok = pair_ok[..., :num_links] & fit_ok[..., None]
   cross = lx * dy[..., None] - ly * dx[..., None]
   dot = lx * dx[..., None] + ly * dy[..., None]
   fit_angle = _safe_atan2(_abs(cross), _abs(dot), link_ok)
 
-  vec = jnp.stack([vx, vy], axis=-1).reshape(vx.shape[:-1] + (-1,))      # (dx, dy) interleaved
+  vec = jnp.stack([vx, vy], axis=-1).reshape(vx.shape[:-1] + (-1,))  # (dx, dy) interleaved
   return jnp.concatenate([vec, length, tri_angle, fit_angle], axis=-1)
 
 
@@ -350,4 +351,5 @@ def _dynamic_129(seq, fps, relative_to_neck):
   acceleration = jnp.where(acc_ok[..., None], p_next2 + p_prev2 - 2.0 * xy, 0.0) * scale
   lead = xy.shape[:-2]
   return jnp.concatenate(
-      [static, velocity.reshape(lead + (16,)), acceleration.reshape(lead + (16,))], axis=-1)
+      [static, velocity.reshape(lead + (16,)),
+       acceleration.reshape(lead + (16,))], axis=-1)

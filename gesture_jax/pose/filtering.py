@@ -125,9 +125,8 @@ def init_filter(num_joints: int, window: int = DEFAULT_WINDOW, channels: int = 3
   window = _check_window(window)
   if num_joints < 1 or channels < 2:
     raise ValueError(f'need num_joints >= 1 and channels >= 2, got {num_joints}, {channels}')
-  return FilterState(
-      window=jnp.zeros((window, num_joints, channels), dtype),
-      counter=jnp.zeros((num_joints,), jnp.int32))
+  return FilterState(window=jnp.zeros((window, num_joints, channels), dtype), counter=jnp.zeros(
+      (num_joints,), jnp.int32))
 
 
 def _smooth_centre(window, sigma):
@@ -157,14 +156,14 @@ def filter_step(state: FilterState, frame, sigma=DEFAULT_SIGMA):
   frame = jnp.asarray(frame, window.dtype)
   if frame.shape != window.shape[1:]:
     raise ValueError(f'filter_step: frame must be {window.shape[1:]}, got {frame.shape}')
-  present = skeleton.present_mask(frame)                       # [J]
+  present = skeleton.present_mask(frame)  # [J]
   frame = jnp.where(present[:, None], frame, 0)
   previous = window[-1]
-  previous_present = jnp.any(previous[:, :2] != 0, axis=-1)    # window all-or-nothing
-  copy = ~present & previous_present & (counter < k)           # rule (a)
-  clear = ~present & previous_present & (counter >= k)         # rule (b)
-  fill = present & ~previous_present                           # rule (c)
-  new = jnp.where(copy[:, None], previous, frame)              # zero when missing
+  previous_present = jnp.any(previous[:, :2] != 0, axis=-1)  # window all-or-nothing
+  copy = ~present & previous_present & (counter < k)  # rule (a)
+  clear = ~present & previous_present & (counter >= k)  # rule (b)
+  fill = present & ~previous_present  # rule (c)
+  new = jnp.where(copy[:, None], previous, frame)  # zero when missing
   shifted = jnp.concatenate([window[1:], new[None]], axis=0)
   window = jnp.where(fill[None, :, None], frame[None], shifted)
   window = jnp.where(clear[None, :, None], 0, window)

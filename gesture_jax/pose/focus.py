@@ -170,9 +170,10 @@ def _hand_box(hand_keypoints, pose, wrist_depth, focal_px, hand_extent_m, side):
   present = skeleton.present_mask(hand_keypoints)
   n = jnp.sum(present, axis=-1)
   xy = jnp.where(present[..., None], hand_keypoints[..., :2], 0.0)
-  kp_center = jnp.sum(xy, axis=-2) / jnp.maximum(n, 1)[..., None]     # eq. 4.4
+  kp_center = jnp.sum(xy, axis=-2) / jnp.maximum(n, 1)[..., None]  # eq. 4.4
   elbow_i, wrist_i = _ARM[side]
-  arm_ok = skeleton.present_mask(pose[..., elbow_i, :]) & skeleton.present_mask(pose[..., wrist_i, :])
+  arm_ok = skeleton.present_mask(pose[..., elbow_i, :]) & skeleton.present_mask(pose[...,
+                                                                                     wrist_i, :])
   elbow = jnp.where(arm_ok[..., None], pose[..., elbow_i, :2], 0.0)
   wrist = jnp.where(arm_ok[..., None], pose[..., wrist_i, :2], 0.0)
   arm_center, side_px, angle = hands.forearm_box(elbow, wrist, wrist_depth, focal_px, hand_extent_m)
@@ -196,9 +197,8 @@ def hand_boxes(pose, hand_left, hand_right, depth_left, depth_right, focal_px,
   return left, right
 
 
-def crop_hands(image, pose, hand_left, hand_right, depth_left, depth_right, focal_px,
-               out_size=224, *, mirror_left=True, interpolation='linear',
-               hand_extent_m=hands.HAND_EXTENT_M):
+def crop_hands(image, pose, hand_left, hand_right, depth_left, depth_right, focal_px, out_size=224,
+               *, mirror_left=True, interpolation='linear', hand_extent_m=hands.HAND_EXTENT_M):
   """Rotated left and right hand crops of one frame (host side, numpy).
 
   Args:
@@ -258,6 +258,6 @@ def rotated_box_iou(box_a, box_b) -> np.ndarray:
     rb = ((b[i, 0], b[i, 1]), (b[i, 2], b[i, 2]), math.degrees(b[i, 3]))
     _, points = cv2.rotatedRectangleIntersection(ra, rb)
     inter = 0.0 if points is None else float(cv2.contourArea(cv2.convexHull(points)))
-    union = a[i, 2] ** 2 + b[i, 2] ** 2 - inter
+    union = a[i, 2]**2 + b[i, 2]**2 - inter
     out[i] = min(max(inter / union, 0.0), 1.0) if union > 0 else 0.0
   return out.reshape(lead)

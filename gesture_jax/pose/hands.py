@@ -57,14 +57,13 @@ _INTERPOLATION = {
     "cubic": cv2.INTER_CUBIC,
 }
 
-
 # ---------------------------------------------------------------------------
 # Box geometry (pure jnp)
 # ---------------------------------------------------------------------------
 
 
 def forearm_box(elbow_xy, wrist_xy, depth_m, focal_px, hand_extent_m=HAND_EXTENT_M):
-    """Hand box from the forearm: centre, side length and tilt.
+  """Hand box from the forearm: centre, side length and tilt.
 
     Args:
       elbow_xy: ``[..., 2]`` elbow pixel coordinates ``(x, y)``.
@@ -88,26 +87,26 @@ def forearm_box(elbow_xy, wrist_xy, depth_m, focal_px, hand_extent_m=HAND_EXTENT
 
     Pure ``jnp``; works under ``jit`` and ``vmap``.
     """
-    elbow_xy = jnp.asarray(elbow_xy, dtype=jnp.float32)
-    wrist_xy = jnp.asarray(wrist_xy, dtype=jnp.float32)
-    depth_m = jnp.asarray(depth_m, dtype=jnp.float32)
-    focal_px = jnp.asarray(focal_px, dtype=jnp.float32)
-    forearm = wrist_xy - elbow_xy
-    center = wrist_xy + FOREARM_EXTENSION * forearm
-    angle = jnp.arctan2(forearm[..., 1], forearm[..., 0])
-    valid = jnp.isfinite(depth_m) & (depth_m > 0)
-    safe_depth = jnp.where(valid, depth_m, 1.0)
-    side = jnp.where(valid, focal_px * hand_extent_m / safe_depth, 0.0)
-    lead = jnp.broadcast_shapes(center.shape[:-1], angle.shape, side.shape)
-    return (
-        jnp.broadcast_to(center, lead + (2,)),
-        jnp.broadcast_to(side, lead),
-        jnp.broadcast_to(angle, lead),
-    )
+  elbow_xy = jnp.asarray(elbow_xy, dtype=jnp.float32)
+  wrist_xy = jnp.asarray(wrist_xy, dtype=jnp.float32)
+  depth_m = jnp.asarray(depth_m, dtype=jnp.float32)
+  focal_px = jnp.asarray(focal_px, dtype=jnp.float32)
+  forearm = wrist_xy - elbow_xy
+  center = wrist_xy + FOREARM_EXTENSION * forearm
+  angle = jnp.arctan2(forearm[..., 1], forearm[..., 0])
+  valid = jnp.isfinite(depth_m) & (depth_m > 0)
+  safe_depth = jnp.where(valid, depth_m, 1.0)
+  side = jnp.where(valid, focal_px * hand_extent_m / safe_depth, 0.0)
+  lead = jnp.broadcast_shapes(center.shape[:-1], angle.shape, side.shape)
+  return (
+      jnp.broadcast_to(center, lead + (2,)),
+      jnp.broadcast_to(side, lead),
+      jnp.broadcast_to(angle, lead),
+  )
 
 
 def hand_is_low(elbow_xy, wrist_xy):
-    """Whether the forearm points into the lower two quadrants (report ``None``).
+  """Whether the forearm points into the lower two quadrants (report ``None``).
 
     ch. 3.3: the detector answers ``None`` without classifying when the line
     elbow -> wrist lies in the lower two quadrants of axes centred at the
@@ -126,13 +125,13 @@ def hand_is_low(elbow_xy, wrist_xy):
     Returns:
       ``bool[...]``. Pure ``jnp``; works under ``jit`` and ``vmap``.
     """
-    elbow_xy = jnp.asarray(elbow_xy, dtype=jnp.float32)
-    wrist_xy = jnp.asarray(wrist_xy, dtype=jnp.float32)
-    return wrist_xy[..., 1] > elbow_xy[..., 1]
+  elbow_xy = jnp.asarray(elbow_xy, dtype=jnp.float32)
+  wrist_xy = jnp.asarray(wrist_xy, dtype=jnp.float32)
+  return wrist_xy[..., 1] > elbow_xy[..., 1]
 
 
 def update_joint_depth(prev_depth, new_depth, confidence, threshold=DEPTH_CONFIDENCE_THRESHOLD):
-    """Confidence-gated update of joint depths (ch. 3.2.3).
+  """Confidence-gated update of joint depths (ch. 3.2.3).
 
     A joint may be occluded (by the robot or the body), in which case the depth
     map reports the occluder. The thesis therefore only takes a new depth when
@@ -150,11 +149,11 @@ def update_joint_depth(prev_depth, new_depth, confidence, threshold=DEPTH_CONFID
     Returns:
       ``[...]`` updated depths (broadcast of the inputs). Pure ``jnp``.
     """
-    prev_depth = jnp.asarray(prev_depth)
-    new_depth = jnp.asarray(new_depth)
-    confidence = jnp.asarray(confidence)
-    take = (confidence > threshold) & jnp.isfinite(new_depth)
-    return jnp.where(take, new_depth, prev_depth)
+  prev_depth = jnp.asarray(prev_depth)
+  new_depth = jnp.asarray(new_depth)
+  confidence = jnp.asarray(confidence)
+  take = (confidence > threshold) & jnp.isfinite(new_depth)
+  return jnp.where(take, new_depth, prev_depth)
 
 
 # ---------------------------------------------------------------------------
@@ -163,35 +162,37 @@ def update_joint_depth(prev_depth, new_depth, confidence, threshold=DEPTH_CONFID
 
 
 def _patch_indices(xp, wrist_xy, patch):
-    """Row/column indices ``[..., patch]`` of the patch around ``wrist_xy``.
+  """Row/column indices ``[..., patch]`` of the patch around ``wrist_xy``.
 
     The patch starts at ``round(c) - patch // 2``: for patch 6 and a wrist on
     pixel (x, y) it covers columns ``x-3 .. x+2`` and rows ``y-3 .. y+2``;
     an odd patch is symmetric around the wrist pixel.
     """
-    offsets = xp.arange(patch) - patch // 2
-    centre = xp.floor(wrist_xy + 0.5)  # round half up, [..., 2]
-    finite = xp.all(xp.isfinite(centre), axis=-1)
-    centre = xp.where(finite[..., None], centre, 0.0).astype(xp.int32)
-    cols = centre[..., 0, None] + offsets
-    rows = centre[..., 1, None] + offsets
-    return rows, cols, finite
+  offsets = xp.arange(patch) - patch // 2
+  centre = xp.floor(wrist_xy + 0.5)  # round half up, [..., 2]
+  finite = xp.all(xp.isfinite(centre), axis=-1)
+  centre = xp.where(finite[..., None], centre, 0.0).astype(xp.int32)
+  cols = centre[..., 0, None] + offsets
+  rows = centre[..., 1, None] + offsets
+  return rows, cols, finite
 
 
 def _patch_mean(xp, depth, wrist_xy, patch, valid_min, valid_max):
-    height, width = depth.shape
-    rows, cols, finite = _patch_indices(xp, wrist_xy, patch)
-    inside = ((rows >= 0) & (rows < height))[..., :, None] & ((cols >= 0) & (cols < width))[..., None, :]
-    values = depth[xp.clip(rows, 0, height - 1)[..., :, None], xp.clip(cols, 0, width - 1)[..., None, :]]
-    valid = inside & xp.isfinite(values) & (values > valid_min) & (values <= valid_max)
-    valid = valid & finite[..., None, None]
-    total = xp.sum(xp.where(valid, values, 0.0), axis=(-2, -1))
-    count = xp.sum(valid, axis=(-2, -1))
-    return xp.where(count > 0, total / xp.maximum(count, 1), xp.nan)
+  height, width = depth.shape
+  rows, cols, finite = _patch_indices(xp, wrist_xy, patch)
+  inside = ((rows >= 0) & (rows < height))[..., :, None] & ((cols >= 0) &
+                                                            (cols < width))[..., None, :]
+  values = depth[xp.clip(rows, 0, height - 1)[..., :, None],
+                 xp.clip(cols, 0, width - 1)[..., None, :]]
+  valid = inside & xp.isfinite(values) & (values > valid_min) & (values <= valid_max)
+  valid = valid & finite[..., None, None]
+  total = xp.sum(xp.where(valid, values, 0.0), axis=(-2, -1))
+  count = xp.sum(valid, axis=(-2, -1))
+  return xp.where(count > 0, total / xp.maximum(count, 1), xp.nan)
 
 
 def wrist_depth(depth, wrist_xy, patch=WRIST_PATCH, valid_min=0.0, valid_max=math.inf):
-    """Mean of the valid depth values in the ``patch x patch`` window at the wrist.
+  """Mean of the valid depth values in the ``patch x patch`` window at the wrist.
 
     Host-side numpy version (used when reading data sets); see
     ``wrist_depth_jax`` for the jit-able one (same numbers).
@@ -216,20 +217,20 @@ def wrist_depth(depth, wrist_xy, patch=WRIST_PATCH, valid_min=0.0, valid_max=mat
       or NaN when the window holds no valid value or the wrist is non-finite;
       callers skip such samples (``forearm_box`` turns NaN into side 0).
     """
-    depth = np.asarray(depth, dtype=np.float64)
-    if depth.ndim != 2:
-        raise ValueError(f"wrist_depth: depth must be [H, W], got shape {depth.shape}")
-    wrist_xy = np.asarray(wrist_xy, dtype=np.float64)
-    if wrist_xy.shape[-1:] != (2,):
-        raise ValueError(f"wrist_depth: wrist_xy must be [..., 2], got shape {wrist_xy.shape}")
-    if patch < 1:
-        raise ValueError(f"wrist_depth: patch must be >= 1, got {patch}")
-    with np.errstate(invalid="ignore"):
-        return _patch_mean(np, depth, wrist_xy, int(patch), valid_min, valid_max)[()]
+  depth = np.asarray(depth, dtype=np.float64)
+  if depth.ndim != 2:
+    raise ValueError(f"wrist_depth: depth must be [H, W], got shape {depth.shape}")
+  wrist_xy = np.asarray(wrist_xy, dtype=np.float64)
+  if wrist_xy.shape[-1:] != (2,):
+    raise ValueError(f"wrist_depth: wrist_xy must be [..., 2], got shape {wrist_xy.shape}")
+  if patch < 1:
+    raise ValueError(f"wrist_depth: patch must be >= 1, got {patch}")
+  with np.errstate(invalid="ignore"):
+    return _patch_mean(np, depth, wrist_xy, int(patch), valid_min, valid_max)[()]
 
 
 def wrist_depth_jax(depth, wrist_xy, patch=WRIST_PATCH, valid_min=0.0, valid_max=math.inf):
-    """``jnp`` version of ``wrist_depth`` (float32; jit/vmap-able, ``patch`` static).
+  """``jnp`` version of ``wrist_depth`` (float32; jit/vmap-able, ``patch`` static).
 
     Args:
       depth: ``[H, W]`` depth map.
@@ -238,9 +239,9 @@ def wrist_depth_jax(depth, wrist_xy, patch=WRIST_PATCH, valid_min=0.0, valid_max
     Returns:
       ``float32[...]`` mean of the valid values, NaN where there is none.
     """
-    depth = jnp.asarray(depth, dtype=jnp.float32)
-    wrist_xy = jnp.asarray(wrist_xy, dtype=jnp.float32)
-    return _patch_mean(jnp, depth, wrist_xy, int(patch), valid_min, valid_max)
+  depth = jnp.asarray(depth, dtype=jnp.float32)
+  wrist_xy = jnp.asarray(wrist_xy, dtype=jnp.float32)
+  return _patch_mean(jnp, depth, wrist_xy, int(patch), valid_min, valid_max)
 
 
 # ---------------------------------------------------------------------------
@@ -249,26 +250,26 @@ def wrist_depth_jax(depth, wrist_xy, patch=WRIST_PATCH, valid_min=0.0, valid_max
 
 
 def _crop_affine(xp, center_xy, side_px, angle_rad, out_size, dtype):
-    center_xy = xp.asarray(center_xy, dtype=dtype)
-    side_px = xp.asarray(side_px, dtype=dtype)
-    angle_rad = xp.asarray(angle_rad, dtype=dtype)
-    scale = out_size / side_px
-    sin, cos = xp.sin(angle_rad), xp.cos(angle_rad)
-    # Rotation by (-pi/2 - angle) maps the forearm direction (cos a, sin a)
-    # onto (0, -1), i.e. "up" in an image whose y grows downward.
-    r00, r01 = -sin, cos
-    r10, r11 = -cos, -sin
-    half = (out_size - 1) / 2.0  # centre of the output in pixel-centre coordinates
-    cx, cy = center_xy[..., 0], center_xy[..., 1]
-    tx = half - scale * (r00 * cx + r01 * cy)
-    ty = half - scale * (r10 * cx + r11 * cy)
-    row0 = xp.stack(xp.broadcast_arrays(scale * r00, scale * r01, tx), axis=-1)
-    row1 = xp.stack(xp.broadcast_arrays(scale * r10, scale * r11, ty), axis=-1)
-    return xp.stack([row0, row1], axis=-2)
+  center_xy = xp.asarray(center_xy, dtype=dtype)
+  side_px = xp.asarray(side_px, dtype=dtype)
+  angle_rad = xp.asarray(angle_rad, dtype=dtype)
+  scale = out_size / side_px
+  sin, cos = xp.sin(angle_rad), xp.cos(angle_rad)
+  # Rotation by (-pi/2 - angle) maps the forearm direction (cos a, sin a)
+  # onto (0, -1), i.e. "up" in an image whose y grows downward.
+  r00, r01 = -sin, cos
+  r10, r11 = -cos, -sin
+  half = (out_size - 1) / 2.0  # centre of the output in pixel-centre coordinates
+  cx, cy = center_xy[..., 0], center_xy[..., 1]
+  tx = half - scale * (r00 * cx + r01 * cy)
+  ty = half - scale * (r10 * cx + r11 * cy)
+  row0 = xp.stack(xp.broadcast_arrays(scale * r00, scale * r01, tx), axis=-1)
+  row1 = xp.stack(xp.broadcast_arrays(scale * r10, scale * r11, ty), axis=-1)
+  return xp.stack([row0, row1], axis=-2)
 
 
 def crop_affine(center_xy, side_px, angle_rad, out_size):
-    """2x3 affine map from image pixels to crop pixels (pure ``jnp``).
+  """2x3 affine map from image pixels to crop pixels (pure ``jnp``).
 
     ``crop_xy = M[..., :, :2] @ image_xy + M[..., :, 2]``. The map rotates by
     ``-pi/2 - angle_rad`` about ``center_xy`` (so the forearm direction,
@@ -290,18 +291,18 @@ def crop_affine(center_xy, side_px, angle_rad, out_size):
       returns); ``cv2.warpAffine(image, M, (out_size, out_size))`` produces the
       crop, and ``transform_points`` maps keypoints into it.
     """
-    return _crop_affine(jnp, center_xy, side_px, angle_rad, out_size, jnp.float32)
+  return _crop_affine(jnp, center_xy, side_px, angle_rad, out_size, jnp.float32)
 
 
 def transform_points(matrix, points_xy):
-    """Apply a ``[..., 2, 3]`` affine map to points ``[..., P, 2]`` (pure ``jnp``).
+  """Apply a ``[..., 2, 3]`` affine map to points ``[..., P, 2]`` (pure ``jnp``).
 
     Returns ``[..., P, 2]``, e.g. hand keypoints in crop coordinates with
     ``matrix = crop_affine(...)``.
     """
-    matrix = jnp.asarray(matrix)
-    points_xy = jnp.asarray(points_xy)
-    return jnp.einsum("...ij,...pj->...pi", matrix[..., :, :2], points_xy) + matrix[..., None, :, 2]
+  matrix = jnp.asarray(matrix)
+  points_xy = jnp.asarray(points_xy)
+  return jnp.einsum("...ij,...pj->...pi", matrix[..., :, :2], points_xy) + matrix[..., None, :, 2]
 
 
 def crop_rotated(
@@ -314,7 +315,7 @@ def crop_rotated(
     interpolation="linear",
     border_value=0,
 ):
-    """Crop the tilted hand box, turn it upright and resize it (host side).
+  """Crop the tilted hand box, turn it upright and resize it (host side).
 
     One ``cv2.warpAffine`` with ``crop_affine``'s matrix (computed in float64):
     no crop-then-rotate, so nothing is cut at the box corners and the image is
@@ -340,51 +341,54 @@ def crop_rotated(
       ``[out_size, out_size, C]`` (or ``[out_size, out_size]`` for a 2-D input)
       with the input's dtype.
     """
-    image = np.asarray(image)
-    if image.ndim not in (2, 3):
-        raise ValueError(f"crop_rotated: image must be [H, W] or [H, W, C], got shape {image.shape}")
-    if interpolation not in _INTERPOLATION:
-        raise ValueError(f"crop_rotated: interpolation must be one of {sorted(_INTERPOLATION)}, got {interpolation!r}")
-    if int(out_size) != out_size or out_size < 1:
-        raise ValueError(f"crop_rotated: out_size must be a positive int, got {out_size!r}")
-    out_size = int(out_size)
-    side = float(side_px)
-    if not math.isfinite(side) or side <= 0:
-        raise ValueError(f"crop_rotated: side_px must be finite and > 0, got {side_px!r} (invalid wrist depth?)")
-    center = np.asarray(center_xy, dtype=np.float64)
-    if center.shape != (2,) or not np.all(np.isfinite(center)):
-        raise ValueError(f"crop_rotated: center_xy must be 2 finite numbers, got {center_xy!r}")
-    angle = float(angle_rad)
-    if not math.isfinite(angle):
-        raise ValueError(f"crop_rotated: angle_rad must be finite, got {angle_rad!r}")
+  image = np.asarray(image)
+  if image.ndim not in (2, 3):
+    raise ValueError(f"crop_rotated: image must be [H, W] or [H, W, C], got shape {image.shape}")
+  if interpolation not in _INTERPOLATION:
+    raise ValueError(
+        f"crop_rotated: interpolation must be one of {sorted(_INTERPOLATION)}, got {interpolation!r}"
+    )
+  if int(out_size) != out_size or out_size < 1:
+    raise ValueError(f"crop_rotated: out_size must be a positive int, got {out_size!r}")
+  out_size = int(out_size)
+  side = float(side_px)
+  if not math.isfinite(side) or side <= 0:
+    raise ValueError(
+        f"crop_rotated: side_px must be finite and > 0, got {side_px!r} (invalid wrist depth?)")
+  center = np.asarray(center_xy, dtype=np.float64)
+  if center.shape != (2,) or not np.all(np.isfinite(center)):
+    raise ValueError(f"crop_rotated: center_xy must be 2 finite numbers, got {center_xy!r}")
+  angle = float(angle_rad)
+  if not math.isfinite(angle):
+    raise ValueError(f"crop_rotated: angle_rad must be finite, got {angle_rad!r}")
 
-    forward = _crop_affine(np, center, side, angle, out_size, np.float64)
-    flags = _INTERPOLATION[interpolation]
-    channels = 1 if image.ndim == 2 else image.shape[2]
-    if isinstance(border_value, Sequence) or np.ndim(border_value) > 0:
-        fill = [float(v) for v in np.ravel(border_value)]
-        if len(fill) != channels:
-            raise ValueError(f"crop_rotated: border_value has {len(fill)} values for {channels} channels")
-    else:
-        fill = [float(border_value)] * channels
+  forward = _crop_affine(np, center, side, angle, out_size, np.float64)
+  flags = _INTERPOLATION[interpolation]
+  channels = 1 if image.ndim == 2 else image.shape[2]
+  if isinstance(border_value, Sequence) or np.ndim(border_value) > 0:
+    fill = [float(v) for v in np.ravel(border_value)]
+    if len(fill) != channels:
+      raise ValueError(f"crop_rotated: border_value has {len(fill)} values for {channels} channels")
+  else:
+    fill = [float(border_value)] * channels
 
-    def warp(img, values):
-        # cv2 reads a scalar border as (v, 0, 0, 0): always pass all four.
-        border = tuple(values) + (0.0,) * (4 - len(values))
-        return cv2.warpAffine(
-            np.ascontiguousarray(img),
-            forward,
-            (out_size, out_size),
-            flags=flags,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=border,
-        )
+  def warp(img, values):
+    # cv2 reads a scalar border as (v, 0, 0, 0): always pass all four.
+    border = tuple(values) + (0.0,) * (4 - len(values))
+    return cv2.warpAffine(
+        np.ascontiguousarray(img),
+        forward,
+        (out_size, out_size),
+        flags=flags,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=border,
+    )
 
-    if image.ndim == 2:
-        return warp(image, fill)
-    # cv2 handles at most 4 channels per call and drops a singleton channel axis.
-    pieces = [
-        warp(image[:, :, start : start + 4], fill[start : start + 4]).reshape(out_size, out_size, -1)
-        for start in range(0, channels, 4)
-    ]
-    return np.concatenate(pieces, axis=2)
+  if image.ndim == 2:
+    return warp(image, fill)
+  # cv2 handles at most 4 channels per call and drops a singleton channel axis.
+  pieces = [
+      warp(image[:, :, start:start + 4], fill[start:start + 4]).reshape(out_size, out_size, -1)
+      for start in range(0, channels, 4)
+  ]
+  return np.concatenate(pieces, axis=2)

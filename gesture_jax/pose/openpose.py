@@ -39,6 +39,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from gesture_jax import files
 from gesture_jax.pose import skeleton
 
 OPENPOSE_JSON_VERSION = 1.3
@@ -114,9 +115,11 @@ def write_frame(path, pose: np.ndarray, hand_left: np.ndarray | None = None,
     ValueError: wrong shapes or non-finite values, naming the file.
   """
   path = os.fspath(path)
-  arrays = {'pose_keypoints_2d': (pose, skeleton.NUM_BODY_25),
-            'hand_left_keypoints_2d': (hand_left, skeleton.NUM_HAND_21),
-            'hand_right_keypoints_2d': (hand_right, skeleton.NUM_HAND_21)}
+  arrays = {
+      'pose_keypoints_2d': (pose, skeleton.NUM_BODY_25),
+      'hand_left_keypoints_2d': (hand_left, skeleton.NUM_HAND_21),
+      'hand_right_keypoints_2d': (hand_right, skeleton.NUM_HAND_21)
+  }
   flat = {}
   any_detected = False
   for key, (values, joints) in arrays.items():
@@ -144,17 +147,9 @@ def write_frame(path, pose: np.ndarray, hand_left: np.ndarray | None = None,
         'hand_left_keypoints_3d': [],
         'hand_right_keypoints_3d': [],
     })
-  text = json.dumps({'version': OPENPOSE_JSON_VERSION, 'people': people},
-                    separators=(',', ':'))
-  tmp = f'{path}.tmp{os.getpid()}'
-  try:
-    with open(tmp, 'w') as f:
-      f.write(text)
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.unlink(tmp)
-    raise
+  text = json.dumps({'version': OPENPOSE_JSON_VERSION, 'people': people}, separators=(',', ':'))
+  with files.atomic_write(path) as f:
+    f.write(text)
 
 
 def _keypoints(person: dict, keys: tuple[str, ...], path: str) -> list | None:
@@ -190,10 +185,9 @@ def _pose(person: dict, path: str) -> np.ndarray:
   if array.size == 3 * skeleton.NUM_COCO_18:
     coco = array.reshape(skeleton.NUM_COCO_18, 3)
     return skeleton.coco18_to_body25(coco).astype(np.float32)
-  raise OpenPoseFormatError(
-      f'{path}: "pose_keypoints_2d" has {array.size} values; expected '
-      f'{3 * skeleton.NUM_BODY_25} (BODY_25) or {3 * skeleton.NUM_COCO_18} '
-      f'(COCO-18)')
+  raise OpenPoseFormatError(f'{path}: "pose_keypoints_2d" has {array.size} values; expected '
+                            f'{3 * skeleton.NUM_BODY_25} (BODY_25) or {3 * skeleton.NUM_COCO_18} '
+                            f'(COCO-18)')
 
 
 def _hand(person: dict, side: str, path: str) -> np.ndarray:
@@ -203,22 +197,19 @@ def _hand(person: dict, side: str, path: str) -> np.ndarray:
     return np.zeros((skeleton.NUM_HAND_21, 3), np.float32)
   array = _to_array(values, key, path)
   if array.size != 3 * skeleton.NUM_HAND_21:
-    raise OpenPoseFormatError(
-        f'{path}: "{key}" has {array.size} values; expected '
-        f'{3 * skeleton.NUM_HAND_21} (21 points)')
+    raise OpenPoseFormatError(f'{path}: "{key}" has {array.size} values; expected '
+                              f'{3 * skeleton.NUM_HAND_21} (21 points)')
   return array.reshape(skeleton.NUM_HAND_21, 3).astype(np.float32)
 
 
-def parse_frame(text: str, path: str = '<string>'
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def parse_frame(text: str, path: str = '<string>') -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """`read_frame` on JSON text; `path` is only used in error messages."""
   try:
     data = json.loads(text)
   except (json.JSONDecodeError, UnicodeDecodeError) as e:
     raise OpenPoseFormatError(f'{path}: malformed JSON: {e}') from None
   if not isinstance(data, dict) or not isinstance(data.get('people'), list):
-    raise OpenPoseFormatError(
-        f'{path}: not an OpenPose keypoint file (no "people" list)')
+    raise OpenPoseFormatError(f'{path}: not an OpenPose keypoint file (no "people" list)')
   best = None
   for i, person in enumerate(data['people']):
     if not isinstance(person, dict):
@@ -230,9 +221,9 @@ def parse_frame(text: str, path: str = '<string>'
     if best is None or score > best[0]:
       best = (score, pose, *hands)
   if best is None:
-    return (np.zeros((skeleton.NUM_BODY_25, 3), np.float32),
-            np.zeros((skeleton.NUM_HAND_21, 3), np.float32),
-            np.zeros((skeleton.NUM_HAND_21, 3), np.float32))
+    return (np.zeros(
+        (skeleton.NUM_BODY_25, 3), np.float32), np.zeros(
+            (skeleton.NUM_HAND_21, 3), np.float32), np.zeros((skeleton.NUM_HAND_21, 3), np.float32))
   return best[1], best[2], best[3]
 
 
@@ -293,8 +284,7 @@ def list_frames(directory, video: str | None = None) -> list[tuple[int, str]]:
   return sorted(next(iter(found.values())))
 
 
-def read_sequence(directory, video: str | None = None, *,
-                  strict: bool = True) -> OpenPoseSequence:
+def read_sequence(directory, video: str | None = None, *, strict: bool = True) -> OpenPoseSequence:
   """Reads all frames of one video, sorted by the 12-digit frame number.
 
   Args:
@@ -324,7 +314,6 @@ def read_sequence(directory, video: str | None = None, *,
         raise
       bad.append(path)
   name = parse_frame_filename(frames[0][1])[0]
-  return OpenPoseSequence(
-      pose=pose, hand_left=hand_left, hand_right=hand_right,
-      frame_index=np.array([index for index, _ in frames], np.int64),
-      video=name, bad_files=tuple(bad))
+  return OpenPoseSequence(pose=pose, hand_left=hand_left, hand_right=hand_right,
+                          frame_index=np.array([index for index, _ in frames],
+                                               np.int64), video=name, bad_files=tuple(bad))

@@ -19,10 +19,31 @@ import numpy as np
 
 # OpenPose BODY_25 order (openpose/doc/output.md, "Pose Output Format (BODY_25)").
 BODY_25 = (
-    'Nose', 'Neck', 'RShoulder', 'RElbow', 'RWrist', 'LShoulder', 'LElbow',
-    'LWrist', 'MidHip', 'RHip', 'RKnee', 'RAnkle', 'LHip', 'LKnee', 'LAnkle',
-    'REye', 'LEye', 'REar', 'LEar', 'LBigToe', 'LSmallToe', 'LHeel',
-    'RBigToe', 'RSmallToe', 'RHeel',
+    'Nose',
+    'Neck',
+    'RShoulder',
+    'RElbow',
+    'RWrist',
+    'LShoulder',
+    'LElbow',
+    'LWrist',
+    'MidHip',
+    'RHip',
+    'RKnee',
+    'RAnkle',
+    'LHip',
+    'LKnee',
+    'LAnkle',
+    'REye',
+    'LEye',
+    'REar',
+    'LEar',
+    'LBigToe',
+    'LSmallToe',
+    'LHeel',
+    'RBigToe',
+    'RSmallToe',
+    'RHeel',
 )
 NUM_BODY_25 = len(BODY_25)
 
@@ -57,9 +78,24 @@ UPPER_8 = (NOSE, NECK, RSHOULDER, RELBOW, RWRIST, LSHOULDER, LELBOW, LWRIST)
 
 # OpenPose COCO order (18 joints, no MidHip and no feet).
 COCO_18 = (
-    'Nose', 'Neck', 'RShoulder', 'RElbow', 'RWrist', 'LShoulder', 'LElbow',
-    'LWrist', 'RHip', 'RKnee', 'RAnkle', 'LHip', 'LKnee', 'LAnkle', 'REye',
-    'LEye', 'REar', 'LEar',
+    'Nose',
+    'Neck',
+    'RShoulder',
+    'RElbow',
+    'RWrist',
+    'LShoulder',
+    'LElbow',
+    'LWrist',
+    'RHip',
+    'RKnee',
+    'RAnkle',
+    'LHip',
+    'LKnee',
+    'LAnkle',
+    'REye',
+    'LEye',
+    'REar',
+    'LEar',
 )
 NUM_COCO_18 = len(COCO_18)
 
@@ -69,11 +105,26 @@ COCO18_TO_BODY25 = tuple(BODY_25.index(name) for name in COCO_18)
 # OpenPose hand order: wrist, then 4 joints per finger from the base to the tip.
 HAND_21 = (
     'Wrist',
-    'ThumbCMC', 'ThumbMCP', 'ThumbIP', 'ThumbTip',
-    'IndexMCP', 'IndexPIP', 'IndexDIP', 'IndexTip',
-    'MiddleMCP', 'MiddlePIP', 'MiddleDIP', 'MiddleTip',
-    'RingMCP', 'RingPIP', 'RingDIP', 'RingTip',
-    'PinkyMCP', 'PinkyPIP', 'PinkyDIP', 'PinkyTip',
+    'ThumbCMC',
+    'ThumbMCP',
+    'ThumbIP',
+    'ThumbTip',
+    'IndexMCP',
+    'IndexPIP',
+    'IndexDIP',
+    'IndexTip',
+    'MiddleMCP',
+    'MiddlePIP',
+    'MiddleDIP',
+    'MiddleTip',
+    'RingMCP',
+    'RingPIP',
+    'RingDIP',
+    'RingTip',
+    'PinkyMCP',
+    'PinkyPIP',
+    'PinkyDIP',
+    'PinkyTip',
 )
 NUM_HAND_21 = len(HAND_21)
 HAND_WRIST = 0
@@ -103,8 +154,7 @@ def coco18_to_body25(keypoints):
   """
   xp = _namespace(keypoints)
   if keypoints.shape[-2:] != (NUM_COCO_18, 3):
-    raise ValueError(
-        f'expected COCO-18 keypoints [..., 18, 3], got {tuple(keypoints.shape)}')
+    raise ValueError(f'expected COCO-18 keypoints [..., 18, 3], got {tuple(keypoints.shape)}')
   # Source COCO index for every BODY_25 slot; -1 marks slots COCO lacks.
   source = [-1] * NUM_BODY_25
   for coco_index, body_index in enumerate(COCO18_TO_BODY25):
@@ -140,12 +190,14 @@ def _namespace(x):
 
 
 def _mirror_map(names):
+
   def partner(name):
     if name[0] == 'R' and 'L' + name[1:] in names:
       return 'L' + name[1:]
     if name[0] == 'L' and 'R' + name[1:] in names:
       return 'R' + name[1:]
     return name
+
   return tuple(names.index(partner(name)) for name in names)
 
 

@@ -14,21 +14,9 @@ the depth of the Neck from the 97-component upper-body vector
 depth sensor: the neck depth scale-normalizes the pose (``focus.normalize_scale``),
 the wrist depths size the hand crops (``focus.hand_box``).
 
-Data (``frame_tables.read_synthetic`` / ``frame_tables.read_opensign``) become a *frame table*: a dict
-of numpy arrays with one row per frame::
-
-    pose [N, 25, 3]  hand_left, hand_right [N, 21, 3]   filtered keypoints
-    neck_depth [N]   wrist_depth [N, 2] (left, right)   metres, NaN = unknown
-    hand_boxes [N, 2, 4] (cx, cy, side_px, angle)       NaN = not given
-    focal_px [N]     subject [N] (str)   video [N] (str)
-
-- Synthetic world (``gesture_jax.data.synthetic.upper_body``): list files,
-  OpenPose JSON and ground-truth ``.npz`` per video; the keypoints are
-  filtered per video (eqs. 4.1-4.2) as at run time.
-- OpenSign (thesis's source): per-frame ``.bin`` depth + OpenPose JSON; the
-  depth at the neck / wrist pixel is the median of the valid values in a
-  small patch (robust to the Kinect's flying pixels at the body outline).
-  Single frames are not filtered.
+Data become *frame tables* (``data.frame_tables``: per-frame keypoints with
+neck and wrist depths, from the synthetic IsoGD-layout world or OpenSign
+RGB-D frames).
 
 A frame gives an example for an estimator when the joints it is anchored on
 are detected (``depth_features.REQUIRED_JOINTS``) and its target depth is valid; the others
@@ -82,8 +70,9 @@ CHUNK_ROWS = 4096
 # ch. 4.3.1 / 4.3.2: thesis MSE of f_n, f_l, f_r (on normalized depth).
 THESIS_MSE = {'neck': 8.34e-4, 'left': 4.50e-4, 'right': 6.83e-4}
 # Acceptance on held-out synthetic subjects (issue 4, item 7).
-ACCEPTANCE = {'neck_mean_relative_error': 0.05, 'wrist_mean_relative_error': 0.08,
-              'box_iou_median': 0.7}
+ACCEPTANCE = {
+    'neck_mean_relative_error': 0.05, 'wrist_mean_relative_error': 0.08, 'box_iou_median': 0.7
+}
 
 
 def _rows(fn, *arrays):
@@ -107,8 +96,8 @@ def estimator_examples(table: Mapping[str, np.ndarray], name: str,
   """
   skips = collections.Counter() if skips is None else skips
   pose = np.asarray(table['pose'], np.float32)
-  target = (table['neck_depth'] if name == 'neck'
-            else table['wrist_depth'][:, depth_features.SIDE_INDEX[name]]).astype(np.float32)
+  target = (table['neck_depth'] if name == 'neck' else
+            table['wrist_depth'][:, depth_features.SIDE_INDEX[name]]).astype(np.float32)
   has_joints = _rows(lambda p: depth_features.estimable(p, name), pose)
   has_depth = frame_tables.valid_depth(target)
   skips[f'{name}_joint_missing'] += int(np.sum(~has_joints))
@@ -136,9 +125,12 @@ def training_examples(table: Mapping[str, np.ndarray], name: str, mirror: bool,
                               ('right' if name == 'left' else 'left'))
   pose = depth_features.mirror_pose(source['pose'])
   x = _rows(lambda p: depth_features.estimator_features(p, name), pose)
-  return {'pose': np.concatenate([ex['pose'], pose]), 'x': np.concatenate([ex['x'], x]),
-          'y': np.concatenate([ex['y'], source['y']]),
-          'row': np.concatenate([ex['row'], np.full(len(pose), -1)])}
+  return {
+      'pose': np.concatenate([ex['pose'], pose]), 'x': np.concatenate([ex['x'], x]),
+      'y': np.concatenate([ex['y'],
+                           source['y']]), 'row': np.concatenate([ex['row'],
+                                                                 np.full(len(pose), -1)])
+  }
 
 
 # ---------------------------------------------------------------------------
@@ -151,8 +143,7 @@ def squared_error(pred, target):
   return jnp.square(pred - target)
 
 
-def make_preprocess(name: str, target_transform: str, scale: float = 0.0,
-                    jitter_px: float = 0.0):
+def make_preprocess(name: str, target_transform: str, scale: float = 0.0, jitter_px: float = 0.0):
   """(key, batch, consts, train) -> (standardized features, standardized target).
 
   The features are computed in the jitted step from the batch's UPPER_8
@@ -175,8 +166,9 @@ def build_model(config: ml_collections.ConfigDict) -> depth_mlp.DepthMLP:
                             dropout_rate=float(config.model.dropout_rate))
 
 
-def build_task(config: ml_collections.ConfigDict, name: str, examples: Mapping[str, dict]
-               ) -> tuple[loop.Task, scalers.Standardizer, scalers.TargetScaler]:
+def build_task(
+    config: ml_collections.ConfigDict, name: str,
+    examples: Mapping[str, dict]) -> tuple[loop.Task, scalers.Standardizer, scalers.TargetScaler]:
   """The engine Task of estimator ``name`` and its training-split scalers."""
   for split in ('train', 'validation'):
     if split not in examples or len(examples[split]['y']) == 0:
@@ -184,22 +176,30 @@ def build_task(config: ml_collections.ConfigDict, name: str, examples: Mapping[s
                        '(check the data source and the skip counts)')
   inputs = scalers.Standardizer.fit(examples['train']['x'])
   target = scalers.TargetScaler.fit(examples['train']['y'], config.model.target_transform)
-  splits = {s: pipeline.ArraySource({'pose': e['pose'], 'y': e['y']})
-            for s, e in examples.items() if len(e['y'])}
-  consts = {'x_mean': inputs.mean, 'x_std': inputs.std, 'y_mean': np.float32(target.mean),
-            'y_std': np.float32(target.std)}
-  meta = {'depth_estimator': scalers.scalers_record(
-      inputs, target, estimator=name, feature=depth_features.FEATURE_NAME[name],
-      required_joints=list(depth_features.REQUIRED_JOINTS[name]),
-      model={'widths': [int(w) for w in config.model.widths],
-             'dropout_rate': float(config.model.dropout_rate)},
-      num_train=int(len(examples['train']['y'])))}
+  splits = {
+      s: pipeline.ArraySource({'pose': e['pose'], 'y': e['y']})
+      for s, e in examples.items()
+      if len(e['y'])
+  }
+  consts = {
+      'x_mean': inputs.mean, 'x_std': inputs.std, 'y_mean': np.float32(target.mean),
+      'y_std': np.float32(target.std)
+  }
+  meta = {
+      'depth_estimator':
+          scalers.scalers_record(
+              inputs, target, estimator=name, feature=depth_features.FEATURE_NAME[name],
+              required_joints=list(depth_features.REQUIRED_JOINTS[name]), model={
+                  'widths': [int(w) for w in config.model.widths],
+                  'dropout_rate': float(config.model.dropout_rate)
+              }, num_train=int(len(examples['train']['y'])))
+  }
   model = build_model(config)
   aug = config.augment
   preprocess = make_preprocess(name, target.transform, float(aug.scale), float(aug.jitter_px))
   task = loop.Task(model=model, splits=splits, preprocess=preprocess, class_names=(), consts=consts,
-                   init_variables=functools.partial(depth_mlp.host_init, model),
-                   meta=meta, loss_fn=squared_error)
+                   init_variables=functools.partial(depth_mlp.host_init,
+                                                    model), meta=meta, loss_fn=squared_error)
   return task, inputs, target
 
 
@@ -237,18 +237,21 @@ def load_frames(config: ml_collections.ConfigDict, run_dir: str,
     root = data.dir or os.path.join(run_dir, 'data', 'synthetic')
     if not data.dir and not os.path.exists(os.path.join(root, 'test_list.txt')):
       generate_synthetic(config, root)
-    tables = {s: frame_tables.read_synthetic(root, s, int(data.filter_window), skips)
-              for s in ('train', 'validation', 'test')}
+    tables = {
+        s: frame_tables.read_synthetic(root, s, int(data.filter_window), skips)
+        for s in ('train', 'validation', 'test')
+    }
   elif data.source == 'opensign':
     from gesture_jax.data import opensign
     if not data.dir:
       raise ValueError("config.data.dir is empty: point it at OpenSign-format frames "
                        "(<subject>/<label>/*.bin + *_keypoints.json)")
-    table = frame_tables.read_opensign(data.dir, int(data.depth_patch), float(data.min_confidence), skips)
+    table = frame_tables.read_opensign(data.dir, int(data.depth_patch), float(data.min_confidence),
+                                       skips)
     if len(table['pose']) == 0:
       raise ValueError(f'{data.dir}: no usable OpenSign frames (skips: {dict(skips)})')
-    tables = frame_tables.split_by_subject(table, opensign.split_subjects(table['subject'],
-                                                             int(data.split_seed)))
+    tables = frame_tables.split_by_subject(
+        table, opensign.split_subjects(table['subject'], int(data.split_seed)))
   else:
     raise ValueError(f'config.data.source must be one of {SOURCES}, got {data.source!r}')
   os.makedirs(cache, exist_ok=True)
@@ -289,17 +292,19 @@ def depth_errors(pred, true, baseline: float | None = None,
   pred, true = np.asarray(pred, np.float64), np.asarray(true, np.float64)
   ok = np.isfinite(pred)
   rel = np.abs(pred[ok] - true[ok]) / true[ok]
-  out = {'num_examples': int(len(true)), 'num_predicted': int(ok.sum()),
-         'mean_relative_error': float(rel.mean()) if rel.size else math.nan,
-         'median_relative_error': float(np.median(rel)) if rel.size else math.nan,
-         'p90_relative_error': float(np.percentile(rel, 90)) if rel.size else math.nan,
-         'rmse_m': float(np.sqrt(np.mean((pred[ok] - true[ok]) ** 2))) if rel.size else math.nan}
+  out = {
+      'num_examples': int(len(true)), 'num_predicted': int(ok.sum()),
+      'mean_relative_error': float(rel.mean()) if rel.size else math.nan,
+      'median_relative_error': float(np.median(rel)) if rel.size else math.nan,
+      'p90_relative_error': float(np.percentile(rel, 90)) if rel.size else math.nan,
+      'rmse_m': float(np.sqrt(np.mean((pred[ok] - true[ok])**2))) if rel.size else math.nan
+  }
   if baseline is not None and len(true):
     out['baseline_mean_relative_error'] = float(np.mean(np.abs(baseline - true) / true))
   if normalizer is not None and rel.size:
     lo, hi = normalizer  # Thesis-comparable MSE of min-max normalized depth.
     scale = max(hi - lo, 1e-9)
-    out['mse_normalized'] = float(np.mean(((pred[ok] - true[ok]) / scale) ** 2))
+    out['mse_normalized'] = float(np.mean(((pred[ok] - true[ok]) / scale)**2))
   if subject is not None and rel.size:
     subject = np.asarray(subject)[ok]
     ratio = pred[ok] / true[ok]
@@ -307,9 +312,11 @@ def depth_errors(pred, true, baseline: float | None = None,
     for name in sorted(set(subject.tolist())):
       m = subject == name
       rescaled[m] = np.abs(ratio[m] / np.median(ratio[m]) - 1.0)
-      per[str(name)] = {'bias': float(np.mean(ratio[m] - 1.0)),
-                        'mean_relative_error': float(np.mean(np.abs(ratio[m] - 1.0))),
-                        'num_examples': int(m.sum())}
+      per[str(name)] = {
+          'bias': float(np.mean(ratio[m] - 1.0)),
+          'mean_relative_error': float(np.mean(np.abs(ratio[m] - 1.0))),
+          'num_examples': int(m.sum())
+      }
     out['per_subject'] = per
     out['mean_relative_error_subject_scale_removed'] = float(rescaled.mean())
   return out
@@ -319,9 +326,8 @@ def predicted_boxes(table: Mapping[str, np.ndarray], rows: np.ndarray, side: str
                     hand_extent_m: float = hands.HAND_EXTENT_M) -> np.ndarray:
   """[M, 4] (cx, cy, side_px, angle) of ``focus.hand_box`` at the given wrist depths."""
   hand = table['hand_left' if side == 'left' else 'hand_right'][rows]
-  box = _rows(lambda h, p, d, f: focus.hand_box(h, p, side, d, f, hand_extent_m),
-                 hand, table['pose'][rows], np.asarray(depth, np.float32),
-                 table['focal_px'][rows])
+  box = _rows(lambda h, p, d, f: focus.hand_box(h, p, side, d, f, hand_extent_m), hand,
+              table['pose'][rows], np.asarray(depth, np.float32), table['focal_px'][rows])
   out = np.concatenate([box.center, box.side[:, None], box.angle[:, None]], axis=-1)
   return np.where(box.valid[:, None], out, np.nan)
 
@@ -383,15 +389,18 @@ def evaluate_tables(predict, tables: Mapping[str, Mapping[str, np.ndarray]], run
       # Same pipeline with the true wrist depth: what the box centre and angle
       # alone cost (an upper bound for any depth estimator).
       'median_with_true_depth': float(np.median(iou_true)) if iou.size else math.nan,
-      'num_boxes': int(iou.size)}
+      'num_boxes': int(iou.size)
+  }
   return out
 
 
 def acceptance(summary: Mapping) -> dict:
   """The issue's targets against a summary: {'name': (value, threshold, ok)}."""
-  values = {'neck_mean_relative_error': summary['neck']['mean_relative_error'],
-            'wrist_mean_relative_error': summary['wrist_mean_relative_error'],
-            'box_iou_median': summary['box_iou']['median']}
+  values = {
+      'neck_mean_relative_error': summary['neck']['mean_relative_error'],
+      'wrist_mean_relative_error': summary['wrist_mean_relative_error'],
+      'box_iou_median': summary['box_iou']['median']
+  }
   out = {}
   for k, v in values.items():
     limit = ACCEPTANCE[k]
@@ -403,7 +412,6 @@ def acceptance(summary: Mapping) -> dict:
 # ---------------------------------------------------------------------------
 # The whole job
 # ---------------------------------------------------------------------------
-
 
 SOURCES = ('synthetic', 'opensign')
 
@@ -452,18 +460,24 @@ def train_depth_estimators(config: ml_collections.ConfigDict, run_dir: str, **kw
   engine = {}
   for name in config.estimators:
     example_skips = collections.Counter()
-    examples = {s: training_examples(t, name, bool(config.augment.mirror) and s == 'train',
-                                     example_skips) for s, t in tables.items()}
+    examples = {
+        s: training_examples(t, name,
+                             bool(config.augment.mirror) and s == 'train',
+                             example_skips) for s, t in tables.items()
+    }
     s = train_estimator(config, os.path.join(run_dir, name), name, examples, **kwargs)
-    engine[name] = {'best_step': s['best_step'], 'final_step': s['final_step'],
-                    'validation_loss': s.get('validation', {}).get('loss'),
-                    'test_loss': s.get('test', {}).get('loss'),
-                    'num_examples': {k: len(v['y']) for k, v in examples.items()},
-                    'skipped': dict(example_skips)}
-  summary = {'run_dir': os.path.abspath(run_dir), 'source': config.data.source,
-             'frames': {k: int(len(v['pose'])) for k, v in tables.items()},
-             'subjects': {k: sorted(set(v['subject'].tolist())) for k, v in tables.items()},
-             'skipped': dict(skips), 'engine': engine}
+    engine[name] = {
+        'best_step': s['best_step'], 'final_step': s['final_step'],
+        'validation_loss': s.get('validation', {}).get('loss'), 'test_loss': s.get('test',
+                                                                                   {}).get('loss'),
+        'num_examples': {k: len(v['y']) for k, v in examples.items()}, 'skipped': dict(example_skips)
+    }
+  summary = {
+      'run_dir': os.path.abspath(run_dir), 'source': config.data.source,
+      'frames': {k: int(len(v['pose'])) for k, v in tables.items()},
+      'subjects': {k: sorted(set(v['subject'].tolist())) for k, v in tables.items()},
+      'skipped': dict(skips), 'engine': engine
+  }
   if tuple(config.estimators) == depth_features.ESTIMATORS:
     predict = inference.load_depth_estimators(run_dir)
     summary['validation'] = evaluate_tables(predict, tables, run_dir,
@@ -482,29 +496,32 @@ def base_config() -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   c.seed = 0
   c.estimators = depth_features.ESTIMATORS
-  c.data = ml_collections.ConfigDict(dict(
-      source='synthetic',     # 'synthetic' (generator output) | 'opensign' (manual_dir).
-      dir='',                 # Data root; '' with 'synthetic' generates into the run dir.
-      filter_window=filtering.DEFAULT_WINDOW,  # ch. 4.3.1 K = 7; 1 = off (synthetic).
-      depth_patch=frame_tables.DEPTH_PATCH,  # OpenSign: median over this square at the joint.
-      min_confidence=0.0,     # OpenSign: joints at or below this have no depth.
-      split_seed=0,           # OpenSign: subject split 3:1:1.
-      generate=ml_collections.ConfigDict(dict(  # Synthetic world when dir is ''.
-          subjects=20, classes=12, videos_per_class=2, seed=0, num_workers=1)),
-  ))
-  c.model = ml_collections.ConfigDict(dict(
-      widths=depth_mlp.DEFAULT_WIDTHS, dropout_rate=0.0,
-      target_transform='log_depth'))  # 'depth' | 'log_depth' (scalers.TargetScaler).
-  c.augment = ml_collections.ConfigDict(dict(
-      scale=0.25,             # Apparent size x log-uniform [1/1.25, 1.25], depth / s.
-      jitter_px=0.5,          # Extra Gaussian keypoint noise (pixels).
-      mirror=True))           # Train on mirrored frames too (other arm for f_l / f_r).
-  c.train = ml_collections.ConfigDict(dict(
-      batch_size=256, eval_batch_size=1024, log_every_steps=100, checkpoint_every_steps=0,
-      label_smoothing=0.0))
-  c.optim = ml_collections.ConfigDict(dict(
-      name='adam', learning_rate=1e-3, schedule='cosine', decay=0.0, warmup_steps=100,
-      final_lr_fraction=0.01, momentum=0.9, grad_clip_norm=1.0))
+  c.data = ml_collections.ConfigDict(
+      dict(
+          source='synthetic',  # 'synthetic' (generator output) | 'opensign' (manual_dir).
+          dir='',  # Data root; '' with 'synthetic' generates into the run dir.
+          filter_window=filtering.DEFAULT_WINDOW,  # ch. 4.3.1 K = 7; 1 = off (synthetic).
+          depth_patch=frame_tables.DEPTH_PATCH,  # OpenSign: median over this square at the joint.
+          min_confidence=0.0,  # OpenSign: joints at or below this have no depth.
+          split_seed=0,  # OpenSign: subject split 3:1:1.
+          generate=ml_collections.ConfigDict(
+              dict(  # Synthetic world when dir is ''.
+                  subjects=20, classes=12, videos_per_class=2, seed=0, num_workers=1)),
+      ))
+  c.model = ml_collections.ConfigDict(
+      dict(widths=depth_mlp.DEFAULT_WIDTHS, dropout_rate=0.0,
+           target_transform='log_depth'))  # 'depth' | 'log_depth' (scalers.TargetScaler).
+  c.augment = ml_collections.ConfigDict(
+      dict(
+          scale=0.25,  # Apparent size x log-uniform [1/1.25, 1.25], depth / s.
+          jitter_px=0.5,  # Extra Gaussian keypoint noise (pixels).
+          mirror=True))  # Train on mirrored frames too (other arm for f_l / f_r).
+  c.train = ml_collections.ConfigDict(
+      dict(batch_size=256, eval_batch_size=1024, log_every_steps=100, checkpoint_every_steps=0,
+           label_smoothing=0.0))
+  c.optim = ml_collections.ConfigDict(
+      dict(name='adam', learning_rate=1e-3, schedule='cosine', decay=0.0, warmup_steps=100,
+           final_lr_fraction=0.01, momentum=0.9, grad_clip_norm=1.0))
   c.phase_order = ('all',)
   c.phases = ml_collections.ConfigDict({'all': dict(epochs=60, rules=(('.*', True),))})
   c.checkpoint = ml_collections.ConfigDict(dict(keep=2, best_metric='val/loss', best_mode='min'))

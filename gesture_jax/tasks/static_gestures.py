@@ -92,8 +92,11 @@ def validate(config: ml_collections.ConfigDict, workdir: str, check_data: bool =
 def prepare_dataset(config: ml_collections.ConfigDict):
   """Builds (once) and opens the OpenSign TFDS data set; returns (builder, splits)."""
   data = config.data
-  builder = opensign.prepare({'config': data.builder_config, 'data_dir': data.data_dir or None,
-                              'file_format': 'array_record'}, data.manual_dir)
+  builder = opensign.prepare(
+      {
+          'config': data.builder_config, 'data_dir': data.data_dir or None,
+          'file_format': 'array_record'
+      }, data.manual_dir)
   report = opensign.bad_sample_report(builder)
   if report['total']:
     log.warning('OpenSign: %d bad frames were skipped while preparing (%s)', report['total'],
@@ -108,8 +111,8 @@ def build_task(config: ml_collections.ConfigDict) -> loop.Task:
   class_names = tuple(builder.info.features['label'].names)
   size = builder.builder_config.crop_size
   model = build_model(config, len(class_names))
-  pool = backgrounds.background_pool(config.data.background_seed, config.data.num_backgrounds,
-                                     size, size)
+  pool = backgrounds.background_pool(config.data.background_seed, config.data.num_backgrounds, size,
+                                     size)
   init_variables = None
   if config.model.get('keras_weights'):
     from gesture_jax.models import inception_v3
@@ -123,8 +126,8 @@ def build_task(config: ml_collections.ConfigDict) -> loop.Task:
   return loop.Task(model=model, splits=splits, preprocess=make_preprocess(augment_config(config)),
                    class_names=class_names, consts={'backgrounds': pool},
                    init_variables=init_variables,
-                   meta={'input_size': size, 'model': config.model.to_dict()},
-                   summary={'bad_samples': report['total']})
+                   meta={'input_size': size,
+                         'model': config.model.to_dict()}, summary={'bad_samples': report['total']})
 
 
 def train_static(config: ml_collections.ConfigDict, workdir: str, **kwargs) -> dict:
@@ -138,39 +141,54 @@ def base_config() -> ml_collections.ConfigDict:
   """Every key the static pipeline reads, with the thesis's defaults (ch. 3.3)."""
   c = ml_collections.ConfigDict()
   c.seed = 0
-  c.data = ml_collections.ConfigDict(dict(
-      manual_dir='',            # OpenSign-format frames (see gesture_jax.data.opensign).
-      data_dir='',              # Where TFDS writes the prepared set ('' = ~/tensorflow_datasets).
-      builder_config='crop224',  # crop224 | crop64 | crop224_frame_split.
-      num_backgrounds=64,       # Procedural pattern pool for background substitution.
-      background_seed=1,
-  ))
-  c.model = ml_collections.ConfigDict(dict(
-      name='inception_v3', dropout_rate=0.5, dtype='float32',
-      widths=(32, 64, 128),     # SmallCNN only.
-      convs_per_block=1,        # SmallCNN only.
-      batch_norm=True,          # SmallCNN only.
-      keras_weights='',         # inception_v3_weights_tf_dim_ordering_tf_kernels_notop.h5
-  ))
+  c.data = ml_collections.ConfigDict(
+      dict(
+          manual_dir='',  # OpenSign-format frames (see gesture_jax.data.opensign).
+          data_dir='',  # Where TFDS writes the prepared set ('' = ~/tensorflow_datasets).
+          builder_config='crop224',  # crop224 | crop64 | crop224_frame_split.
+          num_backgrounds=64,  # Procedural pattern pool for background substitution.
+          background_seed=1,
+      ))
+  c.model = ml_collections.ConfigDict(
+      dict(
+          name='inception_v3',
+          dropout_rate=0.5,
+          dtype='float32',
+          widths=(32, 64, 128),  # SmallCNN only.
+          convs_per_block=1,  # SmallCNN only.
+          batch_norm=True,  # SmallCNN only.
+          keras_weights='',  # inception_v3_weights_tf_dim_ordering_tf_kernels_notop.h5
+      ))
   c.augment = ml_collections.ConfigDict(
       {f.name: f.default for f in dataclasses.fields(augment.AugmentConfig)})
-  c.train = ml_collections.ConfigDict(dict(
-      batch_size=100,           # ch. 3.3.3 / SPEC 3.
-      eval_batch_size=100, log_every_steps=20, checkpoint_every_steps=200,
-      label_smoothing=0.0))
-  c.optim = ml_collections.ConfigDict(dict(
-      name='adam', learning_rate=1e-3,
-      schedule='inverse_time', decay=0.0,  # Keras lr / (1 + decay * step), SPEC 5.
-      warmup_steps=0, final_lr_fraction=0.0,  # schedule='cosine' only.
-      momentum=0.9, grad_clip_norm=0.0))
+  c.train = ml_collections.ConfigDict(
+      dict(
+          batch_size=100,  # ch. 3.3.3 / SPEC 3.
+          eval_batch_size=100,
+          log_every_steps=20,
+          checkpoint_every_steps=200,
+          label_smoothing=0.0))
+  c.optim = ml_collections.ConfigDict(
+      dict(
+          name='adam',
+          learning_rate=1e-3,
+          schedule='inverse_time',
+          decay=0.0,  # Keras lr / (1 + decay * step), SPEC 5.
+          warmup_steps=0,
+          final_lr_fraction=0.0,  # schedule='cosine' only.
+          momentum=0.9,
+          grad_clip_norm=0.0))
   # ch. 3.3.3: new head only, then + the last 2, then + the last 4 inception blocks.
   head = r'(embedding|classifier)/.*'
   c.phase_order = ('head', 'top2', 'top4')
   c.phases = ml_collections.ConfigDict({
-      'head': dict(epochs=10, rules=((head, True), ('.*', False))),
-      'top2': dict(epochs=10, rules=((r'(mixed9|mixed10)/.*', True), (head, True), ('.*', False))),
-      'top4': dict(epochs=10, rules=((r'(mixed7|mixed8|mixed9|mixed10)/.*', True), (head, True),
-                                     ('.*', False))),
+      'head':
+          dict(epochs=10, rules=((head, True), ('.*', False))),
+      'top2':
+          dict(epochs=10, rules=((r'(mixed9|mixed10)/.*', True), (head, True), ('.*', False))),
+      'top4':
+          dict(epochs=10,
+               rules=((r'(mixed7|mixed8|mixed9|mixed10)/.*', True), (head, True), ('.*', False))),
   })
   c.checkpoint = ml_collections.ConfigDict(dict(keep=3, best_metric='val/accuracy'))
   return c

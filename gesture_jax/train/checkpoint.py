@@ -72,8 +72,7 @@ def _manager(directory: str, options: ocp.CheckpointManagerOptions) -> ocp.Check
   # Explicit handlers: item metadata can then be read without a restore call.
   return ocp.CheckpointManager(
       os.path.abspath(directory), options=options,
-      item_handlers={'state': ocp.StandardCheckpointHandler(),
-                     'meta': ocp.JsonCheckpointHandler()})
+      item_handlers={'state': ocp.StandardCheckpointHandler(), 'meta': ocp.JsonCheckpointHandler()})
 
 
 class Checkpointer:
@@ -89,9 +88,8 @@ class Checkpointer:
     if best_metric:
       self.best = _manager(
           os.path.join(workdir, 'best'),
-          ocp.CheckpointManagerOptions(
-              max_to_keep=1, create=True, best_fn=lambda m: m[best_metric],
-              best_mode=best_mode, keep_checkpoints_without_metrics=False))
+          ocp.CheckpointManagerOptions(max_to_keep=1, create=True, best_fn=lambda m: m[best_metric],
+                                       best_mode=best_mode, keep_checkpoints_without_metrics=False))
 
   @staticmethod
   def _args(state, meta):
@@ -188,8 +186,8 @@ def restore_newest_intact(manager: ocp.CheckpointManager,
   for step in steps:
     step_dir = os.path.join(directory, str(step))
     try:
-      meta = dict(manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
-                  ['meta'])
+      meta = dict(
+          manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))['meta'])
     except Exception as e:  # orbax / JSON / OS errors all mean: this step is unreadable.
       skipped.append((step, f'meta: {short_cause(e, step_dir)}'))
       continue
@@ -210,8 +208,7 @@ def restore_newest_intact(manager: ocp.CheckpointManager,
       skipped.append((step, f'state: {short_cause(e, step_dir)}'))
       continue
     for bad, cause in skipped:
-      log.warning('%s: step %d is damaged (%s); using step %d instead', directory, bad, cause,
-                  step)
+      log.warning('%s: step %d is damaged (%s); using step %d instead', directory, bad, cause, step)
     return Restored(step, state, meta, tuple(skipped))
   newest, cause = skipped[0]
   older = [str(step) for step, _ in skipped[1:]]
@@ -259,18 +256,18 @@ def check_same_tree(where: str, saved: Mapping[str, tuple[int, ...]], abstract) 
   reshaped = sorted(k for k in expected if k in saved and tuple(saved[k]) != expected[k])
   if not (missing or unexpected or reshaped):
     return
-  differences = ([(k, f'{k} (not in the checkpoint)') for k in missing]
-                 + [(k, f'{k} (only in the checkpoint)') for k in unexpected]
-                 + [(k, f'{k} {tuple(saved[k])} in the checkpoint, {expected[k]} from the config')
-                    for k in reshaped])
+  differences = ([(k, f'{k} (not in the checkpoint)') for k in missing] +
+                 [(k, f'{k} (only in the checkpoint)') for k in unexpected] +
+                 [(k, f'{k} {tuple(saved[k])} in the checkpoint, {expected[k]} from the config')
+                  for k in reshaped])
 
   def in_model(k):
     return k.startswith(('params/', 'batch_stats/'))
 
   # The model's own entries first: the optimizer state's differences follow from them.
   names = [text for k, text in sorted(differences, key=lambda d: (not in_model(d[0]), d[0]))]
-  what = ('another model than the config builds' if any(in_model(k) for k, _ in differences)
-          else 'another optimizer state than config.optim and config.phases build')
+  what = ('another model than the config builds' if any(in_model(k) for k, _ in differences) else
+          'another optimizer state than config.optim and config.phases build')
   more = f' and {len(names) - MISMATCHES_SHOWN} more' if len(names) > MISMATCHES_SHOWN else ''
   raise ModelMismatchError(
       f'{where}: the run folder holds {what}; {len(names)} entries differ: '
@@ -327,8 +324,8 @@ def _drop_closed_loop_reports() -> None:
     return
 
   def hook(report):
-    if isinstance(report.exc_value, RuntimeError) and str(report.exc_value) == (
-        'Event loop is closed'):
+    if isinstance(report.exc_value, RuntimeError) and str(
+        report.exc_value) == ('Event loop is closed'):
       return
     previous(report)
 

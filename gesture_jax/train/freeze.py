@@ -44,8 +44,8 @@ def trainable_mask(rules: Rules, params):
   """
   compiled = []
   for i, rule in enumerate(rules):
-    if (not isinstance(rule, (tuple, list)) or len(rule) != 2 or not isinstance(rule[0], str)
-        or not isinstance(rule[1], bool)):
+    if (not isinstance(rule, (tuple, list)) or len(rule) != 2 or not isinstance(rule[0], str) or
+        not isinstance(rule[1], bool)):
       raise ValueError(f'freeze rule {i} must be (regex, bool), got {rule!r}')
     try:
       compiled.append((re.compile(rule[0]), rule[1]))

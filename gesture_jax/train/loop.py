@@ -136,8 +136,8 @@ def make_optimizer(config: ml_collections.ConfigDict,
       raise ValueError("config.optim.schedule='cosine' needs the phase length (num_steps)")
     schedule = optax.warmup_cosine_decay_schedule(
         init_value=0.0 if warmup else lr, peak_value=lr, warmup_steps=warmup,
-        decay_steps=max(int(num_steps), warmup + 1),
-        end_value=lr * config.get('final_lr_fraction', 0.0))
+        decay_steps=max(int(num_steps),
+                        warmup + 1), end_value=lr * config.get('final_lr_fraction', 0.0))
   else:
     raise config_lib.ConfigError(
         f"config.optim.schedule must be 'inverse_time' or 'cosine', got {kind!r}")
@@ -146,8 +146,7 @@ def make_optimizer(config: ml_collections.ConfigDict,
   elif config.name == 'sgd':
     tx = optax.sgd(schedule, momentum=config.get('momentum', 0.0) or None)
   else:
-    raise config_lib.ConfigError(
-        f"config.optim.name must be 'adam' or 'sgd', got {config.name!r}")
+    raise config_lib.ConfigError(f"config.optim.name must be 'adam' or 'sgd', got {config.name!r}")
   if config.get('grad_clip_norm', 0.0):
     tx = optax.chain(optax.clip_by_global_norm(config.grad_clip_norm), tx)
   return tx
@@ -184,6 +183,7 @@ class Schedule:
 # ------------------------------------------------------------------------------------------------
 # Config validation: before any data is made or any file is written.
 # ------------------------------------------------------------------------------------------------
+
 
 def validate_config(config: ml_collections.ConfigDict, num_train_examples: int | None = None,
                     num_devices: int | None = None) -> None:
@@ -274,9 +274,10 @@ def _int_at_least(config: ml_collections.ConfigDict, key: str, minimum: int,
 # Measurements: read back from the device in batches of steps, checked there.
 # ------------------------------------------------------------------------------------------------
 
-def read_back(pending: Sequence[Mapping[str, jax.Array]], step: int, phase: str,
-              batch_at: Callable[[int], Mapping[str, np.ndarray]] | None = None
-              ) -> dict[str, float]:
+
+def read_back(
+    pending: Sequence[Mapping[str, jax.Array]], step: int, phase: str,
+    batch_at: Callable[[int], Mapping[str, np.ndarray]] | None = None) -> dict[str, float]:
   """Reads the measurements of the steps since the last read-back and checks them.
 
   Args:
@@ -303,10 +304,12 @@ def read_back(pending: Sequence[Mapping[str, jax.Array]], step: int, phase: str,
       continue
     bad_step = first + offset
     batch = batch_at(bad_step - 1) if batch_at is not None else {}
-    bad = [k for k, v in batch.items()
-           if np.issubdtype(np.asarray(v).dtype, np.floating) and not np.all(np.isfinite(v))]
-    cause = (f'the input batch of step {bad_step} has non-finite values in {bad}' if bad else
-             'the inputs were finite: the model diverged; lower the learning rate')
+    bad = [
+        k for k, v in batch.items()
+        if np.issubdtype(np.asarray(v).dtype, np.floating) and not np.all(np.isfinite(v))
+    ]
+    cause = (f'the input batch of step {bad_step} has non-finite values in {bad}'
+             if bad else 'the inputs were finite: the model diverged; lower the learning rate')
     where = f'at step {step}' if first == step else f'between steps {first} and {step}'
     raise NonFiniteError(f'non-finite loss {where} in phase {phase!r} (first at step '
                          f'{bad_step}: loss {loss}): {cause}. Training stopped; the last good '
@@ -319,9 +322,9 @@ def evaluate(eval_fn, params, batch_stats, source, batch_size: int, consts, batc
   """Runs eval over a whole source; returns per-example labels, preds, probs, loss."""
   labels, logits, losses = [], [], []
   total = pipeline.num_batches(len(source), batch_size, drop_remainder=False)
-  for batch in tqdm(pipeline.iterate_batches(source, batch_size, shuffle=False,
-                                             drop_remainder=False),
-                    total=total, desc=desc, leave=False, disable=total < 2):
+  for batch in tqdm(
+      pipeline.iterate_batches(source, batch_size, shuffle=False, drop_remainder=False),
+      total=total, desc=desc, leave=False, disable=total < 2):
     valid = batch.pop('valid')
     out = eval_fn(params, batch_stats, jax.device_put(batch, batch_sharding), consts)
     out = jax.device_get(out)
@@ -331,14 +334,15 @@ def evaluate(eval_fn, params, batch_stats, source, batch_size: int, consts, batc
   logits = np.concatenate(logits)
   # Class predictions for classifiers ([N, C] logits); regressors' outputs as they are.
   preds = logits.argmax(-1) if logits.ndim == 2 else logits
-  return {'labels': np.concatenate(labels), 'logits': logits, 'preds': preds,
-          'loss': np.concatenate(losses)}
+  return {
+      'labels': np.concatenate(labels), 'logits': logits, 'preds': preds,
+      'loss': np.concatenate(losses)
+  }
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Task, *,
                        devices: Sequence[jax.Device] | None = None,
-                       interrupt_at_step: int | None = None,
-                       sync_every_step: bool = False) -> dict:
+                       interrupt_at_step: int | None = None, sync_every_step: bool = False) -> dict:
   """Trains through all phases (resuming if `workdir` has checkpoints), then evaluates.
 
   Args:
@@ -383,8 +387,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
                       steps_per_epoch)
   seed = int(config.seed)
   consts = jax.device_put(task.consts, replicated)
-  log.info('devices: %d (%s); %d steps/epoch; phases %s', len(devices),
-           devices[0].platform, steps_per_epoch, dict(zip(phase_names, schedule.phase_epochs)))
+  log.info('devices: %d (%s); %d steps/epoch; phases %s', len(devices), devices[0].platform,
+           steps_per_epoch, dict(zip(phase_names, schedule.phase_epochs)))
 
   # -------------------------------------------------------- init / resume --
   first = train_src[np.arange(batch_size)]
@@ -407,8 +411,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
 
   def batch_at(index):  # The input batch of 0-based step `index`, recomputed.
     epoch, b = divmod(index, steps_per_epoch)
-    return next(pipeline.iterate_batches(train_src, batch_size, seed=seed, epoch=epoch,
-                                         start_batch=b, prefetch=0))
+    return next(
+        pipeline.iterate_batches(train_src, batch_size, seed=seed, epoch=epoch, start_batch=b,
+                                 prefetch=0))
 
   def abstract_for(meta):  # The checkpoint's own phase fixes its optimizer state's tree.
     return abstract_state(config, params, batch_stats, int(meta['phase']))
@@ -423,8 +428,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
     if restored is None:
       start_step, state_phase = 0, schedule.phase_of(0)
       _, tx = build_phase(state_phase)
-      state = {'params': params, 'batch_stats': batch_stats, 'opt_state': tx.init(params),
-               'step': jnp.asarray(0, jnp.int32), 'rng': state_rng}
+      state = {
+          'params': params, 'batch_stats': batch_stats, 'opt_state': tx.init(params),
+          'step': jnp.asarray(0, jnp.int32), 'rng': state_rng
+      }
     else:
       ckpt.discard_after(restored)
       start_step, state_phase = restored.step, int(restored.meta['phase'])
@@ -453,15 +460,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
       mask, tx = build_phase(p)
       frozen = freeze.frozen_blocks(mask)
       n_train, n_total = freeze.count(mask, params)
-      log.info('phase %s: %d / %d parameters trainable; BatchNorm frozen in %s', phase,
-               n_train, n_total, sorted(frozen))
+      log.info('phase %s: %d / %d parameters trainable; BatchNorm frozen in %s', phase, n_train,
+               n_total, sorted(frozen))
       if p != state_phase:  # Keras-style recompile: new optimizer state per phase.
         state = dict(state, opt_state=jax.device_put(tx.init(state['params']), replicated))
         state_phase = p
       train_fn = jax.jit(
           steps.make_train_step(task.model.apply, tx, mask, frozen, task.preprocess,
-                                config.train.get('label_smoothing', 0.0), task.loss_fn),
-          in_shardings=(replicated, data_sharding, replicated),
+                                config.train.get('label_smoothing', 0.0),
+                                task.loss_fn), in_shardings=(replicated, data_sharding, replicated),
           out_shardings=(replicated, replicated), donate_argnums=0)
       bar = tqdm(total=phase_end - schedule.phase_starts[p],
                  initial=step - schedule.phase_starts[p],
@@ -499,8 +506,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
             # run writes exactly the records an uninterrupted one writes.
             writer.write(step, {**{f'train/{k}': v for k, v in last.items()}, 'train/phase': p})
           if epoch_end:
-            res = evaluate(eval_fn, state['params'], state['batch_stats'], val_src,
-                           eval_batch_size, consts, data_sharding, desc='validation')
+            res = evaluate(eval_fn, state['params'], state['batch_stats'], val_src, eval_batch_size,
+                           consts, data_sharding, desc='validation')
             val = {'val/loss': float(res['loss'].mean())}
             if task.loss_fn is None:
               val['val/accuracy'] = float(np.mean(res['preds'] == res['labels']))
@@ -527,15 +534,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
       writer.close()
     if bar is not None:
       bar.close()
-  summary = {'workdir': os.path.abspath(workdir), 'final_step': step,
-             'best_step': None if best is None else best.step,
-             'classes': list(task.class_names), 'num_devices': len(devices),
-             'phase_starts': list(schedule.phase_starts), 'phases': list(phase_names),
-             'train_steps_per_s': timed_steps / timed_s if timed_s else None}
+  summary = {
+      'workdir': os.path.abspath(workdir), 'final_step': step,
+      'best_step': None if best is None else best.step, 'classes': list(task.class_names),
+      'num_devices': len(devices), 'phase_starts': list(schedule.phase_starts),
+      'phases': list(phase_names), 'train_steps_per_s': timed_steps / timed_s if timed_s else None
+  }
   summary.update(evaluate_splits(config, workdir, task, final, devices=devices))
   summary.update(task.summary)
-  plots.save_curves_png(metrics_lib.read_metrics(writer.path),
-                        os.path.join(workdir, 'curves.png'), schedule.phase_starts)
+  plots.save_curves_png(metrics_lib.read_metrics(writer.path), os.path.join(workdir, 'curves.png'),
+                        schedule.phase_starts)
   files.write_json(os.path.join(workdir, 'summary.json'), summary)
   return summary
 
@@ -560,19 +568,21 @@ def evaluate_splits(config: ml_collections.ConfigDict, workdir: str, task: Task,
   for split in splits:
     if split not in task.splits or len(task.splits[split]) == 0:
       continue
-    res = evaluate(eval_fn, state['params'], state['batch_stats'], task.splits[split],
-                   batch_size, consts, data_sharding, desc=split)
+    res = evaluate(eval_fn, state['params'], state['batch_stats'], task.splits[split], batch_size,
+                   consts, data_sharding, desc=split)
     if task.loss_fn is not None:
       out[split] = {'loss': float(res['loss'].mean()), 'num_examples': int(len(res['loss']))}
       continue
     cm = metrics_lib.confusion_matrix(res['labels'], res['preds'], len(task.class_names))
     report = metrics_lib.classification_report(cm, task.class_names)
-    out[split] = {'accuracy': report['accuracy'], 'num_examples': report['num_examples'],
-                  'loss': float(res['loss'].mean()), 'per_class': report['per_class'],
-                  'confusion_matrix': cm.tolist()}
+    out[split] = {
+        'accuracy': report['accuracy'], 'num_examples': report['num_examples'],
+        'loss': float(res['loss'].mean()), 'per_class': report['per_class'],
+        'confusion_matrix': cm.tolist()
+    }
     plots.save_confusion_png(cm, task.class_names,
-                                   os.path.join(workdir, f'confusion_matrix_{split}.png'),
-                                   title=f'Normalized confusion matrix ({split})')
+                             os.path.join(workdir, f'confusion_matrix_{split}.png'),
+                             title=f'Normalized confusion matrix ({split})')
   return out
 
 
@@ -590,10 +600,11 @@ def abstract_state(config: ml_collections.ConfigDict, params, batch_stats, phase
   def shapes(tree):
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), tree)
 
-  return {'params': shapes(params), 'batch_stats': shapes(batch_stats),
-          'opt_state': jax.eval_shape(tx.init, params),
-          'step': jax.ShapeDtypeStruct((), jnp.int32),
-          'rng': jax.eval_shape(lambda: jax.random.PRNGKey(0))}
+  return {
+      'params': shapes(params), 'batch_stats': shapes(batch_stats),
+      'opt_state': jax.eval_shape(tx.init, params), 'step': jax.ShapeDtypeStruct(
+          (), jnp.int32), 'rng': jax.eval_shape(lambda: jax.random.PRNGKey(0))
+  }
 
 
 def restore_for_eval(config: ml_collections.ConfigDict, workdir: str, task: Task,
@@ -610,9 +621,8 @@ def restore_for_eval(config: ml_collections.ConfigDict, workdir: str, task: Task
   """
   first = task.splits['train'][np.arange(min(2, len(task.splits['train'])))]
   inputs, _ = task.preprocess(None, first, task.consts, False)
-  variables = jax.eval_shape(
-      lambda: task.model.init({'params': jax.random.PRNGKey(0), 'dropout': jax.random.PRNGKey(0)},
-                              inputs, train=False))
+  variables = jax.eval_shape(lambda: task.model.init(
+      {'params': jax.random.PRNGKey(0), 'dropout': jax.random.PRNGKey(0)}, inputs, train=False))
   params, batch_stats = variables['params'], variables.get('batch_stats', {})
 
   def abstract_for(meta):
@@ -622,8 +632,8 @@ def restore_for_eval(config: ml_collections.ConfigDict, workdir: str, task: Task
                                best_metric=config.checkpoint.best_metric,
                                best_mode=config.checkpoint.get('best_mode', 'max'))
   try:
-    restored = (ckpt.restore_best(abstract_for) if which == 'best' else
-                ckpt.restore_latest(abstract_for))
+    restored = (ckpt.restore_best(abstract_for)
+                if which == 'best' else ckpt.restore_latest(abstract_for))
   finally:
     ckpt.close()
   if restored is None:

@@ -93,7 +93,10 @@ def classification_report(cm: np.ndarray, class_names: Sequence[str]) -> dict:
   per_class = {}
   for i, name in enumerate(class_names):
     support = int(cm[i].sum())
-    per_class[name] = {'accuracy': (float(cm[i, i]) / support) if support else math.nan,
-                       'support': support}
-  return {'accuracy': float(np.trace(cm)) / total if total else math.nan,
-          'num_examples': total, 'per_class': per_class}
+    per_class[name] = {
+        'accuracy': (float(cm[i, i]) / support) if support else math.nan, 'support': support
+    }
+  return {
+      'accuracy': float(np.trace(cm)) / total if total else math.nan, 'num_examples': total,
+      'per_class': per_class
+  }

@@ -35,8 +35,8 @@ def cross_entropy(logits: jax.Array, labels: jax.Array, label_smoothing: float =
   return optax.softmax_cross_entropy(logits.astype(jnp.float32), onehot).mean()
 
 
-def _train_step(state, batch, consts, *, apply_fn, tx, mask, frozen, preprocess,
-                label_smoothing, loss_fn=None):
+def _train_step(state, batch, consts, *, apply_fn, tx, mask, frozen, preprocess, label_smoothing,
+                loss_fn=None):
   """One optimizer step.
 
   Args:
@@ -63,9 +63,9 @@ def _train_step(state, batch, consts, *, apply_fn, tx, mask, frozen, preprocess,
   params = jax.tree.map(lambda p, m: p if m else jax.lax.stop_gradient(p), state['params'], mask)
 
   def objective(params):
-    (logits, _), updates = apply_fn(
-        {'params': params, 'batch_stats': state['batch_stats']}, inputs, train=True,
-        frozen=frozen, rngs={'dropout': dropout_key}, mutable=['batch_stats'])
+    (logits, _), updates = apply_fn({'params': params, 'batch_stats': state['batch_stats']}, inputs,
+                                    train=True, frozen=frozen, rngs={'dropout': dropout_key},
+                                    mutable=['batch_stats'])
     if loss_fn is None:
       loss = cross_entropy(logits, labels, label_smoothing)
     else:
@@ -75,8 +75,8 @@ def _train_step(state, batch, consts, *, apply_fn, tx, mask, frozen, preprocess,
   (loss, (logits, new_stats)), grads = jax.value_and_grad(objective, has_aux=True)(params)
   updates, opt_state = tx.update(grads, state['opt_state'], state['params'])
   # Frozen parameters are passed through untouched (bitwise), not added to 0.
-  new_params = jax.tree.map(lambda p, u, m: optax.apply_updates(p, u) if m else p,
-                            state['params'], updates, mask)
+  new_params = jax.tree.map(lambda p, u, m: optax.apply_updates(p, u)
+                            if m else p, state['params'], updates, mask)
   new_state = dict(state, params=new_params, batch_stats=new_stats, opt_state=opt_state,
                    step=state['step'] + 1)
 
@@ -118,5 +118,4 @@ def make_eval_step(apply_fn, preprocess: Preprocess, loss_fn=None):
 
   ``loss_fn`` as in `make_train_step` (default: softmax cross-entropy).
   """
-  return functools.partial(_eval_step, apply_fn=apply_fn, preprocess=preprocess,
-                           loss_fn=loss_fn)
+  return functools.partial(_eval_step, apply_fn=apply_fn, preprocess=preprocess, loss_fn=loss_fn)

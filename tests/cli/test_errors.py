@@ -17,15 +17,15 @@ def _run(argv, capsys):
 
 def _one_line_error(rc, err, *phrases):
   assert rc == 2, err
-  assert len(err.splitlines()) == 1, err            # One line, no traceback.
+  assert len(err.splitlines()) == 1, err  # One line, no traceback.
   assert 'Traceback' not in err
   for phrase in phrases:
     assert phrase in err, err
 
 
 @pytest.mark.parametrize('override, phrases', [
-    ('--config.train.bach_size=3', ("unknown config key 'train.bach_size'",
-                                    "did you mean 'train.batch_size'")),
+    ('--config.train.bach_size=3',
+     ("unknown config key 'train.bach_size'", "did you mean 'train.batch_size'")),
     ('--config.train.batch_size=0', ('train.batch_size', '0')),
     ('--config.train.batch_size=-8', ('train.batch_size', '-8')),
     ('--config.phases.all.epochs=0', ('epochs',)),
@@ -44,27 +44,27 @@ def test_demo_bad_override_fails_in_seconds_before_any_data(tmp_path, capsys, ov
 
 
 def test_unknown_builtin_config_lists_the_builtin_ones(tmp_path, capsys):
-  rc, err = _run(['train', '--config', 'static_synthetc:quick', '--workdir', str(tmp_path)],
-                 capsys)
+  rc, err = _run(['train', '--config', 'static_synthetc:quick', '--workdir', str(tmp_path)], capsys)
   _one_line_error(rc, err, 'config file not found: static_synthetc.py', 'static_synthetic')
 
 
 def test_unknown_variant_names_the_file(tmp_path, capsys):
-  rc, err = _run(['train', '--config', 'static_synthetic:huge', '--workdir', str(tmp_path)],
-                 capsys)
+  rc, err = _run(['train', '--config', 'static_synthetic:huge', '--workdir', str(tmp_path)], capsys)
   _one_line_error(rc, err, 'static_synthetic.py', "'huge'")
 
 
 @pytest.mark.parametrize('make, phrase', [
     (lambda root: str(root / 'missing'), 'no such folder'),
-    (lambda root: (root / 'file.bin').write_bytes(b'x') and str(root / 'file.bin'),
-     'is not a folder'),
+    (lambda root:
+     (root / 'file.bin').write_bytes(b'x') and str(root / 'file.bin'), 'is not a folder'),
     (lambda root: '', 'is empty'),
 ])
 def test_train_bad_manual_dir_is_one_line(tmp_path, capsys, make, phrase):
   manual = make(tmp_path)
-  rc, err = _run(['train', '--config', 'static_synthetic:tiny', '--workdir',
-                  str(tmp_path / 'run'), f'--config.data.manual_dir={manual}'], capsys)
+  rc, err = _run([
+      'train', '--config', 'static_synthetic:tiny', '--workdir',
+      str(tmp_path / 'run'), f'--config.data.manual_dir={manual}'
+  ], capsys)
   _one_line_error(rc, err, 'manual_dir', phrase)
   assert not (tmp_path / 'run' / 'checkpoints').exists()
 
@@ -72,26 +72,30 @@ def test_train_bad_manual_dir_is_one_line(tmp_path, capsys, make, phrase):
 def test_train_workdir_that_is_a_file(tmp_path, capsys):
   (tmp_path / 'data').mkdir()
   (tmp_path / 'run').write_text('not a folder')
-  rc, err = _run(['train', '--config', 'static_synthetic:tiny', '--workdir',
-                  str(tmp_path / 'run'), f'--config.data.manual_dir={tmp_path / "data"}'],
-                 capsys)
+  rc, err = _run([
+      'train', '--config', 'static_synthetic:tiny', '--workdir',
+      str(tmp_path / 'run'), f'--config.data.manual_dir={tmp_path / "data"}'
+  ], capsys)
   _one_line_error(rc, err, '--workdir', 'is a file')
 
 
 def test_train_workdir_under_a_file(tmp_path, capsys):
   (tmp_path / 'data').mkdir()
   (tmp_path / 'blocker').write_text('x')
-  rc, err = _run(['train', '--config', 'static_synthetic:tiny', '--workdir',
-                  str(tmp_path / 'blocker' / 'run'),
-                  f'--config.data.manual_dir={tmp_path / "data"}'], capsys)
+  rc, err = _run([
+      'train', '--config', 'static_synthetic:tiny', '--workdir',
+      str(tmp_path / 'blocker' / 'run'), f'--config.data.manual_dir={tmp_path / "data"}'
+  ], capsys)
   _one_line_error(rc, err, '--workdir', 'not a folder')
 
 
 def test_missing_keras_weights_file(tmp_path, capsys):
   (tmp_path / 'data').mkdir()
-  rc, err = _run(['train', '--config', 'static_synthetic:inception', '--workdir',
-                  str(tmp_path / 'run'), f'--config.data.manual_dir={tmp_path / "data"}',
-                  f'--config.model.keras_weights={tmp_path / "w.h5"}'], capsys)
+  rc, err = _run([
+      'train', '--config', 'static_synthetic:inception', '--workdir',
+      str(tmp_path / 'run'), f'--config.data.manual_dir={tmp_path / "data"}',
+      f'--config.model.keras_weights={tmp_path / "w.h5"}'
+  ], capsys)
   _one_line_error(rc, err, 'keras_weights', 'w.h5', 'no such file')
 
 
@@ -104,7 +108,8 @@ def test_pose3d_out_is_a_file_checked_before_fitting(tmp_path, capsys):
 
 
 def test_pose3d_missing_keypoints_folder(tmp_path, capsys):
-  rc, err = _run(['pose3d', '--keypoints', str(tmp_path / 'nope'), '--out',
+  rc, err = _run(['pose3d', '--keypoints',
+                  str(tmp_path / 'nope'), '--out',
                   str(tmp_path / 'out')], capsys)
   _one_line_error(rc, err, '--keypoints', 'no such folder')
   assert not (tmp_path / 'out').exists()
@@ -128,21 +133,27 @@ def test_eval_on_a_folder_that_is_not_a_run(tmp_path, capsys):
 
 
 def test_train_depth_bad_source_fails_before_generating(tmp_path, capsys):
-  rc, err = _run(['train-depth', '--config', 'depth_estimators:tiny', '--workdir',
-                  str(tmp_path / 'run'), '--config.data.source=kinect'], capsys)
+  rc, err = _run([
+      'train-depth', '--config', 'depth_estimators:tiny', '--workdir',
+      str(tmp_path / 'run'), '--config.data.source=kinect'
+  ], capsys)
   _one_line_error(rc, err, 'config.data.source', 'kinect')
   assert not (tmp_path / 'run' / 'data').exists()
 
 
 def test_generate_static_width_zero_then_retry(tmp_path, capsys):
   out = tmp_path / 'static'
-  rc, err = _run(['generate', 'static', '--out', str(out), '--width', '0', '--subjects', '1',
-                  '--frames-per-class', '1'], capsys)
+  rc, err = _run([
+      'generate', 'static', '--out',
+      str(out), '--width', '0', '--subjects', '1', '--frames-per-class', '1'
+  ], capsys)
   _one_line_error(rc, err, 'width')
   # The failed call left nothing that blocks a corrected retry.
-  rc = cli.main(['generate', 'static', '--out', str(out), '--subjects', '1',
-                 '--frames-per-class', '1', '--width', '160', '--height', '120',
-                 '--focal-px', '168', '--num-workers', '1'])
+  rc = cli.main([
+      'generate', 'static', '--out',
+      str(out), '--subjects', '1', '--frames-per-class', '1', '--width', '160', '--height', '120',
+      '--focal-px', '168', '--num-workers', '1'
+  ])
   assert rc == 0
   with open(out / 'camera.json') as f:
     assert json.load(f)['width'] == 160

@@ -1,5 +1,6 @@
 """The command line and the static pipeline end to end on a small synthetic set."""
 
+import glob
 import json
 import os
 
@@ -27,19 +28,26 @@ def test_help_explains_each_subcommand(capsys):
 
 def test_generate_dynamic_writes_an_isogd_style_set(tmp_path, capsys):
   out = tmp_path / 'dyn'
-  assert cli.main(['generate', 'dynamic', '--out', str(out), '--subjects', '5', '--classes', '2',
-                   '--videos-per-class', '1', '--num-workers', '1']) in (0, None)
+  assert cli.main([
+      'generate', 'dynamic', '--out',
+      str(out), '--subjects', '5', '--classes', '2', '--videos-per-class', '1', '--num-workers', '1'
+  ]) in (0, None)
   assert 'wrote 10 synthetic gesture videos' in capsys.readouterr().out
-  lines = [l.split() for split in ('train', 'valid', 'test')
-           for l in (out / f'{split}_list.txt').read_text().splitlines()]
+  lines = [
+      l.split()
+      for split in ('train', 'valid', 'test')
+      for l in (out / f'{split}_list.txt').read_text().splitlines()
+  ]
   assert len(lines) == 10 and all(len(l) == 3 for l in lines)
   assert all((out / l[0]).exists() and (out / l[1]).exists() for l in lines)
   assert (out / 'classes.txt').read_text().split() == ['wave', 'circle']
 
 
 def test_unknown_config_key_is_a_clear_error(tmp_path, capsys):
-  rc = cli.main(['train', '--config', EXPERIMENT + ':tiny', '--workdir', str(tmp_path),
-                 '--config.train.bach_size=3'])
+  rc = cli.main([
+      'train', '--config', EXPERIMENT + ':tiny', '--workdir',
+      str(tmp_path), '--config.train.bach_size=3'
+  ])
   err = capsys.readouterr().err
   assert rc == 2
   assert "unknown config key 'train.bach_size' (did you mean 'train.batch_size'?)" in err
@@ -55,10 +63,15 @@ def test_stray_argument_is_rejected(tmp_path):
 def trained(tmp_path_factory):
   root = tmp_path_factory.mktemp('static')
   raw = str(root / 'raw')
-  static_hands.generate_static_dataset(raw, subjects=5, frames_per_class=3, seed=0,
-                                       width=160, height=120, focal_px=168.0, progress=False)
-  config = config_lib.load_config(EXPERIMENT + ':tiny', [
-      f'--config.data.manual_dir={raw}', f'--config.data.data_dir={root / "tfds"}'])
+  static_hands.generate_static_dataset(raw, subjects=5, frames_per_class=3, seed=0, width=160,
+                                       height=120, focal_px=168.0, progress=False)
+  # One truncated frame: skipped and counted while the data set is prepared.
+  bad = sorted(glob.glob(os.path.join(raw, '*', 'A', '*.bin')))[0]
+  with open(bad, 'r+b') as f:
+    f.truncate(1000)
+  config = config_lib.load_config(
+      EXPERIMENT + ':tiny',
+      [f'--config.data.manual_dir={raw}', f'--config.data.data_dir={root / "tfds"}'])
   workdir = str(root / 'run')
   summary = static_gestures.train_static(config, workdir)
   return config, workdir, summary
@@ -74,6 +87,8 @@ def test_static_run_writes_artifacts(trained):
   cm = np.asarray(summary['test']['confusion_matrix'])
   assert cm.sum() == summary['test']['num_examples'] > 0
   assert np.trace(cm) / cm.sum() == pytest.approx(summary['test']['accuracy'])
+  with open(os.path.join(workdir, 'summary.json')) as f:
+    assert json.load(f)['bad_samples'] == 1  # The truncated frame.
 
 
 def test_inference_agrees_with_evaluation(trained):

@@ -43,8 +43,8 @@ def _write_manual(manual):
   (manual / 'camera.json').write_text('{"focal_px": %f}' % FOCAL)
   (manual / 's0' / 'A' / 'broken.bin').write_bytes(b'\x00' * 20)
   bad_json = manual / 's1' / 'L' / 'badjson'
-  opensign_io.write_bin(str(bad_json) + '.bin', np.zeros((10, 10, 3), np.uint8),
-                        np.ones((10, 10), np.float32))
+  opensign_io.write_bin(
+      str(bad_json) + '.bin', np.zeros((10, 10, 3), np.uint8), np.ones((10, 10), np.float32))
   (manual / 's1' / 'L' / 'badjson_keypoints.json').write_text('{"people": [')
 
 
@@ -53,8 +53,7 @@ def _build(root):
   _write_manual(manual)
   builder = opensign.OpenSign(config='crop64', data_dir=str(root / 'tfds'),
                               file_format='array_record')
-  builder.download_and_prepare(
-      download_config=tfds.download.DownloadConfig(manual_dir=str(manual)))
+  builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=str(manual)))
   return builder
 
 
@@ -125,8 +124,8 @@ def test_unknown_label_folder_is_an_error(tmp_path):
   builder = opensign.OpenSign(config='crop64', data_dir=str(tmp_path / 'tfds'),
                               file_format='array_record')
   with pytest.raises(ValueError, match=r"unknown label folders \['Q'\]"):
-    builder.download_and_prepare(
-        download_config=tfds.download.DownloadConfig(manual_dir=str(tmp_path / 'manual')))
+    builder.download_and_prepare(download_config=tfds.download.DownloadConfig(
+        manual_dir=str(tmp_path / 'manual')))
 
 
 def test_extract_hands_rules():
@@ -134,7 +133,7 @@ def test_extract_hands_rules():
   depth = np.full((120, 160), 1500.0, np.float32)
   pose = np.zeros((25, 3), np.float32)
   pose[3], pose[4] = [80, 100, 0.9], [80, 70, 0.4]  # Wrist not confident.
-  pose[6], pose[7] = [40, 60, 0.9], [40, 90, 0.9]   # Left hand low.
+  pose[6], pose[7] = [40, 60, 0.9], [40, 90, 0.9]  # Left hand low.
   found, skipped = opensign.extract_hands(rgb, depth, pose, FOCAL, 32)
   assert found == []
   assert any('not detected' in s for s in skipped) and any('low' in s for s in skipped)
@@ -145,8 +144,9 @@ def test_extract_hands_rules():
 
 
 def _prepare(root, **kwargs):
-  return opensign.prepare({'config': 'crop64', 'data_dir': str(root / 'tfds'),
-                           'file_format': 'array_record'}, str(root / 'manual'), **kwargs)
+  return opensign.prepare(
+      {'config': 'crop64', 'data_dir': str(root / 'tfds'), 'file_format': 'array_record'},
+      str(root / 'manual'), **kwargs)
 
 
 def _count(builder):
@@ -154,8 +154,11 @@ def _count(builder):
 
 
 def _warnings(caplog):
-  return [r.getMessage() for r in caplog.records
-          if r.levelno == logging.WARNING and 'rebuilding' in r.getMessage()]
+  return [
+      r.getMessage()
+      for r in caplog.records
+      if r.levelno == logging.WARNING and 'rebuilding' in r.getMessage()
+  ]
 
 
 def test_changed_source_files_rebuild_the_prepared_set(tmp_path, caplog):
@@ -199,16 +202,17 @@ def test_changed_source_can_be_refused(tmp_path):
   _write_manual(tmp_path / 'manual')
   builder = _prepare(tmp_path)
   (tmp_path / 'manual' / 's0' / 'A' / 'broken.bin').write_bytes(b'\x00' * 30)
-  with pytest.raises(ValueError, match=rf'^{builder.data_dir}: was prepared from other source '
-                                       r'files than config\.data\.manual_dir=.* holds now \(1 '
-                                       r'files changed \(e\.g\. s0/A/broken\.bin\)\)'):
+  with pytest.raises(
+      ValueError, match=rf'^{builder.data_dir}: was prepared from other source '
+      r'files than config\.data\.manual_dir=.* holds now \(1 '
+      r'files changed \(e\.g\. s0/A/broken\.bin\)\)'):
     _prepare(tmp_path, on_change='error')
   assert _count(_prepare(tmp_path)) == 10  # Rebuilt by default; broken.bin is still broken.
 
 
 def test_manual_dir_errors_are_one_line(tmp_path):
   with pytest.raises(FileNotFoundError, match=r'^config\.data\.manual_dir=\S+/none: no such '
-                                              r'folder$'):
+                     r'folder$'):
     opensign.prepare({'config': 'crop64', 'data_dir': str(tmp_path)}, str(tmp_path / 'none'))
   (tmp_path / 'file').write_text('x')
   with pytest.raises(ConfigError, match=r'^config\.data\.manual_dir=\S+/file: is not a folder$'):

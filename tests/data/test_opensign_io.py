@@ -18,8 +18,8 @@ def _random_frame(rng, height=5, width=7):
 
 def _hand_built(rows, cols, bgra, depth):
   """The layout as SPEC 2.2 states it, assembled with struct / tobytes."""
-  return (struct.pack('<ii', rows, cols) + bgra.astype(np.uint8).tobytes()
-          + depth.astype('<f4').tobytes())
+  return (struct.pack('<ii', rows, cols) + bgra.astype(np.uint8).tobytes() +
+          depth.astype('<f4').tobytes())
 
 
 def test_write_read_round_trip_is_exact(tmp_path):

@@ -18,16 +18,20 @@ def _opensign_split_before(subjects, seed=0, ratios=(3, 1, 1)):
   n_val = max(1, round(len(order) * ratios[1] / total))
   n_test = max(1, round(len(order) * ratios[2] / total))
   n_train = len(order) - n_val - n_test
-  return {'train': sorted(order[:n_train]), 'validation': sorted(order[n_train:n_train + n_val]),
-          'test': sorted(order[n_train + n_val:])}
+  return {
+      'train': sorted(order[:n_train]), 'validation': sorted(order[n_train:n_train + n_val]),
+      'test': sorted(order[n_train + n_val:])
+  }
 
 
 def _generator_split_before(seed, subjects):
   order = np.random.default_rng(np.random.SeedSequence([seed, 4])).permutation(subjects)
   held = max(1, int(round(subjects * 1 / 5)))
-  return {'train': sorted(int(s) for s in order[2 * held:]),
-          'validation': sorted(int(s) for s in order[:held]),
-          'test': sorted(int(s) for s in order[held:2 * held])}
+  return {
+      'train': sorted(int(s) for s in order[2 * held:]),
+      'validation': sorted(int(s) for s in order[:held]),
+      'test': sorted(int(s) for s in order[held:2 * held])
+  }
 
 
 @pytest.mark.parametrize('seed', [0, 1, 2, 3, 7, 12345])
@@ -47,22 +51,23 @@ def test_generator_assignments_unchanged(seed, n):
 
 def test_known_assignments():
   # Written down from the implementations before the merge.
-  assert upper_body.subject_split(0, 10) == {'train': [1, 2, 3, 4, 6, 8], 'validation': [5, 9],
-                                             'test': [0, 7]}
-  assert upper_body.subject_split(3, 7) == {'train': [0, 1, 3, 5, 6], 'validation': [4],
-                                            'test': [2]}
+  assert upper_body.subject_split(
+      0, 10) == {'train': [1, 2, 3, 4, 6, 8], 'validation': [5, 9], 'test': [0, 7]}
+  assert upper_body.subject_split(3,
+                                  7) == {'train': [0, 1, 3, 5, 6], 'validation': [4], 'test': [2]}
   names = [f'subject_{i:02d}' for i in range(7)]
   assert splits.split_subjects(names, 1) == {
       'train': ['subject_00', 'subject_01', 'subject_02', 'subject_04', 'subject_05'],
-      'validation': ['subject_06'], 'test': ['subject_03']}
-  assert splits.split_subjects(['x', 'y', 'z', 'w'], 2) == {
-      'train': ['y', 'z'], 'validation': ['w'], 'test': ['x']}
+      'validation': ['subject_06'], 'test': ['subject_03']
+  }
+  assert splits.split_subjects(['x', 'y', 'z', 'w'],
+                               2) == {'train': ['y', 'z'], 'validation': ['w'], 'test': ['x']}
 
 
 def test_sizes_and_partition():
   assert splits.split_sizes(10) == {'train': 6, 'validation': 2, 'test': 2}
   assert splits.split_sizes(3) == {'train': 1, 'validation': 1, 'test': 1}
-  assert splits.split_sizes(12) == {'train': 8, 'validation': 2, 'test': 2}   # round(2.4) = 2
+  assert splits.split_sizes(12) == {'train': 8, 'validation': 2, 'test': 2}  # round(2.4) = 2
   assert splits.split_sizes(8, (2, 1, 1)) == {'train': 4, 'validation': 2, 'test': 2}
   subjects = [f's{i}' for i in range(23)]
   out = splits.split_subjects(subjects, seed=5)

@@ -27,14 +27,14 @@ ARMS = {'right': (skeleton.RELBOW, skeleton.RWRIST), 'left': (skeleton.LELBOW, s
 @pytest.fixture(scope='module')
 def dataset(tmp_path_factory):
   out = tmp_path_factory.mktemp('synth') / 'a'
-  summary = sh.generate_static_dataset(out, subjects=SUBJECTS, frames_per_class=FRAMES,
-                                       seed=SEED, progress=False)
+  summary = sh.generate_static_dataset(out, subjects=SUBJECTS, frames_per_class=FRAMES, seed=SEED,
+                                       progress=False)
   return out, summary
 
 
 def _files(root):
-  return sorted(os.path.relpath(os.path.join(d, f), root)
-                for d, _, names in os.walk(root) for f in names)
+  return sorted(
+      os.path.relpath(os.path.join(d, f), root) for d, _, names in os.walk(root) for f in names)
 
 
 def _spec_box(pose, side, depth_mm, focal_px):
@@ -94,8 +94,10 @@ def test_layout_and_names(dataset):
   assert (out / 'classes.txt').read_text().split('\n')[:-1] == list(sh.CLASSES)
   assert sh.CLASSES == ('A', 'F', 'D', 'L', '7', '5', '2', 'W', 'Y', 'None')
   files = [f for f in _files(out) if f.endswith('.bin')]
-  expected = [f'subject_{s:02d}/{label}/subject_{s:02d}_{label}_{i:012d}.bin'
-              for s in range(SUBJECTS) for label in sh.CLASSES for i in range(FRAMES)]
+  expected = [
+      f'subject_{s:02d}/{label}/subject_{s:02d}_{label}_{i:012d}.bin' for s in range(SUBJECTS)
+      for label in sh.CLASSES for i in range(FRAMES)
+  ]
   assert sorted(files) == sorted(expected)
   for f in files:
     assert (out / f.replace('.bin', '_keypoints.json')).exists()
@@ -125,8 +127,8 @@ def test_files_hold_the_rendered_frame(dataset):
     rgb, depth = opensign_io.read_bin(out / f'subject_{s:02d}' / sh.CLASSES[c] / f'{stem}.bin')
     np.testing.assert_array_equal(rgb, frame['rgb'])
     np.testing.assert_array_equal(depth, frame['depth'])
-    pose, left, right = openpose.read_frame(
-        out / f'subject_{s:02d}' / sh.CLASSES[c] / f'{stem}_keypoints.json')
+    pose, left, right = openpose.read_frame(out / f'subject_{s:02d}' / sh.CLASSES[c] /
+                                            f'{stem}_keypoints.json')
     np.testing.assert_array_equal(pose, frame['pose'])
     np.testing.assert_array_equal(left, frame['hand_left'])
     np.testing.assert_array_equal(right, frame['hand_right'])
@@ -141,8 +143,7 @@ def test_same_seed_identical_bytes_other_seed_differs(dataset, tmp_path):
   for f in _files(out):
     assert (again / f).read_bytes() == (out / f).read_bytes(), f
   other = tmp_path / 'c'
-  sh.generate_static_dataset(other, subjects=1, frames_per_class=1, seed=SEED + 1,
-                             progress=False)
+  sh.generate_static_dataset(other, subjects=1, frames_per_class=1, seed=SEED + 1, progress=False)
   name = 'subject_00/5/subject_00_5_000000000000.bin'
   assert (other / name).read_bytes() != (out / name).read_bytes()
 
@@ -152,8 +153,8 @@ def test_parallel_and_fewer_subjects_give_the_same_files(dataset, tmp_path):
   # the number of other subjects changes a frame.
   out, _ = dataset
   par = tmp_path / 'p'
-  sh.generate_static_dataset(par, subjects=1, frames_per_class=FRAMES, seed=SEED,
-                             progress=False, num_workers=2)
+  sh.generate_static_dataset(par, subjects=1, frames_per_class=FRAMES, seed=SEED, progress=False,
+                             num_workers=2)
   for f in _files(par):
     if f.startswith('subject_00/'):
       assert (par / f).read_bytes() == (out / f).read_bytes(), f
@@ -259,12 +260,13 @@ def test_classes_give_different_masks_in_the_same_scene():
 
 def _template_mask(label, subject):
   surface = canvas.Canvas(np.zeros((160, 160, 3), np.uint8), np.zeros((160, 160), np.float32),
-                      np.zeros((160, 160), np.uint8))
+                          np.zeros((160, 160), np.uint8))
   template = hand_model.SIGN_POSES[label]
   pose = {'flex': template['flex'], 'spread': template['spread'], 'thumb': template['thumb']}
   hand_model.draw_hand(surface, hand_model.hand_geometry(pose, subject), np.array([80.0, 150.0]),
-                np.array([0.0, -1.0]), np.array([1.0, 0.0]), 600.0, 1.0,
-                np.array([200.0, 150.0, 120.0]), render_static.PART_HAND, np.random.default_rng(0))
+                       np.array([0.0, -1.0]), np.array([1.0, 0.0]), 600.0, 1.0,
+                       np.array([200.0, 150.0, 120.0]), render_static.PART_HAND,
+                       np.random.default_rng(0))
   return surface.labels == render_static.PART_HAND
 
 
@@ -290,10 +292,10 @@ def test_left_hand_is_mirror_of_right():
   masks = []
   for thumb in (1.0, -1.0):
     surface = canvas.Canvas(np.zeros((160, 161, 3), np.uint8), np.zeros((160, 161), np.float32),
-                        np.zeros((160, 161), np.uint8))
+                            np.zeros((160, 161), np.uint8))
     hand_model.draw_hand(surface, geometry, np.array([80.0, 150.0]), np.array([0.0, -1.0]),
-                  np.array([thumb, 0.0]), 600.0, 1.0, np.array([200.0, 150.0, 120.0]),
-                  render_static.PART_HAND, np.random.default_rng(0))
+                         np.array([thumb, 0.0]), 600.0, 1.0, np.array([200.0, 150.0, 120.0]),
+                         render_static.PART_HAND, np.random.default_rng(0))
     masks.append(surface.labels == render_static.PART_HAND)
   mirrored = masks[1][:, ::-1]
   assert (masks[0] & mirrored).sum() / (masks[0] | mirrored).sum() > 0.97
@@ -337,7 +339,7 @@ def test_shapes_are_learnable_across_subjects():
   y, subjects = np.array(labels), np.array(subjects)
   train, test = subjects < 3, subjects >= 3
   means = np.stack([x[train & (y == k)].mean(0) for k in range(len(sh.CLASSES))])
-  pred = np.argmin(((x[test][:, None] - means[None]) ** 2).sum(-1), axis=1)
+  pred = np.argmin(((x[test][:, None] - means[None])**2).sum(-1), axis=1)
   assert (pred == y[test]).mean() > 0.35
 
 
@@ -348,17 +350,15 @@ def test_refuses_to_mix_with_existing_files(tmp_path):
   with pytest.raises(ValueError, match='not empty'):
     sh.generate_static_dataset(out, subjects=1, frames_per_class=1, seed=0, **small)
   # overwrite replaces the old set entirely: no stale subject survives.
-  sh.generate_static_dataset(out, subjects=1, frames_per_class=1, seed=0, overwrite=True,
-                             **small)
+  sh.generate_static_dataset(out, subjects=1, frames_per_class=1, seed=0, overwrite=True, **small)
   rgb, depth = opensign_io.read_bin(out / 'subject_00/A/subject_00_A_000000000000.bin')
   assert rgb.shape == (120, 160, 3) and depth.shape == (120, 160)
-  assert sorted(os.listdir(out)) == ['camera.json', 'classes.txt', 'ground_truth.jsonl',
-                                     'subject_00']
+  assert sorted(
+      os.listdir(out)) == ['camera.json', 'classes.txt', 'ground_truth.jsonl', 'subject_00']
   assert len((out / 'ground_truth.jsonl').read_text().splitlines()) == len(sh.CLASSES)
   (out / 'notes.txt').write_text('mine')
   with pytest.raises(ValueError, match='other files'):
-    sh.generate_static_dataset(out, subjects=1, frames_per_class=1, progress=False,
-                               overwrite=True)
+    sh.generate_static_dataset(out, subjects=1, frames_per_class=1, progress=False, overwrite=True)
   assert (out / 'notes.txt').read_text() == 'mine'
 
 
@@ -422,6 +422,7 @@ def test_overwrite_replaces_what_a_failed_run_left(tmp_path, monkeypatch):
       raise OSError('disk full')
     written.append(path)
     write_bin(path, rgb, depth)
+
   monkeypatch.setattr(opensign_io, 'write_bin', failing)
   with pytest.raises(OSError, match='disk full'):
     sh.generate_static_dataset(out, **small)

@@ -22,9 +22,9 @@ from gesture_jax.pose import skeleton
 
 SEED = 5
 SUBJECTS = 5
-CLASSES = ('wave', 'clap', 'swipe_left')     # one two-handed, one directional
-FRAMES = (12, 16)                           # short videos keep the suite fast
-FOLDERS = ('train', 'valid', 'test')        # IsoGD's split folders
+CLASSES = ('wave', 'clap', 'swipe_left')  # one two-handed, one directional
+FRAMES = (12, 16)  # short videos keep the suite fast
+FOLDERS = ('train', 'valid', 'test')  # IsoGD's split folders
 
 
 def _generate(out, seed=SEED, num_workers=1, **kw):
@@ -41,8 +41,8 @@ def dataset(tmp_path_factory):
 
 
 def _files(root):
-  return sorted(os.path.relpath(os.path.join(d, f), root)
-                for d, _, names in os.walk(root) for f in names)
+  return sorted(
+      os.path.relpath(os.path.join(d, f), root) for d, _, names in os.walk(root) for f in names)
 
 
 def _videos(root):
@@ -79,7 +79,7 @@ def test_layout_lists_and_labels(dataset):
   for split, m, k, label, gt in videos:
     assert k == m.replace('/M_', '/K_')
     assert os.path.isfile(os.path.join(root, m)) and os.path.isfile(os.path.join(root, k))
-    assert label == int(gt['label']) + 1                        # 1-based like IsoGD
+    assert label == int(gt['label']) + 1  # 1-based like IsoGD
     assert str(gt['label_name']) == classes[label - 1]
   assert isogd.video_name(200) == ('001', 'M_00200', 'K_00200')
   assert isogd.video_name(201) == ('002', 'M_00201', 'K_00201')
@@ -102,9 +102,10 @@ def test_files_read_back_through_the_isogd_readers(dataset):
 def test_split_by_subject(dataset):
   root, _ = dataset
   videos = _videos(root)
-  subjects = {split: {int(gt['subject']) for s, _, _, _, gt in videos if s == split}
-              for split in FOLDERS}
-  assert [len(subjects[s]) for s in FOLDERS] == [3, 1, 1]        # 3:1:1
+  subjects = {
+      split: {int(gt['subject']) for s, _, _, _, gt in videos if s == split} for split in FOLDERS
+  }
+  assert [len(subjects[s]) for s in FOLDERS] == [3, 1, 1]  # 3:1:1
   assert not (subjects['train'] & subjects['valid'])
   assert not (subjects['train'] & subjects['test'])
   assert not (subjects['valid'] & subjects['test'])
@@ -121,8 +122,10 @@ def test_split_by_subject(dataset):
 
 def test_subject_heights_follow_the_stature_model():
   subjects = [subjects_lib.dynamic_subject(3, i) for i in range(2000)]
-  heights = {sex: np.array([s['height_m'] for s in subjects if s['sex'] == sex])
-             for sex in ('female', 'male')}
+  heights = {
+      sex: np.array([s['height_m'] for s in subjects if s['sex'] == sex])
+      for sex in ('female', 'male')
+  }
   assert abs(len(heights['female']) / 2000 - 0.5) < 0.05
   for sex, h in heights.items():
     mean, sd = subjects_lib.STATURE_M[sex]
@@ -131,7 +134,7 @@ def test_subject_heights_follow_the_stature_model():
     assert abs(h.mean() - mean) < 0.01, sex
     assert abs(h.std() - sd) < 0.01, sex
   for s in subjects[:50]:
-    assert s == subjects_lib.dynamic_subject(3, s['index'])   # a pure function of (seed, index)
+    assert s == subjects_lib.dynamic_subject(3, s['index'])  # a pure function of (seed, index)
     np.testing.assert_allclose(s['bones']['trunk'] / body.bone_lengths(s['height_m']).trunk, 1.0)
 
 
@@ -214,15 +217,15 @@ def test_openpose_json_matches_ground_truth(dataset):
     # mapping of joints to BODY_25 slots breaks immediately.
     err = np.abs(pose[..., :2] - gt['joints2d'])
     assert np.all(err[present] < 6.5 * 1.5 * sigma + 0.01), m
-    rms = np.sqrt(np.mean(err[present] ** 2))
+    rms = np.sqrt(np.mean(err[present]**2))
     assert 0.7 * sigma < rms < 1.6 * sigma
     # Dropped joints are exactly (0, 0, 0); confidences are in [0.3, 0.95].
     assert np.all(pose[~present] == 0)
     assert np.all((pose[..., 2][present] >= 0.3) & (pose[..., 2][present] <= 0.95))
     # Drops of joints inside the image come in short bursts (<= 6 frames).
     xy = gt['joints2d']
-    inside = ((xy[..., 0] >= 3 * sigma) & (xy[..., 0] <= motion.WIDTH - 1 - 3 * sigma)
-              & (xy[..., 1] >= 3 * sigma) & (xy[..., 1] <= motion.HEIGHT - 1 - 3 * sigma))
+    inside = ((xy[..., 0] >= 3 * sigma) & (xy[..., 0] <= motion.WIDTH - 1 - 3 * sigma) &
+              (xy[..., 1] >= 3 * sigma) & (xy[..., 1] <= motion.HEIGHT - 1 - 3 * sigma))
     assert np.all(_runs(inside & ~present)[inside.all(axis=0)] <= 6)
     present_all.append(present[inside])
     dropped_inside.append(~present[inside])
@@ -239,7 +242,7 @@ def test_openpose_json_matches_ground_truth(dataset):
       assert np.all(herr < 6.5 * 0.6 * sigma + 0.01)
       assert np.all(hand[~seen] == 0)
   present_all = np.concatenate(present_all)
-  assert 0.75 < present_all.mean() < 0.995        # mostly detected, some drops
+  assert 0.75 < present_all.mean() < 0.995  # mostly detected, some drops
   assert np.concatenate(dropped_inside).sum() > 0
 
 
@@ -252,8 +255,10 @@ def test_ground_truth_consistent_with_the_body_model(dataset):
   body_frame = []
   for split, m, _, _, gt in _videos(root):
     frames = len(gt['angles'])
-    shapes = {'joints3d': (frames, 14, 3), 'joints2d': (frames, 14, 2), 'neck_depth': (frames,),
-              'wrist_depth': (frames, 2), 'hand_boxes': (frames, 2, 4), 'angles': (frames, 19)}
+    shapes = {
+        'joints3d': (frames, 14, 3), 'joints2d': (frames, 14, 2), 'neck_depth': (frames,),
+        'wrist_depth': (frames, 2), 'hand_boxes': (frames, 2, 4), 'angles': (frames, 19)
+    }
     for key, shape in shapes.items():
       assert gt[key].shape == shape and gt[key].dtype == np.float32, key
     j3 = gt['joints3d']
@@ -280,8 +285,8 @@ def test_ground_truth_consistent_with_the_body_model(dataset):
     boxes = gt['hand_boxes']
     np.testing.assert_allclose(boxes[..., :2], gt['hand_joints2d'].mean(axis=2), atol=1e-4)
     np.testing.assert_allclose(boxes[..., 2], f * 0.25 / gt['wrist_depth'], rtol=1e-5)
-    fore = (gt['joints2d'][:, [body.Keypoint.LWRIST, body.Keypoint.RWRIST]]
-            - gt['joints2d'][:, [body.Keypoint.LELBOW, body.Keypoint.RELBOW]])
+    fore = (gt['joints2d'][:, [body.Keypoint.LWRIST, body.Keypoint.RWRIST]] -
+            gt['joints2d'][:, [body.Keypoint.LELBOW, body.Keypoint.RELBOW]])
     np.testing.assert_allclose(boxes[..., 3], np.arctan2(fore[..., 1], fore[..., 0]), atol=1e-5)
     # The hand is drawn at its wrist, about a hand length long.
     hand_len = np.linalg.norm(gt['hand_joints2d'][:, :, 12] - gt['hand_joints2d'][:, :, 0], axis=-1)
@@ -292,9 +297,10 @@ def test_ground_truth_consistent_with_the_body_model(dataset):
   # joints3d = R fk(angles, subject bones) + t, recomputed independently (one
   # batched fk call: bone lengths per frame).
   angles = np.concatenate([a for a, _, _, _, _ in body_frame])
-  bones = body.Bones(*(np.concatenate([np.full(len(a), b[name], np.float32)
-                                       for a, b, _, _, _ in body_frame])
-                       for name in body.Bones._fields))
+  bones = body.Bones(
+      *(np.concatenate([np.full(len(a), b[name], np.float32)
+                        for a, b, _, _, _ in body_frame])
+        for name in body.Bones._fields))
   joints = np.asarray(fk.forward_kinematics(jnp.asarray(angles), bones))
   start = 0
   for a, _, R, t, j3 in body_frame:
@@ -310,8 +316,8 @@ def test_hand_shapes_follow_the_class(dataset):
     name = str(gt['label_name'])
     active = gt['envelope'] >= 0.6
     assert active.any(), m
-    gesturing = [0, 1] if name in info['two_handed'] else [
-        ('left', 'right').index(str(gt['handedness']))]
+    gesturing = [0, 1] if name in info['two_handed'] else [('left',
+                                                            'right').index(str(gt['handedness']))]
     for s_i in (0, 1):
       shapes = gt['hand_shape'][:, s_i]
       if s_i in gesturing:
@@ -379,7 +385,7 @@ def test_mirror_angles_mirrors_the_skeleton():
   rng = np.random.default_rng(0)
   lo, hi = body.JOINT_LIMITS[:, 0], body.JOINT_LIMITS[:, 1]
   angles = rng.uniform(lo, hi, (16, 19)).astype(np.float32)
-  angles[:, [body.LHIP_Y, body.RHIP_Y]] = rng.uniform(0, 1.5, (16, 2))   # asymmetric limits
+  angles[:, [body.LHIP_Y, body.RHIP_Y]] = rng.uniform(0, 1.5, (16, 2))  # asymmetric limits
   np.testing.assert_array_equal(body_pose.mirror_angles(body_pose.mirror_angles(angles)), angles)
   joints = np.asarray(fk.forward_kinematics(jnp.asarray(angles)))
   mirrored = np.asarray(fk.forward_kinematics(jnp.asarray(body_pose.mirror_angles(angles))))
@@ -447,18 +453,23 @@ def test_classes_are_distinguishable_on_held_out_subjects():
     width = np.linalg.norm(j[:, kp.RSHOULDER] - j[:, kp.LSHOULDER], axis=-1).mean()
     wrists = (j[:, [kp.RWRIST, kp.LWRIST]] - j[:, kp.NECK][:, None]) / width
     if m['handedness'] == 'left':
-      wrists = wrists[:, ::-1] * np.array([-1.0, 1.0])       # gesturing hand first
+      wrists = wrists[:, ::-1] * np.array([-1.0, 1.0])  # gesturing hand first
     steps = np.linspace(0, len(j) - 1, 16)
-    return np.stack([np.interp(steps, np.arange(len(j)), wrists[:, h, c])
-                     for h in range(2) for c in range(2)]).ravel()
+    return np.stack([
+        np.interp(steps, np.arange(len(j)), wrists[:, h, c]) for h in range(2) for c in range(2)
+    ]).ravel()
 
-  data = {s: [features(motion.sample_motion(0, subjects_lib.dynamic_subject(0, s), name, 0))
-              for name in names] for s in range(12)}
-  train = np.array([data[s] for s in split['train']])            # [S, C, F]
+  data = {
+      s: [
+          features(motion.sample_motion(0, subjects_lib.dynamic_subject(0, s), name, 0))
+          for name in names
+      ] for s in range(12)
+  }
+  train = np.array([data[s] for s in split['train']])  # [S, C, F]
   centroids = train.mean(axis=0)
   held_out = split['validation'] + split['test']
   test = np.array([data[s] for s in held_out]).reshape(-1, train.shape[-1])
   labels = np.tile(np.arange(len(names)), len(held_out))
-  predicted = np.argmin(((test[:, None] - centroids[None]) ** 2).sum(-1), axis=1)
+  predicted = np.argmin(((test[:, None] - centroids[None])**2).sum(-1), axis=1)
   accuracy = np.mean(predicted == labels)
-  assert accuracy > 3.5 / len(names), accuracy       # chance is 1 / 12
+  assert accuracy > 3.5 / len(names), accuracy  # chance is 1 / 12

@@ -17,16 +17,27 @@ UA, FA, TH, SH, HD, HH = B.upper_arm, B.forearm, B.thigh, B.shank, B.head_depth,
 def test_table_5_1_limits_literally():
   # Thesis Table 5.1 (radians), rows Trunk, Neck, LS, LE, RS, RE, LH, LK, RH, RK.
   table = {
-      'Trunk X': (-0.3491, 0.3491), 'Trunk Y': (-0.1745, 0.3491), 'Trunk Z': (-1.5708, 1.5708),
-      'Neck X': (-1.0472, 1.0472), 'Neck Y': (-0.1745, 0.7854),
-      'LShoulder X': (-2.3562, 2.3562), 'LShoulder Y': (0.0, 2.3562),
-      'LShoulder Z': (-2.3562, 0.7854), 'LElbow X': (0.0, 1.5708),
-      'RShoulder X': (-2.3562, 2.3562), 'RShoulder Y': (0.0, 2.3562),
-      'RShoulder Z': (-0.7854, 2.3562), 'RElbow X': (0.0, 1.5708),
-      'LHip X': (-1.0472, 1.0472), 'LHip Y': (0.0, 2.7925), 'LKnee Y': (0.0, 2.3562),
-      'RHip X': (-1.0472, 1.0472), 'RHip Y': (0.0, 1.5708), 'RKnee Y': (0.0, 2.3562),
+      'Trunk X': (-0.3491, 0.3491),
+      'Trunk Y': (-0.1745, 0.3491),
+      'Trunk Z': (-1.5708, 1.5708),
+      'Neck X': (-1.0472, 1.0472),
+      'Neck Y': (-0.1745, 0.7854),
+      'LShoulder X': (-2.3562, 2.3562),
+      'LShoulder Y': (0.0, 2.3562),
+      'LShoulder Z': (-2.3562, 0.7854),
+      'LElbow X': (0.0, 1.5708),
+      'RShoulder X': (-2.3562, 2.3562),
+      'RShoulder Y': (0.0, 2.3562),
+      'RShoulder Z': (-0.7854, 2.3562),
+      'RElbow X': (0.0, 1.5708),
+      'LHip X': (-1.0472, 1.0472),
+      'LHip Y': (0.0, 2.7925),
+      'LKnee Y': (0.0, 2.3562),
+      'RHip X': (-1.0472, 1.0472),
+      'RHip Y': (0.0, 1.5708),
+      'RKnee Y': (0.0, 2.3562),
   }
-  assert body.ANGLE_NAMES == tuple(table)    # the SPEC order
+  assert body.ANGLE_NAMES == tuple(table)  # the SPEC order
   assert body.JOINT_LIMITS.shape == (19, 2)
   np.testing.assert_array_equal(body.JOINT_LIMITS, np.array(list(table.values())))
   assert not body.JOINT_LIMITS.flags.writeable
@@ -40,8 +51,8 @@ def test_table_5_1_limits_literally():
 
 def test_keypoints_map_to_body25():
   assert body.KEYPOINT_NAMES == ('Nose', 'Neck', 'RShoulder', 'RElbow', 'RWrist', 'LShoulder',
-                                 'LElbow', 'LWrist', 'RHip', 'RKnee', 'RAnkle', 'LHip',
-                                 'LKnee', 'LAnkle')
+                                 'LElbow', 'LWrist', 'RHip', 'RKnee', 'RAnkle', 'LHip', 'LKnee',
+                                 'LAnkle')
   assert body.BODY25_INDEX == (0, 1, 2, 3, 4, 5, 6, 7, 9, 10, 11, 12, 13, 14)
   for k, i in enumerate(body.BODY25_INDEX):
     assert skeleton.BODY_25[i] == body.KEYPOINT_NAMES[k]
@@ -58,8 +69,8 @@ def test_model_keypoint_indices_are_their_own_namespace():
   # No bare model indices next to BODY_25's names: body.RHIP would read as either.
   for name in body.Keypoint.__members__:
     assert not hasattr(body, name), name
-  assert all(isinstance(a, body.Keypoint) and isinstance(b, body.Keypoint)
-             for a, b in body.SKELETON_EDGES)
+  assert all(
+      isinstance(a, body.Keypoint) and isinstance(b, body.Keypoint) for a, b in body.SKELETON_EDGES)
 
 
 def test_bone_lengths_follow_winter_and_scale():
@@ -79,12 +90,10 @@ def test_bone_lengths_follow_winter_and_scale():
 
 
 def test_rest_pose_exact_coordinates():
-  expected = np.array([
-      [HD, 0, L + HH], [0, 0, L],
-      [0, -W, L], [0, -W, L - UA], [0, -W, L - UA - FA],
-      [0, W, L], [0, W, L - UA], [0, W, L - UA - FA],
-      [0, -HW, 0], [0, -HW, -TH], [0, -HW, -TH - SH],
-      [0, HW, 0], [0, HW, -TH], [0, HW, -TH - SH]], np.float32)
+  expected = np.array(
+      [[HD, 0, L + HH], [0, 0, L], [0, -W, L], [0, -W, L - UA], [0, -W, L - UA - FA], [0, W, L],
+       [0, W, L - UA], [0, W, L - UA - FA], [0, -HW, 0], [0, -HW, -TH], [0, -HW, -TH - SH],
+       [0, HW, 0], [0, HW, -TH], [0, HW, -TH - SH]], np.float32)
   np.testing.assert_allclose(fk.rest_pose(), expected, atol=1e-6)
 
 
@@ -98,49 +107,61 @@ def _pose(**angles):
 R90 = np.pi / 2
 
 
-@pytest.mark.parametrize('angles,keypoint,expected', [
-    # Elbow X 90 deg with the arm hanging: the forearm swings outward, horizontal.
-    (dict(LELBOW_X=R90), body.Keypoint.LWRIST, (0, W + FA, L - UA)),
-    (dict(RELBOW_X=R90), body.Keypoint.RWRIST, (0, -W - FA, L - UA)),
-    # Shoulder abduction 90: the arm straight out sideways.
-    (dict(LSHOULDER_X=R90), body.Keypoint.LWRIST, (0, W + UA + FA, L)),
-    (dict(RSHOULDER_X=R90), body.Keypoint.RELBOW, (0, -W - UA, L)),
-    # Shoulder flexion 90: the arm straight forward.
-    (dict(LSHOULDER_Y=R90), body.Keypoint.LWRIST, (UA + FA, W, L)),
-    # "Hands up": abducted 90, elbow 90 -> forearm vertical.
-    (dict(LSHOULDER_X=R90, LELBOW_X=R90), body.Keypoint.LWRIST, (0, W + UA, L + FA)),
-    # Shoulder Z -90 (left) turns the elbow hinge: the forearm points forward.
-    (dict(LSHOULDER_Z=-R90, LELBOW_X=R90), body.Keypoint.LWRIST, (FA, W, L - UA)),
-    (dict(RSHOULDER_Z=R90, RELBOW_X=R90), body.Keypoint.RWRIST, (FA, -W, L - UA)),
-    # Hip flexion 90: thigh forward; knee flexion 90: shank backward.
-    (dict(LHIP_Y=R90), body.Keypoint.LANKLE, (TH + SH, HW, 0)),
-    (dict(RKNEE_Y=R90), body.Keypoint.RANKLE, (-SH, -HW, -TH)),
-    (dict(RHIP_X=R90), body.Keypoint.RKNEE, (0, -HW - TH, 0)),
-    # Nod 90: the nose goes forward and down.
-    (dict(NECK_Y=R90), body.Keypoint.NOSE, (HH, 0, L - HD)),
-    # Trunk Z 90 turns the whole body towards its left: (x, y, z) -> (-y, x, z).
-    (dict(TRUNK_Z=R90), body.Keypoint.LSHOULDER, (-W, 0, L)),
-    (dict(TRUNK_Z=R90), body.Keypoint.RANKLE, (HW, 0, -TH - SH)),
-    # Trunk X leans the upper body to the subject's right.
-    (dict(TRUNK_X=0.3), body.Keypoint.NECK, (0, -L * np.sin(0.3), L * np.cos(0.3))),
-    (dict(TRUNK_Y=0.3), body.Keypoint.NECK, (L * np.sin(0.3), 0, L * np.cos(0.3))),
-])
+@pytest.mark.parametrize(
+    'angles,keypoint,expected',
+    [
+        # Elbow X 90 deg with the arm hanging: the forearm swings outward, horizontal.
+        (dict(LELBOW_X=R90), body.Keypoint.LWRIST, (0, W + FA, L - UA)),
+        (dict(RELBOW_X=R90), body.Keypoint.RWRIST, (0, -W - FA, L - UA)),
+        # Shoulder abduction 90: the arm straight out sideways.
+        (dict(LSHOULDER_X=R90), body.Keypoint.LWRIST, (0, W + UA + FA, L)),
+        (dict(RSHOULDER_X=R90), body.Keypoint.RELBOW, (0, -W - UA, L)),
+        # Shoulder flexion 90: the arm straight forward.
+        (dict(LSHOULDER_Y=R90), body.Keypoint.LWRIST, (UA + FA, W, L)),
+        # "Hands up": abducted 90, elbow 90 -> forearm vertical.
+        (dict(LSHOULDER_X=R90, LELBOW_X=R90), body.Keypoint.LWRIST, (0, W + UA, L + FA)),
+        # Shoulder Z -90 (left) turns the elbow hinge: the forearm points forward.
+        (dict(LSHOULDER_Z=-R90, LELBOW_X=R90), body.Keypoint.LWRIST, (FA, W, L - UA)),
+        (dict(RSHOULDER_Z=R90, RELBOW_X=R90), body.Keypoint.RWRIST, (FA, -W, L - UA)),
+        # Hip flexion 90: thigh forward; knee flexion 90: shank backward.
+        (dict(LHIP_Y=R90), body.Keypoint.LANKLE, (TH + SH, HW, 0)),
+        (dict(RKNEE_Y=R90), body.Keypoint.RANKLE, (-SH, -HW, -TH)),
+        (dict(RHIP_X=R90), body.Keypoint.RKNEE, (0, -HW - TH, 0)),
+        # Nod 90: the nose goes forward and down.
+        (dict(NECK_Y=R90), body.Keypoint.NOSE, (HH, 0, L - HD)),
+        # Trunk Z 90 turns the whole body towards its left: (x, y, z) -> (-y, x, z).
+        (dict(TRUNK_Z=R90), body.Keypoint.LSHOULDER, (-W, 0, L)),
+        (dict(TRUNK_Z=R90), body.Keypoint.RANKLE, (HW, 0, -TH - SH)),
+        # Trunk X leans the upper body to the subject's right.
+        (dict(TRUNK_X=0.3), body.Keypoint.NECK, (0, -L * np.sin(0.3), L * np.cos(0.3))),
+        (dict(TRUNK_Y=0.3), body.Keypoint.NECK, (L * np.sin(0.3), 0, L * np.cos(0.3))),
+    ])
 def test_single_joint_rotations_hand_computed(angles, keypoint, expected):
-  np.testing.assert_allclose(fk.forward_kinematics(_pose(**angles))[keypoint], expected,
-                             atol=1e-6)
+  np.testing.assert_allclose(fk.forward_kinematics(_pose(**angles))[keypoint], expected, atol=1e-6)
 
 
 # Which keypoints each angle moves (its subtree), written out.
 _UPPER = {'Nose', 'Neck', 'RShoulder', 'RElbow', 'RWrist', 'LShoulder', 'LElbow', 'LWrist'}
 SUBTREE = {
-    'Trunk X': _UPPER, 'Trunk Y': _UPPER, 'Trunk Z': set(body.KEYPOINT_NAMES) - {'Neck'},
-    'Neck X': {'Nose'}, 'Neck Y': {'Nose'},
-    'LShoulder X': {'LElbow', 'LWrist'}, 'LShoulder Y': {'LElbow', 'LWrist'},
-    'LShoulder Z': {'LWrist'}, 'LElbow X': {'LWrist'},
-    'RShoulder X': {'RElbow', 'RWrist'}, 'RShoulder Y': {'RElbow', 'RWrist'},
-    'RShoulder Z': {'RWrist'}, 'RElbow X': {'RWrist'},
-    'LHip X': {'LKnee', 'LAnkle'}, 'LHip Y': {'LKnee', 'LAnkle'}, 'LKnee Y': {'LAnkle'},
-    'RHip X': {'RKnee', 'RAnkle'}, 'RHip Y': {'RKnee', 'RAnkle'}, 'RKnee Y': {'RAnkle'},
+    'Trunk X': _UPPER,
+    'Trunk Y': _UPPER,
+    'Trunk Z': set(body.KEYPOINT_NAMES) - {'Neck'},
+    'Neck X': {'Nose'},
+    'Neck Y': {'Nose'},
+    'LShoulder X': {'LElbow', 'LWrist'},
+    'LShoulder Y': {'LElbow', 'LWrist'},
+    'LShoulder Z': {'LWrist'},
+    'LElbow X': {'LWrist'},
+    'RShoulder X': {'RElbow', 'RWrist'},
+    'RShoulder Y': {'RElbow', 'RWrist'},
+    'RShoulder Z': {'RWrist'},
+    'RElbow X': {'RWrist'},
+    'LHip X': {'LKnee', 'LAnkle'},
+    'LHip Y': {'LKnee', 'LAnkle'},
+    'LKnee Y': {'LAnkle'},
+    'RHip X': {'RKnee', 'RAnkle'},
+    'RHip Y': {'RKnee', 'RAnkle'},
+    'RKnee Y': {'RAnkle'},
 }
 
 
@@ -150,8 +171,7 @@ def test_each_angle_moves_only_its_subtree(k):
   base = _pose(LELBOW_X=0.8, RELBOW_X=0.8, LKNEE_Y=0.8, RKNEE_Y=0.8)
   moved_pose = base.at[k].add(0.3)
   before, after = fk.forward_kinematics(base), fk.forward_kinematics(moved_pose)
-  moved = {body.KEYPOINT_NAMES[j] for j in range(14)
-           if np.linalg.norm(after[j] - before[j]) > 1e-6}
+  moved = {body.KEYPOINT_NAMES[j] for j in range(14) if np.linalg.norm(after[j] - before[j]) > 1e-6}
   assert moved == SUBTREE[body.ANGLE_NAMES[k]]
   # Rigid: every bone keeps its length.
   for a, b in body.SKELETON_EDGES:
@@ -160,9 +180,9 @@ def test_each_angle_moves_only_its_subtree(k):
 
 
 def test_bone_scaling_scales_joints():
-  m = jnp.asarray(np.random.default_rng(0).uniform(body.JOINT_LIMITS[:, 0],
-                                                   body.JOINT_LIMITS[:, 1], (5, 19)),
-                  jnp.float32)
+  m = jnp.asarray(
+      np.random.default_rng(0).uniform(body.JOINT_LIMITS[:, 0], body.JOINT_LIMITS[:, 1], (5, 19)),
+      jnp.float32)
   tall = body.bone_lengths(1.75 * 1.3)
   np.testing.assert_allclose(fk.forward_kinematics(m, tall), 1.3 * fk.forward_kinematics(m),
                              rtol=1e-5, atol=1e-6)
@@ -181,8 +201,7 @@ def test_gradients_match_numerical_and_analytic_jacobian():
     bones = body.Bones(*(jnp.float64(v) for v in B))
     # With respect to the angles and the bone lengths at once; jitted because
     # check_grads evaluates it many times (numerical differences).
-    test_util.check_grads(jax.jit(fk.forward_kinematics), (m, bones), order=1,
-                          modes=('fwd', 'rev'))
+    test_util.check_grads(jax.jit(fk.forward_kinematics), (m, bones), order=1, modes=('fwd', 'rev'))
     joints, jac = jax.jit(fk.forward_kinematics_and_jacobian)(m, bones)
     np.testing.assert_allclose(joints, fk.forward_kinematics(m, bones), atol=1e-12)
     autodiff = jax.jit(jax.jacfwd(fk.forward_kinematics))(m, bones)

@@ -42,7 +42,7 @@ def observe(angles, noise_px=0.0, seed=0):
   kp = np.zeros(angles.shape[:-1] + (25, 3), np.float32)
   kp[..., body.BODY25_INDEX, :2] = uv
   kp[..., body.BODY25_INDEX, 2] = 0.9
-  hips = uv[..., [body.Keypoint.RHIP, body.Keypoint.LHIP], :]        # model indices
+  hips = uv[..., [body.Keypoint.RHIP, body.Keypoint.LHIP], :]  # model indices
   kp[..., skeleton.MIDHIP, :2] = 0.5 * (hips[..., 0, :] + hips[..., 1, :])
   kp[..., skeleton.MIDHIP, 2] = 0.9
   return kp
@@ -94,17 +94,18 @@ def test_limits_hold_for_any_input():
   rng = np.random.default_rng(0)
   good = observe(random_poses(1, seed=4))[0]
   cases = [
-      rng.uniform(-1e4, 1e4, (25, 3)),                                   # garbage
-      np.concatenate([rng.uniform(-1e30, 1e30, (25, 2)), np.ones((25, 1))], 1),  # huge
-      np.zeros((25, 3)),                                                 # no person
-      np.full((25, 3), np.nan),                                          # NaN
-      np.where(rng.random((25, 3)) < 0.3, np.inf, good),                 # some inf
-      good * np.array([1e6, 1e6, 1.0]),                                  # huge but valid
+      rng.uniform(-1e4, 1e4, (25, 3)),  # garbage
+      np.concatenate([rng.uniform(-1e30, 1e30,
+                                  (25, 2)), np.ones((25, 1))], 1),  # huge
+      np.zeros((25, 3)),  # no person
+      np.full((25, 3), np.nan),  # NaN
+      np.where(rng.random((25, 3)) < 0.3, np.inf, good),  # some inf
+      good * np.array([1e6, 1e6, 1.0]),  # huge but valid
       np.concatenate([good[:, :2] + rng.normal(0, 300, (25, 2)), good[:, 2:]], 1),  # wild
       good,
   ]
   kp = np.stack(cases).astype(np.float32)
-  init = rng.uniform(-10, 10, (8, 19)).astype(np.float32)     # far outside the limits too
+  init = rng.uniform(-10, 10, (8, 19)).astype(np.float32)  # far outside the limits too
   init[3] = np.nan
   for start in (None, init):
     r = fit.fit_pose_3d(kp, mode='full', init=start)
@@ -121,12 +122,12 @@ def test_analytic_jacobian_matches_autodiff():
   import jax
   from gesture_jax.kinematics import normalize
   kp = observe(random_poses(1, seed=11, upright=False), noise_px=3.0)[0]
-  kp[skeleton.LWRIST, 2] = 0.0                        # a missing keypoint too
+  kp[skeleton.LWRIST, 2] = 0.0  # a missing keypoint too
   obs = normalize.observe(kp)
   cam = camera.at_observed_distance(camera.default_camera(), obs.trunk)
   bones = body.Bones(*(jnp.float32(v) for v in body.DEFAULT_BONES))
   m = jnp.asarray(random_poses(1, seed=12, upright=False)[0])
-  for mode in ('full',):            # every angle and keypoint (one compile per mode)
+  for mode in ('full',):  # every angle and keypoint (one compile per mode)
     spec = fit.MODES[mode]
 
     def residuals(free_values, spec=spec):
@@ -152,26 +153,27 @@ def test_bad_input_gets_a_status_not_nan():
   good = observe(random_poses(1, seed=5))[0]
   frames = np.stack([
       good,
-      np.zeros_like(good),                                   # 1 no person
-      _with(good, neck=(0, 0, 0)),                           # 2 missing neck
-      _with(good, lhip=(0, 0, 0), midhip=(0, 0, 0)),         # 3 missing hip centre
-      _with(good, lhip=(0, 0, 0)),                           # 4 MidHip stands in
+      np.zeros_like(good),  # 1 no person
+      _with(good, neck=(0, 0, 0)),  # 2 missing neck
+      _with(good, lhip=(0, 0, 0), midhip=(0, 0, 0)),  # 3 missing hip centre
+      _with(good, lhip=(0, 0, 0)),  # 4 MidHip stands in
       _with(good, rhip=(good[skeleton.RHIP, 0], good[skeleton.RHIP, 1], -1.0),
-            midhip=(0, 0, 0)),                               # 5 negative confidence
+            midhip=(0, 0, 0)),  # 5 negative confidence
       _with(good, lwrist=(good[skeleton.LWRIST, 0], good[skeleton.LWRIST, 1], np.nan)),
-      _with(good, neck=(np.nan, np.nan, 0.9)),               # 7 NaN coordinates
+      _with(good, neck=(np.nan, np.nan, 0.9)),  # 7 NaN coordinates
   ])
   r = fit.fit_pose_3d(frames, mode='full')
   assert_finite(r)
-  np.testing.assert_array_equal(r.status, [fit.OK, fit.NOT_FITTABLE, fit.NOT_FITTABLE,
-                                           fit.NOT_FITTABLE, fit.OK, fit.NOT_FITTABLE, fit.OK,
-                                           fit.NOT_FITTABLE])
+  np.testing.assert_array_equal(r.status, [
+      fit.OK, fit.NOT_FITTABLE, fit.NOT_FITTABLE, fit.NOT_FITTABLE, fit.OK, fit.NOT_FITTABLE,
+      fit.OK, fit.NOT_FITTABLE
+  ])
   bad = np.asarray(r.status) == fit.NOT_FITTABLE
   np.testing.assert_array_equal(np.asarray(r.projected)[bad], 0.0)
   np.testing.assert_array_equal(np.asarray(r.loss)[bad], 0.0)
   # Unfittable frames return the start (the neutral pose).
-  np.testing.assert_allclose(np.asarray(r.angles)[bad],
-                             np.broadcast_to(fit.NEUTRAL_ANGLES, (int(bad.sum()), 19)))
+  np.testing.assert_allclose(
+      np.asarray(r.angles)[bad], np.broadcast_to(fit.NEUTRAL_ANGLES, (int(bad.sum()), 19)))
   # The NaN-confidence wrist counts as missing: the same fit as without it.
   without = fit.fit_pose_3d(np.stack([frames[0], _with(good, lwrist=(0, 0, 0))] + [frames[0]] * 6),
                             mode='full')
@@ -231,8 +233,8 @@ def test_bfgs_recovers_noiseless_poses_and_modes_keep_other_angles():
   # The legs are not fitted in 'upper' mode: they stay at the neutral pose
   # (the closed-form start has its own leg angles, which must not leak in).
   legs = list(body.LEG_ANGLES)
-  np.testing.assert_array_equal(np.asarray(r.angles)[:, legs],
-                                np.broadcast_to(fit.NEUTRAL_ANGLES[legs], (2, 6)))
+  np.testing.assert_array_equal(
+      np.asarray(r.angles)[:, legs], np.broadcast_to(fit.NEUTRAL_ANGLES[legs], (2, 6)))
   assert np.abs(truth[:, legs] - fit.NEUTRAL_ANGLES[legs]).max() > 0.3
   assert_within_limits(r.angles)
   assert fit.MODES['upper'].angles == body.TRUNK_ANGLES + body.NECK_ANGLES + body.ARM_ANGLES
@@ -257,7 +259,7 @@ def smooth_motion(t, seed=9, amplitude=0.5):
 def test_fit_sequence_warm_start_gaps_and_smoothness():
   truth = smooth_motion(24)
   kp = observe(truth, noise_px=2.0, seed=10)
-  kp[5] = 0.0                                   # a frame without a person
+  kp[5] = 0.0  # a frame without a person
   r = fit.fit_sequence(kp, mode='full', multi_start=False)
   assert r.angles.shape == (24, 19) and r.status.shape == (24,)
   assert_finite(r)
@@ -284,7 +286,7 @@ def test_fit_sequence_warm_start_gaps_and_smoothness():
 
 def test_sagittal_flips_mirror_depth_only():
   m = np.zeros(19, np.float32)
-  m[body.LSHOULDER_Z], m[body.LELBOW_X] = -0.5, 1.0        # hanging arm, bent elbow
+  m[body.LSHOULDER_Z], m[body.LELBOW_X] = -0.5, 1.0  # hanging arm, bent elbow
   m[body.LHIP_Y], m[body.LKNEE_Y] = 0.6, 0.2
   m[body.TRUNK_Z] = 0.4
   flips = np.asarray(fit.sagittal_flips(m))
@@ -293,8 +295,8 @@ def test_sagittal_flips_mirror_depth_only():
   upright = m.copy()
   upright[body.TRUNK_Z] = 0.0
   base = np.asarray(fk.forward_kinematics(upright))
-  limbs = ((1, (body.Keypoint.LELBOW, body.Keypoint.LWRIST)),
-           (2, (body.Keypoint.LKNEE, body.Keypoint.LANKLE)))
+  limbs = ((1, (body.Keypoint.LELBOW, body.Keypoint.LWRIST)), (2, (body.Keypoint.LKNEE,
+                                                                   body.Keypoint.LANKLE)))
   for k, (mid, end) in limbs:
     f = flips[k].copy()
     f[body.TRUNK_Z] = 0.0
@@ -322,8 +324,8 @@ def test_adaptive_restarts_refit_only_the_bad_frames():
                          restart_rounds=1)
   good = single.reprojection_rmse <= threshold
   assert 0 < good.sum() < len(kp)
-  np.testing.assert_array_equal(some.angles[good], single.angles[good])   # untouched
-  assert np.all(some.loss <= single.loss * (1 + 1e-4) + 1e-12)            # never worse
+  np.testing.assert_array_equal(some.angles[good], single.angles[good])  # untouched
+  assert np.all(some.loss <= single.loss * (1 + 1e-4) + 1e-12)  # never worse
   # The restarted frames: the best of the first fit and one fit from each
   # of its limb_alternatives, each run here as a separate fit_pose_3d call
   # on all frames (the same batch size as above: no new compile; float
@@ -332,16 +334,20 @@ def test_adaptive_restarts_refit_only_the_bad_frames():
   obs = normalize.observe(kp)
   bones, cam = fit.bones_and_camera()
   cams = camera.at_observed_distance(cam, obs.trunk)
-  alternatives = np.asarray(jax.vmap(lambda o, a, c: fit.limb_alternatives(o, bones, a, c))(
-      obs, jnp.asarray(single.angles), cams))
+  alternatives = np.asarray(
+      jax.vmap(lambda o, a, c: fit.limb_alternatives(o, bones, a, c))(obs,
+                                                                      jnp.asarray(single.angles),
+                                                                      cams))
   assert alternatives.shape == (len(kp), fit.NUM_ALTERNATIVES, 19)
   assert_within_limits(alternatives)
   losses = [single.loss]
-  losses += [fit.fit_pose_3d(kp, mode='upper', init=alternatives[:, k]).loss
-             for k in range(fit.NUM_ALTERNATIVES)]
+  losses += [
+      fit.fit_pose_3d(kp, mode='upper', init=alternatives[:, k]).loss
+      for k in range(fit.NUM_ALTERNATIVES)
+  ]
   best = np.min(losses, axis=0)
   np.testing.assert_allclose(some.loss[bad], best[bad], rtol=1e-3, atol=1e-10)
-  assert np.sum(some.loss[bad] < 0.99 * single.loss[bad]) >= 1       # restarts help
+  assert np.sum(some.loss[bad] < 0.99 * single.loss[bad]) >= 1  # restarts help
   # The second pass's own budget: with 0 iterations the restart can only
   # take an alternative as it is (and reports 0 iterations where it did).
   start_only = fit.fit_pose_3d(kp, mode='upper', multi_start=3, restart_above_px=threshold,
@@ -388,16 +394,15 @@ def test_mirrored_trunk_reflects_the_body_through_the_frontal_plane():
   rng = np.random.default_rng(4)
   angles = np.zeros((32, 19), np.float32)
   angles[:, body.TRUNK_X] = rng.uniform(-0.3, 0.3, 32)
-  angles[:, body.TRUNK_Y] = rng.uniform(-0.17, 0.17, 32)     # both signs within the limits
+  angles[:, body.TRUNK_Y] = rng.uniform(-0.17, 0.17, 32)  # both signs within the limits
   angles[:, body.TRUNK_Z] = rng.uniform(-1.5, 1.5, 32)
   mirrored = np.asarray(fit.mirrored_trunk(angles))
   np.testing.assert_allclose(mirrored[:, body.TRUNK_ANGLES],
                              angles[:, body.TRUNK_ANGLES] * np.array([1, -1, -1]), atol=1e-7)
   a, b = (np.asarray(fk.forward_kinematics(m)) for m in (angles, mirrored))
   others = [k for k in range(body.NUM_KEYPOINTS) if k != body.Keypoint.NOSE]
-  np.testing.assert_allclose(b[:, others], a[:, others] * np.array([-1.0, 1.0, 1.0]),
-                             atol=1e-5)
-  assert np.abs(a[:, others, 0]).max() > 0.05         # the trunks do lean in depth
+  np.testing.assert_allclose(b[:, others], a[:, others] * np.array([-1.0, 1.0, 1.0]), atol=1e-5)
+  assert np.abs(a[:, others, 0]).max() > 0.05  # the trunks do lean in depth
   # Outside the limits' symmetric part it clips: Trunk Y 20 deg -> -10 deg.
   bent = np.zeros(19, np.float32)
   bent[body.TRUNK_Y] = body.JOINT_LIMITS[body.TRUNK_Y, 1]
@@ -417,26 +422,27 @@ def test_limb_alternatives_re_solve_the_limbs_on_both_branches():
   obs = normalize.observe(kp)
   bones, cam = fit.bones_and_camera()
   cams = camera.at_observed_distance(cam, obs.trunk)
-  alts = np.asarray(jax.jit(jax.vmap(lambda o, a, c: fit.limb_alternatives(o, bones, a, c)))(
-      obs, jnp.asarray(truth), cams))                                   # [6, 4, 19]
+  alts = np.asarray(
+      jax.jit(jax.vmap(lambda o, a, c: fit.limb_alternatives(o, bones, a, c)))(obs,
+                                                                               jnp.asarray(truth),
+                                                                               cams))  # [6, 4, 19]
   assert alts.shape == (6, fit.NUM_ALTERNATIVES, 19)
   assert_within_limits(alts)
   keep = list(body.TRUNK_ANGLES + body.NECK_ANGLES)
-  np.testing.assert_allclose(alts[..., keep], np.repeat(truth[:, None, keep], 4, axis=1),
-                             atol=1e-6)
+  np.testing.assert_allclose(alts[..., keep], np.repeat(truth[:, None, keep], 4, axis=1), atol=1e-6)
   left = [body.Keypoint.LELBOW, body.Keypoint.LWRIST, body.Keypoint.LKNEE, body.Keypoint.LANKLE]
   right = [body.Keypoint.RELBOW, body.Keypoint.RWRIST, body.Keypoint.RKNEE, body.Keypoint.RANKLE]
   # The model's projection mapped into the input image (as the fit reports it).
   uv = fit.evaluate_pose(np.broadcast_to(kp[:, None], (6, 4, 25, 3)), alts, mode='full').projected
-  err = np.linalg.norm(uv - kp[:, None, list(body.BODY25_INDEX), :2], axis=-1)   # [6, 4, 14]
-  assert err[:, 0][:, left + right].max() < 0.5                    # pixels, of ~200 px limbs
-  joints = np.asarray(fk.forward_kinematics(jnp.asarray(alts)))           # [6, 4, 14, 3]
+  err = np.linalg.norm(uv - kp[:, None, list(body.BODY25_INDEX), :2], axis=-1)  # [6, 4, 14]
+  assert err[:, 0][:, left + right].max() < 0.5  # pixels, of ~200 px limbs
+  joints = np.asarray(fk.forward_kinematics(jnp.asarray(alts)))  # [6, 4, 14, 3]
   np.testing.assert_allclose(joints[:, 1][:, right], joints[:, 0][:, right], atol=1e-5)
   np.testing.assert_allclose(joints[:, 2][:, left], joints[:, 0][:, left], atol=1e-5)
   np.testing.assert_allclose(joints[:, 3][:, left], joints[:, 1][:, left], atol=1e-5)
   np.testing.assert_allclose(joints[:, 3][:, right], joints[:, 2][:, right], atol=1e-5)
   # The other branch is another limb: some joint of each side moves.
-  moved = np.abs(joints[:, 3] - joints[:, 0]).max(axis=-1)                # [6, 14]
+  moved = np.abs(joints[:, 3] - joints[:, 0]).max(axis=-1)  # [6, 14]
   assert np.all(moved[:, left].max(-1) > 0.02) and np.all(moved[:, right].max(-1) > 0.02)
 
 
@@ -453,12 +459,12 @@ def test_compiled_programs_are_bounded_and_freed(monkeypatch):
   truth = random_poses(16, seed=2)
   kp = observe(truth)
   before = mappings()
-  first = fit.evaluate_pose(kp[:1], truth[:1], mode='upper')           # bucket 1
+  first = fit.evaluate_pose(kp[:1], truth[:1], mode='upper')  # bucket 1
   one_program = mappings() - before
   assert one_program > 50
-  for n in (2, 12, 16):                                                  # buckets 8, 12, 16
+  for n in (2, 12, 16):  # buckets 8, 12, 16
     out = fit.evaluate_pose(kp[:n], truth[:n], mode='upper')
-    np.testing.assert_allclose(out.reprojection_rmse, 0.0, atol=0.05)    # still right
+    np.testing.assert_allclose(out.reprojection_rmse, 0.0, atol=0.05)  # still right
   gc.collect()
   assert len(fit.PROGRAMS) == 1
   assert mappings() - before < 2 * one_program

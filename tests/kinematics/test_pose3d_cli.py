@@ -22,7 +22,7 @@ def _write_clip(directory, t=6):
   cam = camera.kinect_v2_camera(distance_m=3.0)
   rng = np.random.default_rng(0)
   angles = np.zeros((t, 19), np.float32)
-  angles[:, body.LSHOULDER_X] = np.linspace(0.2, 1.4, t)       # raising the left arm
+  angles[:, body.LSHOULDER_X] = np.linspace(0.2, 1.4, t)  # raising the left arm
   angles[:, body.RELBOW_X] = 0.5
   uv = np.asarray(camera.project(fk.forward_kinematics(angles), cam.K, cam.R, cam.t))
   for i in range(t):
@@ -31,7 +31,7 @@ def _write_clip(directory, t=6):
     pose[list(body.BODY25_INDEX), 2] = 0.8
     pose[skeleton.MIDHIP] = [*(0.5 * (uv[i, body.Keypoint.RHIP] + uv[i, body.Keypoint.LHIP])), 0.8]
     if i == 2:
-      pose[:] = 0.0                                  # nobody in this frame
+      pose[:] = 0.0  # nobody in this frame
     openpose.write_frame(directory / openpose.frame_filename('clip', 10 + i), pose)
   (directory / openpose.frame_filename('clip', 10 + t)).write_text('{"people": [')  # corrupt
   return t + 1
@@ -42,12 +42,15 @@ def test_pose3d_writes_json_npz_and_plots(tmp_path, capsys):
   clip.mkdir()
   t = _write_clip(clip)
   out = tmp_path / 'out'
-  args = _parse(['pose3d', '--keypoints', str(clip), '--out', str(out), '--mode', 'full',
-                 '--no-multi-start', '--max-plots', '2'])
+  args = _parse([
+      'pose3d', '--keypoints',
+      str(clip), '--out',
+      str(out), '--mode', 'full', '--no-multi-start', '--max-plots', '2'
+  ])
   assert args.func is pose3d_cli.run
   summary = args.func(args, ())
   assert summary['frames'] == t and summary['bad_files'] == 1
-  assert summary['status_counts']['NOT_FITTABLE'] == 2      # the empty and the corrupt frame
+  assert summary['status_counts']['NOT_FITTABLE'] == 2  # the empty and the corrupt frame
 
   doc = json.loads((out / 'pose3d.json').read_text())
   assert doc['mode'] == 'full' and doc['angle_names'] == list(body.ANGLE_NAMES)

@@ -39,17 +39,18 @@ def test_bounded_linear_least_squares_matches_scipy():
     np.testing.assert_array_equal(x[on_lo], lo[on_lo].astype(np.float32))
     np.testing.assert_array_equal(x[on_hi], hi[on_hi].astype(np.float32))
     np.testing.assert_allclose(x, want, atol=2e-3, err_msg=f'trial {trial}')
-    np.testing.assert_allclose(float(res.cost), 0.5 * np.sum((a @ want - b) ** 2), rtol=1e-5)
+    np.testing.assert_allclose(float(res.cost), 0.5 * np.sum((a @ want - b)**2), rtol=1e-5)
     assert bool(res.converged)
 
 
 def test_bounded_nonlinear_matches_scipy_trf():
   """A Rosenbrock-like residual with the minimum (1, 1) cut off by the box."""
+
   def residual(x):
-    return jnp.stack([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0], 0.5 * (x[2] - 2.0)])
+    return jnp.stack([10.0 * (x[1] - x[0]**2), 1.0 - x[0], 0.5 * (x[2] - 2.0)])
 
   def residual_np(x):
-    return np.array([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0], 0.5 * (x[2] - 2.0)])
+    return np.array([10.0 * (x[1] - x[0]**2), 1.0 - x[0], 0.5 * (x[2] - 2.0)])
 
   lo, hi = np.array([-2.0, -1.0, -1.0]), np.array([0.8, 2.0, 1.5])
   want = scipy.optimize.least_squares(residual_np, np.zeros(3), bounds=(lo, hi), method='trf',
@@ -65,11 +66,11 @@ def test_bounds_clip_the_start_and_unbounded_is_unchanged():
   b = jnp.ones(6, jnp.float32)
   fn = lambda x: a @ x - b  # noqa: E731
   inf = jnp.full(3, jnp.inf, jnp.float32)
-  free = jax.jit(lambda x: solvers.levenberg_marquardt(fn, x, max_iterations=200,
-                                                      ftol=1e-10))(jnp.full(3, 5.0))
-  wide = _bounded_lm(fn, np.full(3, 5.0), -inf, inf)          # infinite bounds = none
+  free = jax.jit(lambda x: solvers.levenberg_marquardt(fn, x, max_iterations=200, ftol=1e-10))(
+      jnp.full(3, 5.0))
+  wide = _bounded_lm(fn, np.full(3, 5.0), -inf, inf)  # infinite bounds = none
   np.testing.assert_allclose(np.asarray(wide.x), np.asarray(free.x), atol=1e-5)
   # A start outside the box is moved into it before the first step.
-  res = jax.jit(lambda x: solvers.levenberg_marquardt(
-      fn, x, lower=jnp.zeros(3), upper=jnp.ones(3), max_iterations=0))(jnp.full(3, 7.0))
+  res = jax.jit(lambda x: solvers.levenberg_marquardt(fn, x, lower=jnp.zeros(3), upper=jnp.ones(3),
+                                                      max_iterations=0))(jnp.full(3, 7.0))
   np.testing.assert_array_equal(np.asarray(res.x), np.ones(3))

@@ -13,28 +13,35 @@ from gesture_jax.models import common
 
 
 def _init():
-  return {'params': {'conv': {'kernel': np.zeros((3, 3, 2, 4), np.float32),
-                              'bias': np.zeros(4, np.float32)},
-                     'head': {'kernel': np.full((4, 5), 7.0, np.float32),
-                              'bias': np.full(5, 7.0, np.float32)}},
-          'batch_stats': {'conv': {'mean': np.zeros(4, np.float32),
-                                   'var': np.ones(4, np.float32)}}}
+  return {
+      'params': {
+          'conv': {'kernel': np.zeros((3, 3, 2, 4), np.float32), 'bias': np.zeros(4, np.float32)},
+          'head': {'kernel': np.full((4, 5), 7.0, np.float32), 'bias': np.full(5, 7.0, np.float32)}
+      }, 'batch_stats': {'conv': {'mean': np.zeros(4, np.float32), 'var': np.ones(4, np.float32)}}
+  }
 
 
 def _loaded():
-  return {'params': {'conv': {'kernel': np.arange(72, dtype=np.float32).reshape(3, 3, 2, 4),
-                              'bias': np.array([1., 2., 3., 4.], np.float32)},
-                     'head': {'kernel': np.ones((4, 5), np.float32),
-                              'bias': np.ones(5, np.float32)}},
-          'batch_stats': {'conv': {'mean': np.full(4, 0.5, np.float32),
-                                   'var': np.full(4, 2.0, np.float32)}}}
+  return {
+      'params': {
+          'conv': {
+              'kernel': np.arange(72, dtype=np.float32).reshape(3, 3, 2, 4),
+              'bias': np.array([1., 2., 3., 4.], np.float32)
+          }, 'head': {'kernel': np.ones((4, 5), np.float32), 'bias': np.ones(5, np.float32)}
+      }, 'batch_stats': {
+          'conv': {'mean': np.full(4, 0.5, np.float32), 'var': np.full(4, 2.0, np.float32)}
+      }
+  }
 
 
 def test_path_str_is_slash_joined_for_dicts_lists_and_attributes():
-  tree = {'mixed9': {'branch3x3_1': {'kernel': 1}}, 'seq': [2, (3,)],
-          'frozen': flax.core.FrozenDict({'a': 4})}
+  tree = {
+      'mixed9': {'branch3x3_1': {'kernel': 1}}, 'seq': [2, (3,)],
+      'frozen': flax.core.FrozenDict({'a': 4})
+  }
   assert list(common.flatten_with_paths(tree)) == [
-      'frozen/a', 'mixed9/branch3x3_1/kernel', 'seq/0', 'seq/1/0']
+      'frozen/a', 'mixed9/branch3x3_1/kernel', 'seq/0', 'seq/1/0'
+  ]
   state = jax.tree_util.tree_flatten_with_path(jax.ShapeDtypeStruct((2,), jnp.float32))
   assert common.path_str(state[0][0][0]) == ''  # a leaf at the root has the empty path
 
@@ -57,7 +64,7 @@ def test_merge_takes_every_loaded_leaf_and_keeps_the_structure():
 
 def test_dont_load_keeps_fresh_values_and_excuses_both_sides():
   init, loaded = _init(), _loaded()
-  del loaded['params']['head']['bias']              # missing, but dont_load'ed
+  del loaded['params']['head']['bias']  # missing, but dont_load'ed
   loaded['params']['old_head'] = {'kernel': np.ones((4, 1000), np.float32)}  # dropped
   merged = common.merge_params(loaded, init, dont_load=('params/head/.*', 'params/old_head/.*'))
   assert merged['params']['head']['kernel'] is init['params']['head']['kernel']
@@ -73,8 +80,7 @@ def test_dont_load_keeps_fresh_values_and_excuses_both_sides():
 def test_dtypes_are_preserved_on_both_sides():
   init = _init()
   loaded = _loaded()
-  loaded['params']['conv']['kernel'] = jnp.asarray(loaded['params']['conv']['kernel'],
-                                                   jnp.bfloat16)
+  loaded['params']['conv']['kernel'] = jnp.asarray(loaded['params']['conv']['kernel'], jnp.bfloat16)
   init['params']['head']['kernel'] = init['params']['head']['kernel'].astype(np.float16)
   merged = common.merge_params(loaded, init, dont_load=('params/head/kernel',))
   assert merged['params']['conv']['kernel'].dtype == jnp.bfloat16
@@ -102,16 +108,15 @@ def test_one_error_names_every_missing_unexpected_and_misshaped_key():
   assert isinstance(e, ValueError)
   assert e.missing == ('batch_stats/conv/mean', 'params/conv/bias')
   assert e.unexpected == ('params/conv/gamma', 'params/predictions/kernel')
-  assert e.mismatched == (('params/conv/kernel', (3, 3, 2, 8), (3, 3, 2, 4)),
-                          ('params/head/bias', (6,), (5,)))
+  assert e.mismatched == (('params/conv/kernel', (3, 3, 2, 8), (3, 3, 2, 4)), ('params/head/bias',
+                                                                               (6,), (5,)))
   assert str(e).splitlines() == [
       '2 missing, 2 unexpected and 2 mis-shaped parameters (not covered by dont_load):',
-      '  missing batch_stats/conv/mean',
-      '  missing params/conv/bias',
-      '  unexpected params/conv/gamma',
-      '  unexpected params/predictions/kernel',
+      '  missing batch_stats/conv/mean', '  missing params/conv/bias',
+      '  unexpected params/conv/gamma', '  unexpected params/predictions/kernel',
       '  params/conv/kernel has shape (3, 3, 2, 8), expected (3, 3, 2, 4)',
-      '  params/head/bias has shape (6,), expected (5,)']
+      '  params/head/bias has shape (6,), expected (5,)'
+  ]
   renamed = e.describe(lambda p: p.upper())
   assert '  missing PARAMS/CONV/BIAS' in renamed.splitlines()
 

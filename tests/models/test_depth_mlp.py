@@ -20,7 +20,7 @@ def test_nine_dense_layers_with_the_configured_widths(widths, dim):
   params = jax.eval_shape(model.init, jax.random.PRNGKey(0), np.zeros((2, dim), np.float32))
   params = params['params']
   names = [f'dense{i}' for i in range(8)] + ['output']
-  assert _dense_layers(params) == names                      # 8 hidden + output = 9
+  assert _dense_layers(params) == names  # 8 hidden + output = 9
   fan_in = (dim,) + tuple(widths)
   fan_out = tuple(widths) + (1,)
   for name, i, o in zip(names, fan_in, fan_out):

@@ -22,17 +22,18 @@ from gesture_jax.models import inception_v3 as iv3
 SIZE, BATCH, CLASSES = 75, 2, 10
 FROZEN_0_8 = frozenset(iv3.BLOCKS[:10])  # stem, mixed0 .. mixed8
 
-
 # ----------------------------------------------------------------------------
 # Fixtures: a Keras model with non-trivial statistics, its two .h5 files.
 # ----------------------------------------------------------------------------
+
 
 def _keras2_name(name: str) -> str:
   """Keras-3 auto name -> the Keras-2 name of the same layer (numbers from 1)."""
   if name == 'input_layer':
     return 'input_1'
-  m = re.fullmatch(r'(conv2d|batch_normalization|activation|max_pooling2d|average_pooling2d|'
-                   r'concatenate)(?:_(\d+))?', name)
+  m = re.fullmatch(
+      r'(conv2d|batch_normalization|activation|max_pooling2d|average_pooling2d|'
+      r'concatenate)(?:_(\d+))?', name)
   return f'{m.group(1)}_{int(m.group(2) or 0) + 1}' if m else name
 
 
@@ -70,8 +71,7 @@ def keras_model():
     if isinstance(layer, keras.layers.BatchNormalization):
       assert [w.name for w in layer.weights] == ['beta', 'moving_mean', 'moving_variance']
       c = layer.weights[0].shape[0]
-      layer.set_weights([rng.normal(0, 0.1, c), rng.normal(0, 0.1, c),
-                         rng.uniform(0.5, 2.0, c)])
+      layer.set_weights([rng.normal(0, 0.1, c), rng.normal(0, 0.1, c), rng.uniform(0.5, 2.0, c)])
   return model
 
 
@@ -98,19 +98,19 @@ def variables(h5_files):
 
 def run_once(fn, *args):
   """fn(*args) compiled at LLVM -O0: half the XLA:CPU compile time, same HLO."""
-  return jax.jit(fn).lower(*args).compile(
-      compiler_options={'xla_backend_optimization_level': 0})(*args)
+  return jax.jit(fn).lower(*args).compile(compiler_options={'xla_backend_optimization_level': 0})(
+      *args)
 
 
 @pytest.fixture(scope='module')
 def eval_outputs(variables, images):
-  return run_once(lambda v, x: iv3.InceptionV3(CLASSES).apply(v, x, train=False), variables,
-                  images)
+  return run_once(lambda v, x: iv3.InceptionV3(CLASSES).apply(v, x, train=False), variables, images)
 
 
 # ----------------------------------------------------------------------------
 # Keras parity and parameter counts.
 # ----------------------------------------------------------------------------
+
 
 def test_features_match_keras_for_both_h5_layouts(keras_model, h5_files, images, variables,
                                                   eval_outputs):
@@ -124,8 +124,8 @@ def test_features_match_keras_for_both_h5_layouts(keras_model, h5_files, images,
   reference = keras.Model(keras_model.input, pooled)
   tv = [w.value for w in reference.trainable_variables]
   ntv = [w.value for w in reference.non_trainable_variables]
-  keras_features = run_once(lambda tv, ntv, x: reference.stateless_call(tv, ntv, x)[0],
-                            tv, ntv, images)
+  keras_features = run_once(lambda tv, ntv, x: reference.stateless_call(tv, ntv, x)[0], tv, ntv,
+                            images)
   logits, out = eval_outputs
   assert out['features'].shape == (BATCH, 2048)
   assert out['embedding'].shape == (BATCH, 1024) and logits.shape == (BATCH, CLASSES)
@@ -148,12 +148,11 @@ def test_parameter_counts_match_keras(keras_model, variables):
   assert head['classifier']['kernel'].shape == (1024, CLASSES)
 
 
-
-
 def test_keras_unit_order_covers_every_unit_once():
   order = iv3.keras_unit_order()
-  shapes = jax.eval_shape(iv3.InceptionV3(CLASSES).init, jax.random.key(0),
-                          jax.ShapeDtypeStruct((1, SIZE, SIZE, 3), jnp.float32))
+  shapes = jax.eval_shape(
+      iv3.InceptionV3(CLASSES).init, jax.random.key(0),
+      jax.ShapeDtypeStruct((1, SIZE, SIZE, 3), jnp.float32))
   units = {(b, u) for b, block in shapes['params'].items() if b not in iv3.HEAD for u in block}
   assert len(order) == 94 and len(set(order)) == 94 and set(order) == units
   # Keras's conv2d_1..conv2d_5 are the stem; conv2d_94 is mixed10's pool branch.
@@ -164,6 +163,7 @@ def test_keras_unit_order_covers_every_unit_once():
 # Import errors (synthetic files from our own shapes: no Keras needed).
 # ----------------------------------------------------------------------------
 
+
 def _constant_keras_weights():
   """[(conv_kernel, beta, mean, var)] in Keras order with our shapes.
 
@@ -171,8 +171,9 @@ def _constant_keras_weights():
   number, so a wrong layer order shows, and the files stay tiny (HDF5 fill
   values are not written to disk).
   """
-  shapes = jax.eval_shape(iv3.InceptionV3(CLASSES).init, jax.random.key(0),
-                          jax.ShapeDtypeStruct((1, SIZE, SIZE, 3), jnp.float32))
+  shapes = jax.eval_shape(
+      iv3.InceptionV3(CLASSES).init, jax.random.key(0),
+      jax.ShapeDtypeStruct((1, SIZE, SIZE, 3), jnp.float32))
   out = []
   for k, (block, unit) in enumerate(iv3.keras_unit_order(), start=1):
     shape = shapes['params'][block][unit]['kernel'].shape
@@ -254,8 +255,10 @@ def _drop(name):
 
 
 def _set(layer, weight, value):
+
   def edit(d):
     d[layer][weight] = value(d[layer][weight]) if callable(value) else value
+
   return edit
 
 
@@ -267,17 +270,17 @@ ERROR_CASES = {
                           r'expected \(3, 3, 80, 192\)'),
     'mis-shaped variance': (_set('batch_normalization_9', 'moving_variance', np.ones(3)),
                             r'batch_normalization_9/moving_variance has shape \(3,\)'),
-    'unexpected gamma': (_set('batch_normalization_2', 'gamma', np.ones(32, np.float32)),
-                         r'unexpected batch_normalization_2/gamma'),
-    'missing beta': (lambda d: d['batch_normalization_3'].pop('beta'),
-                     r'missing batch_normalization_3/beta'),
+    'unexpected gamma': (_set('batch_normalization_2', 'gamma',
+                              np.ones(32, np.float32)), r'unexpected batch_normalization_2/gamma'),
+    'missing beta':
+        (lambda d: d['batch_normalization_3'].pop('beta'), r'missing batch_normalization_3/beta'),
     'unexpected bias': (_set('conv2d_8', 'bias', np.zeros(64, np.float32)), r'conv2d_8'),
-    'unexpected layer': (lambda d: d.update(predictions={'kernel': np.ones((2048, 1000))}),
-                         r"unexpected weights in layer 'predictions'.*include_top"),
-    'extra conv': (lambda d: d.update(conv2d_95={'kernel': np.ones((1, 1, 2, 2))}),
-                   r'unexpected conv2d_95'),
-    'nan': (_set('conv2d_11', 'kernel', lambda a: np.where(np.arange(a.size).reshape(a.shape) == 7,
-                                                          np.nan, a)),
+    'unexpected layer': (lambda d: d.update(predictions={'kernel': np.ones(
+        (2048, 1000))}), r"unexpected weights in layer 'predictions'.*include_top"),
+    'extra conv': (lambda d: d.update(conv2d_95={'kernel': np.ones(
+        (1, 1, 2, 2))}), r'unexpected conv2d_95'),
+    'nan': (_set('conv2d_11', 'kernel',
+                 lambda a: np.where(np.arange(a.size).reshape(a.shape) == 7, np.nan, a)),
             r'conv2d_11/kernel contains NaN'),
 }
 
@@ -292,10 +295,12 @@ def test_bad_weights_are_named(tmp_path, synthetic, case):
 
 
 def test_every_misshaped_weight_is_named_in_one_error(tmp_path, synthetic):
+
   def edit(d):
     d['conv2d_5']['kernel'] = d['conv2d_5']['kernel'][:, :, :, :100]
     d['batch_normalization_9']['moving_variance'] = np.ones(3, np.float32)
     d['conv2d_94']['kernel'] = np.ones((1, 1, 2048, 7), np.float32)
+
   path = write_synthetic_h5(tmp_path / 'bad.h5', synthetic, edit=edit)
   with pytest.raises(iv3.KerasWeightsError) as info:
     iv3.load_keras_weights(path, CLASSES)
@@ -305,7 +310,8 @@ def test_every_misshaped_weight_is_named_in_one_error(tmp_path, synthetic):
   assert sorted(lines[1:]) == sorted([
       '  conv2d_5/kernel has shape (3, 3, 80, 100), expected (3, 3, 80, 192)',
       '  conv2d_94/kernel has shape (1, 1, 2048, 7), expected (1, 1, 2048, 192)',
-      '  batch_normalization_9/moving_variance has shape (3,), expected (64,)'])
+      '  batch_normalization_9/moving_variance has shape (3,), expected (64,)'
+  ])
 
 
 def test_unreadable_files_are_named(tmp_path, synthetic):
@@ -330,11 +336,12 @@ def test_unreadable_files_are_named(tmp_path, synthetic):
 # Freezing: frozen blocks keep BatchNorm in inference mode.
 # ----------------------------------------------------------------------------
 
+
 def _train_apply(frozen, variables, images):
   model = iv3.InceptionV3(CLASSES)
-  return run_once(lambda v, x: model.apply(v, x, train=True, frozen=frozen,
-                                           rngs={'dropout': jax.random.key(0)},
-                                           mutable=['batch_stats']), variables, images)
+  return run_once(
+      lambda v, x: model.apply(v, x, train=True, frozen=frozen, rngs={'dropout': jax.random.key(0)},
+                               mutable=['batch_stats']), variables, images)
 
 
 def test_frozen_blocks_keep_batch_stats(variables, images):
@@ -380,8 +387,8 @@ BLOCK_CASES = {
 
 
 def _random_block_variables(block, shape, seed=0):
-  spec = jax.eval_shape(lambda: block.init(jax.random.key(0), jnp.zeros(shape),
-                                           use_running_average=False))
+  spec = jax.eval_shape(
+      lambda: block.init(jax.random.key(0), jnp.zeros(shape), use_running_average=False))
   tree = jax.tree.structure(spec)
   rng = np.random.default_rng(seed)
   values = []
@@ -398,9 +405,10 @@ def test_fused_1x1_block_equals_unfused(name):
   make, shape = BLOCK_CASES[name]
   v = _random_block_variables(make(True), shape)
   x = np.random.default_rng(1).normal(0, 1, shape).astype(np.float32)
-  run = jax.jit(lambda v, x: [[make(fuse).apply(v, x, use_running_average=not train,
-                                                mutable=['batch_stats']) for fuse in (True, False)]
-                              for train in (False, True)])
+  run = jax.jit(lambda v, x: [[
+      make(fuse).apply(v, x, use_running_average=not train, mutable=['batch_stats']) for fuse in
+      (True, False)
+  ] for train in (False, True)])
   for train, ((y_fused, s_fused), (y_plain, s_plain)) in zip((False, True), run(v, x)):
     # Float32 rounding (sums reordered), relative to the output scale; batch
     # statistics of 2x9x9 pixels amplify it in train mode.
@@ -417,13 +425,16 @@ def test_bfloat16_block_matches_float32_and_its_gradients():
 
   @jax.jit
   def run(params):
+
     def loss(params, dtype):
       block = iv3.InceptionC(160, dtype=dtype)
       y = block.apply({'params': params, 'batch_stats': v['batch_stats']}, x.astype(dtype),
                       use_running_average=True)
-      return jnp.sum(y.astype(jnp.float32) ** 2), y
-    return [jax.value_and_grad(loss, has_aux=True)(params, dt)
-            for dt in (jnp.float32, jnp.bfloat16)]
+      return jnp.sum(y.astype(jnp.float32)**2), y
+
+    return [
+        jax.value_and_grad(loss, has_aux=True)(params, dt) for dt in (jnp.float32, jnp.bfloat16)
+    ]
 
   ((_, y32), g32), ((_, y16), g16) = run(v['params'])
   assert y16.dtype == jnp.bfloat16
@@ -441,9 +452,8 @@ def test_bfloat16_network_gradients_run_and_track_float32(variables, images, eva
   model = iv3.InceptionV3(CLASSES, dtype=jnp.bfloat16)
 
   def loss(params):
-    logits, out = model.apply({'params': params, 'batch_stats': variables['batch_stats']},
-                              images)
-    return jnp.mean(logits ** 2), out['features']
+    logits, out = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, images)
+    return jnp.mean(logits**2), out['features']
 
   (value, features), grads = run_once(jax.value_and_grad(loss, has_aux=True), variables['params'])
   assert np.isfinite(float(value))

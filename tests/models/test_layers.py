@@ -76,8 +76,8 @@ def test_cpu_and_xla_paths_agree_in_outputs_and_gradients(case, dtype):
     _assert_close(a, b, TOLERANCE[dtype][name != 'output'], name)
 
 
-@pytest.mark.parametrize('case', ['3x3/2 valid (mixed3, mixed8 reductions)',
-                                  '3x3 same (branch3x3dbl, SmallCNN)'])
+@pytest.mark.parametrize(
+    'case', ['3x3/2 valid (mixed3, mixed8 reductions)', '3x3 same (branch3x3dbl, SmallCNN)'])
 def test_large_patch_bf16_input_gradient_agrees(case, monkeypatch):
   # Patch matrices above MATMUL_DGRAD_MAX_ELEMENTS (the 224x224 stem) take the
   # transposed-convolution input gradient instead of matmul + col2im.
@@ -95,13 +95,15 @@ def _primitives(backend, monkeypatch, kernel_size):
   return {str(e.primitive) for e in jaxpr.jaxpr.eqns}
 
 
-@pytest.mark.parametrize('backend, kernel_size, present, absent', [
-    ('cpu', (1, 1), 'dot_general', 'conv_general_dilated'),          # 1x1 as a matmul
-    ('cpu', (3, 3), 'custom_vjp_call', 'conv_general_dilated'),      # conv_im2col
-    ('gpu', (1, 1), 'conv_general_dilated', 'dot_general'),
-    ('gpu', (3, 3), 'conv_general_dilated', 'custom_vjp_call'),
-    ('tpu', (3, 3), 'conv_general_dilated', 'custom_vjp_call'),
-])
+@pytest.mark.parametrize(
+    'backend, kernel_size, present, absent',
+    [
+        ('cpu', (1, 1), 'dot_general', 'conv_general_dilated'),  # 1x1 as a matmul
+        ('cpu', (3, 3), 'custom_vjp_call', 'conv_general_dilated'),  # conv_im2col
+        ('gpu', (1, 1), 'conv_general_dilated', 'dot_general'),
+        ('gpu', (3, 3), 'conv_general_dilated', 'custom_vjp_call'),
+        ('tpu', (3, 3), 'conv_general_dilated', 'custom_vjp_call'),
+    ])
 def test_conv2d_picks_the_path_by_backend_at_trace_time(backend, kernel_size, present, absent,
                                                         monkeypatch):
   primitives = _primitives(backend, monkeypatch, kernel_size)

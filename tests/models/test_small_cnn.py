@@ -41,8 +41,8 @@ def test_return_contract(images, pooling, feature_dim):
   assert float(out['embedding'].min()) >= 0  # after ReLU
   # The head is the shared one: logits = classifier(embedding) in eval mode.
   head = variables['params']['classifier']
-  np.testing.assert_allclose(logits, out['embedding'] @ head['kernel'] + head['bias'],
-                             rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(logits, out['embedding'] @ head['kernel'] + head['bias'], rtol=1e-5,
+                             atol=1e-5)
   emb = variables['params']['embedding']
   np.testing.assert_allclose(out['embedding'],
                              np.maximum(out['features'] @ emb['kernel'] + emb['bias'], 0),
@@ -141,11 +141,12 @@ def test_learns_ten_synthetic_shapes_quickly():
 
   @jax.jit
   def step(params, batch_stats, opt_state, x, y, key):
+
     def loss_fn(params):
       (logits, _), updates = model.apply({'params': params, 'batch_stats': batch_stats}, x,
-                                         train=True, rngs={'dropout': key},
-                                         mutable=['batch_stats'])
+                                         train=True, rngs={'dropout': key}, mutable=['batch_stats'])
       return optax.softmax_cross_entropy_with_integer_labels(logits, y).mean(), updates
+
     (loss, updates), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
     u, opt_state = tx.update(grads, opt_state, params)
     return optax.apply_updates(params, u), updates['batch_stats'], opt_state, loss

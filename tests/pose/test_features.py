@@ -22,8 +22,9 @@ PI = math.pi
 
 # A mirror-symmetric upper body (x about 100): arms hang down, the left
 # forearm points sideways. UPPER_8 order: Nose, Neck, RSh, REl, RWr, LSh, LEl, LWr.
-POSE = np.array([[100, 60], [100, 100], [60, 100], [60, 140], [60, 180],
-                 [140, 100], [140, 140], [180, 140]], np.float32)
+POSE = np.array(
+    [[100, 60], [100, 100], [60, 100], [60, 140], [60, 180], [140, 100], [140, 140], [180, 140]],
+    np.float32)
 # Same but with the left forearm hanging down too: exactly symmetric.
 SYMMETRIC = POSE.copy()
 SYMMETRIC[7] = (140, 180)
@@ -157,13 +158,16 @@ def test_agrees_with_numpy_reference():
   poses[1, 4, 2] = -1.0
   poses[2] = 0
   poses[3, :, :2] = 250.0  # all joints coincident
-  got = {'97': np.asarray(F.upper_body_97(poses)),
-         'left': np.asarray(F.hand_54(poses, 'left')),
-         'right': np.asarray(F.hand_54(poses, 'right'))}
+  got = {
+      '97': np.asarray(F.upper_body_97(poses)), 'left': np.asarray(F.hand_54(poses, 'left')),
+      'right': np.asarray(F.hand_54(poses, 'right'))
+  }
   for i, pose in enumerate(poses):
-    np.testing.assert_allclose(got['97'][i], ref.reference_upper_body_97(pose), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(got['97'][i], ref.reference_upper_body_97(pose), rtol=1e-5,
+                               atol=1e-4)
     for side in ('left', 'right'):
-      np.testing.assert_allclose(got[side][i], ref.reference_hand_54(pose, side), rtol=1e-5, atol=1e-4)
+      np.testing.assert_allclose(got[side][i], ref.reference_hand_54(pose, side), rtol=1e-5,
+                                 atol=1e-4)
 
 
 def test_mirroring_maps_right_hand_to_left():
@@ -172,8 +176,8 @@ def test_mirroring_maps_right_hand_to_left():
   mirrored = skeleton.mirror_keypoints(poses, 640, skeleton.UPPER_8_MIRROR)
   right, left_of_mirror = F.hand_54(poses, 'right'), F.hand_54(mirrored, 'left')
   np.testing.assert_allclose(left_of_mirror, right * F.MIRROR_SIGN_54, rtol=1e-5, atol=1e-3)
-  np.testing.assert_allclose(F.hand_54(mirrored, 'right'), F.hand_54(poses, 'left') * F.MIRROR_SIGN_54,
-                             rtol=1e-5, atol=1e-3)
+  np.testing.assert_allclose(F.hand_54(mirrored, 'right'),
+                             F.hand_54(poses, 'left') * F.MIRROR_SIGN_54, rtol=1e-5, atol=1e-3)
   assert (F.MIRROR_SIGN_54 == -1).sum() == 15  # exactly the dx components
 
 
@@ -187,7 +191,8 @@ def _all_features(q):
 _value_and_grad_all = jax.jit(jax.value_and_grad(_all_features))  # one compile for all cases
 
 
-@pytest.mark.parametrize('case', ['all_missing', 'coincident', 'two_coincident', 'nan', 'one_joint'])
+@pytest.mark.parametrize('case',
+                         ['all_missing', 'coincident', 'two_coincident', 'nan', 'one_joint'])
 def test_degenerate_inputs_finite_values_and_gradients(case):
   p = POSE.copy()
   if case == 'all_missing':
@@ -212,7 +217,8 @@ def test_degenerate_inputs_finite_values_and_gradients(case):
     np.testing.assert_array_equal(x, 0)  # zero vectors, no line, no angles
   if case == 'two_coincident':
     assert _get(x, 'len:RShoulder->RElbow') == 0
-    assert _get(x, 'angle:Neck-RShoulder-RElbow') == 0 and _get(x, 'angle:RShoulder-RElbow-RWrist') == 0
+    assert _get(x, 'angle:Neck-RShoulder-RElbow') == 0 and _get(
+        x, 'angle:RShoulder-RElbow-RWrist') == 0
   if case == 'nan':
     np.testing.assert_array_equal([_get(x, n) for n in N97 if 'RWrist' in n], 0)
 
@@ -236,8 +242,8 @@ def test_bad_inputs():
 def test_dynamic_velocity_and_acceleration_hand_computed():
   t = np.arange(6, dtype=np.float32)
   seq = np.repeat(POSE[None], 6, 0)
-  seq[:, 4, 0] = 60 + 10 * t          # RWrist x: linear
-  seq[:, 4, 1] = 180 + t ** 2          # RWrist y: quadratic
+  seq[:, 4, 0] = 60 + 10 * t  # RWrist x: linear
+  seq[:, 4, 1] = 180 + t**2  # RWrist y: quadratic
   out = np.asarray(F.dynamic_129(seq, fps=5.0))
   names = F.DYNAMIC_129_NAMES
   vx, vy = names.index('vel:RWrist:x'), names.index('vel:RWrist:y')
@@ -253,9 +259,9 @@ def test_dynamic_velocity_and_acceleration_hand_computed():
   np.testing.assert_allclose(out[:, vy], exp_vy, rtol=1e-6)
   np.testing.assert_allclose(out[2:4, vy], [(9 - 1) * 5, (16 - 4) * 5], rtol=1e-6)
   np.testing.assert_allclose(out[:, ax], exp_ax, atol=1e-4)
-  np.testing.assert_allclose(out[2:4, ax], 0, atol=1e-4)       # linear: no acceleration
+  np.testing.assert_allclose(out[2:4, ax], 0, atol=1e-4)  # linear: no acceleration
   np.testing.assert_allclose(out[:, ay], exp_ay, rtol=1e-6)
-  np.testing.assert_allclose(out[2:4, ay], 8 * 5, rtol=1e-6)    # (t+2)^2 + (t-2)^2 - 2t^2 = 8
+  np.testing.assert_allclose(out[2:4, ay], 8 * 5, rtol=1e-6)  # (t+2)^2 + (t-2)^2 - 2t^2 = 8
   # Joints that do not move: zero motion; the static part is per frame.
   assert np.all(out[:, 97:][:, [i for i in range(32) if 'RWrist' not in names[97 + i]]] == 0)
   for i in range(6):
@@ -269,15 +275,15 @@ def test_dynamic_missing_joint_and_short_sequences():
   out = np.asarray(F.dynamic_129(seq, 10.0))
   names = F.DYNAMIC_129_NAMES
   v, a = names.index('vel:RWrist:x'), names.index('acc:RWrist:x')
-  np.testing.assert_array_equal(out[[1, 3], v], 0)      # p(t-1) or p(t+1) missing
+  np.testing.assert_array_equal(out[[1, 3], v], 0)  # p(t-1) or p(t+1) missing
   np.testing.assert_allclose(out[[0, 4, 5], v], [30, 60, 30], rtol=1e-6)
-  np.testing.assert_array_equal(out[[0, 2, 4], a], 0)   # p(t-2), p(t) or p(t+2) missing
+  np.testing.assert_array_equal(out[[0, 2, 4], a], 0)  # p(t-2), p(t) or p(t+2) missing
   # x = 60 + 3t, clamped: t=1: 69 + 60 - 126; t=3: 75 + 63 - 138; t=5: 75 + 69 - 150.
   np.testing.assert_allclose(out[[1, 3, 5], a], [30, 0, -60], rtol=1e-6)
   assert F.dynamic_129(np.zeros((0, 8, 2)), 10.0).shape == (0, 129)
   assert F.dynamic_129(np.zeros((3, 0, 8, 3)), 10.0).shape == (3, 0, 129)
   one = np.asarray(F.dynamic_129(POSE[None], 10.0))
-  np.testing.assert_array_equal(one[0, 97:], 0)         # one frame: no motion
+  np.testing.assert_array_equal(one[0, 97:], 0)  # one frame: no motion
   np.testing.assert_allclose(one[0, :97], F.upper_body_97(POSE), rtol=1e-6)
 
 
@@ -288,8 +294,10 @@ def test_dynamic_per_video_fps_relative_to_neck_and_vmap():
   out = np.asarray(F.dynamic_129(seqs, fps))
   for i in range(3):
     # float32 motion of ~700 px coordinates times 30 fps: atol 2e-2 is ~1e-6 relative.
-    np.testing.assert_allclose(out[i], ref.reference_dynamic_129(seqs[i], fps[i]), rtol=1e-5, atol=2e-2)
-  np.testing.assert_allclose(jax.vmap(jax.vmap(F.upper_body_97))(seqs), out[..., :97], rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(out[i], ref.reference_dynamic_129(seqs[i], fps[i]), rtol=1e-5,
+                               atol=2e-2)
+  np.testing.assert_allclose(
+      jax.vmap(jax.vmap(F.upper_body_97))(seqs), out[..., :97], rtol=1e-6, atol=1e-5)
   rel = np.asarray(F.dynamic_129(seqs, fps, relative_to_neck=True))
   names = F.DYNAMIC_129_NAMES
   np.testing.assert_array_equal(rel[..., [names.index('vel:Neck:x'), names.index('acc:Neck:y')]], 0)

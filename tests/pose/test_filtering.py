@@ -57,8 +57,8 @@ def test_gaussian_weights():
 
 def test_fig42a_missing_value_copies_previous():
   windows, counters, outs = _stream([10, 20, None, None, 50])
-  np.testing.assert_array_equal(windows, [[10, 10, 10], [10, 10, 20], [10, 20, 20],
-                                          [20, 20, 20], [20, 20, 50]])
+  np.testing.assert_array_equal(
+      windows, [[10, 10, 10], [10, 10, 20], [10, 20, 20], [20, 20, 20], [20, 20, 50]])
   assert counters == [0, 0, 1, 2, 0]  # a present value resets the counter
   expected = [10, W3 @ [10, 10, 20], W3 @ [10, 20, 20], 20, W3 @ [20, 20, 50]]
   np.testing.assert_allclose(outs[:, 0], expected, rtol=1e-6)
@@ -68,11 +68,11 @@ def test_fig42a_missing_value_copies_previous():
 
 def test_fig42b_zeroes_window_after_k_copies():
   windows, counters, outs = _stream([10, None, None, None, None, None])
-  np.testing.assert_array_equal(windows[:4], 10)          # K = 3 copies are allowed
+  np.testing.assert_array_equal(windows[:4], 10)  # K = 3 copies are allowed
   assert counters == [0, 1, 2, 3, 0, 0]
-  np.testing.assert_array_equal(windows[4:], 0)           # the (K+1)-th missing frame clears
+  np.testing.assert_array_equal(windows[4:], 0)  # the (K+1)-th missing frame clears
   np.testing.assert_allclose(outs[:4, 0], 10, rtol=1e-6)
-  np.testing.assert_array_equal(outs[4:], 0)              # missing stays missing: (0, 0, 0)
+  np.testing.assert_array_equal(outs[4:], 0)  # missing stays missing: (0, 0, 0)
 
 
 def test_fig42c_present_after_missing_fills_window():
@@ -116,7 +116,8 @@ def test_offline_hand_built_sequence():
   expected_x = [10, W3 @ [10, 10, 20], W3 @ [10, 20, 20], 20, 20, 0, 70, 70]
   np.testing.assert_allclose(out[:, 0, 0], expected_x, rtol=1e-6)
   alive = np.array(expected_x) != 0
-  np.testing.assert_allclose(out[:, 0, 1], np.where(alive, np.array(expected_x) + 0.5, 0), rtol=1e-6)
+  np.testing.assert_allclose(out[:, 0, 1], np.where(alive,
+                                                    np.array(expected_x) + 0.5, 0), rtol=1e-6)
   np.testing.assert_allclose(out[:, 0, 2], np.where(alive, 0.9, 0), rtol=1e-6)
   np.testing.assert_allclose(ref.reference_filter_sequence(_frames(xs), 3), out, rtol=1e-6)
 
@@ -128,8 +129,9 @@ def test_short_video_and_edges_replicated():
   x = _frames([a, b])
   w = np.asarray(filtering.gaussian_weights(7), np.float64)
   out = np.asarray(filtering.filter_sequence(x))
-  np.testing.assert_allclose(out[:, 0, 0], [a * w[:4].sum() + b * w[4:].sum(),
-                                            a * w[:3].sum() + b * w[3:].sum()], rtol=1e-6)
+  np.testing.assert_allclose(out[:, 0, 0],
+                             [a * w[:4].sum() + b * w[4:].sum(), a * w[:3].sum() + b * w[3:].sum()],
+                             rtol=1e-6)
   # T = 1 gives back its frame; a missing single frame stays missing.
   np.testing.assert_allclose(filtering.filter_sequence(_frames([5.0])), _frames([5.0]), rtol=1e-6)
   np.testing.assert_array_equal(filtering.filter_sequence(_frames([None])), 0)

@@ -14,8 +14,8 @@ from gesture_jax.pose import skeleton
 def _pose(relbow=(100, 200), rwrist=(100, 140), lelbow=(300, 200), lwrist=(360, 200)):
   pose = np.zeros((25, 3), np.float32)
   pose[skeleton.NECK] = (200, 100, 0.9)
-  for joint, xy in ((skeleton.RELBOW, relbow), (skeleton.RWRIST, rwrist),
-                    (skeleton.LELBOW, lelbow), (skeleton.LWRIST, lwrist)):
+  for joint, xy in ((skeleton.RELBOW, relbow), (skeleton.RWRIST, rwrist), (skeleton.LELBOW, lelbow),
+                    (skeleton.LWRIST, lwrist)):
     if xy is not None:
       pose[joint] = (*xy, 0.8)
   return pose
@@ -32,13 +32,13 @@ def test_normalize_scale_hand_computed():
   pose = np.zeros((2, 8, 3), np.float32)
   pose[:, 1] = (100, 50, 0.8)
   pose[:, 4] = (30, 20, 0.5)
-  pose[1, 4] = (np.nan, 20, 0.5)   # NaN joint: missing
+  pose[1, 4] = (np.nan, 20, 0.5)  # NaN joint: missing
   out = np.asarray(focus.normalize_scale(pose, np.array([6.0, 1.5]), reference_depth=3.0))
   np.testing.assert_allclose(out[0, 1], (200, 100, 0.8), rtol=1e-6)  # x 6 / 3, confidence kept
   np.testing.assert_allclose(out[0, 4], (60, 40, 0.5), rtol=1e-6)
-  np.testing.assert_allclose(out[1, 1], (50, 25, 0.8), rtol=1e-6)    # x 1.5 / 3
+  np.testing.assert_allclose(out[1, 1], (50, 25, 0.8), rtol=1e-6)  # x 1.5 / 3
   np.testing.assert_array_equal(out[1, 4], 0)
-  np.testing.assert_array_equal(out[:, 0], 0)                        # missing stays missing
+  np.testing.assert_array_equal(out[:, 0], 0)  # missing stays missing
   # Default reference depth, and invalid depths give an all-missing pose.
   np.testing.assert_allclose(focus.normalize_scale(pose[0], focus.REFERENCE_NECK_DEPTH_M), pose[0],
                              rtol=1e-6)
@@ -80,9 +80,9 @@ def test_hand_center_falls_back_to_forearm():
 def test_hand_box_side_and_angle():
   hand = _hand([(95, 100), (105, 110)])
   box = focus.hand_box(hand, _pose(), 'right', wrist_depth=1.5, focal_px=336.0)
-  np.testing.assert_allclose(box.center, (100, 105), rtol=1e-6)   # keypoints win
-  np.testing.assert_allclose(box.side, 56.0, rtol=1e-6)            # 336 * 0.25 / 1.5
-  np.testing.assert_allclose(box.angle, -math.pi / 2, atol=1e-6)   # forearm points up
+  np.testing.assert_allclose(box.center, (100, 105), rtol=1e-6)  # keypoints win
+  np.testing.assert_allclose(box.side, 56.0, rtol=1e-6)  # 336 * 0.25 / 1.5
+  np.testing.assert_allclose(box.angle, -math.pi / 2, atol=1e-6)  # forearm points up
   assert bool(box.valid) and bool(box.from_keypoints)
   # Same side and angle as forearm_box.
   c, s, a = hands.forearm_box(np.array([300., 200.]), np.array([360., 200.]), 2.0, 500.0)
@@ -105,8 +105,9 @@ def test_hand_boxes_batched_under_jit():
   t = 6
   poses = np.stack([_pose(rwrist=(100 + i, 140)) for i in range(t)])
   hands_r = np.zeros((t, 21, 3), np.float32)
-  hands_r[::2, :5] = np.concatenate([rng.uniform(50, 150, (t // 2, 5, 2)),
-                                     np.full((t // 2, 5, 1), 0.5)], -1)
+  hands_r[::2, :5] = np.concatenate(
+      [rng.uniform(50, 150, (t // 2, 5, 2)),
+       np.full((t // 2, 5, 1), 0.5)], -1)
   depth = np.linspace(1, 3, t).astype(np.float32)
   fn = jax.jit(lambda p, hl, hr, dl, dr: focus.hand_boxes(p, hl, hr, dl, dr, 336.0))
   left, right = fn(poses, np.zeros_like(hands_r), hands_r, depth, depth)
@@ -124,15 +125,18 @@ def test_crop_hands_rotated_and_left_mirrored():
   pose = _pose()
   hand_l = np.zeros((21, 3), np.float32)
   hand_r = _hand([(95, 100), (105, 110)])
-  left, right, ok_l, ok_r = focus.crop_hands(image, pose, hand_l, hand_r, 2.0, 1.5, 336.0, out_size=32)
+  left, right, ok_l, ok_r = focus.crop_hands(image, pose, hand_l, hand_r, 2.0, 1.5, 336.0,
+                                             out_size=32)
   assert ok_l and ok_r and left.shape == right.shape == (32, 32, 3) and left.dtype == np.uint8
   box_r = focus.hand_box(hand_r, pose, 'right', 1.5, 336.0)
   np.testing.assert_array_equal(
-      right, hands.crop_rotated(image, np.asarray(box_r.center), float(box_r.side), float(box_r.angle), 32))
+      right,
+      hands.crop_rotated(image, np.asarray(box_r.center), float(box_r.side), float(box_r.angle),
+                         32))
   box_l = focus.hand_box(hand_l, pose, 'left', 2.0, 336.0)
   plain_left = hands.crop_rotated(image, np.asarray(box_l.center), float(box_l.side),
                                   float(box_l.angle), 32)
-  np.testing.assert_array_equal(left, plain_left[:, ::-1])          # mirrored to a right hand
+  np.testing.assert_array_equal(left, plain_left[:, ::-1])  # mirrored to a right hand
   unmirrored, _, _, _ = focus.crop_hands(image, pose, hand_l, hand_r, 2.0, 1.5, 336.0, out_size=32,
                                          mirror_left=False)
   np.testing.assert_array_equal(unmirrored, plain_left)

@@ -10,10 +10,12 @@ from gesture_jax.pose import skeleton
 
 
 def _person(pose_flat, left=(), right=()):
-  return {'person_id': [-1], 'pose_keypoints_2d': list(pose_flat), 'face_keypoints_2d': [],
-          'hand_left_keypoints_2d': list(left), 'hand_right_keypoints_2d': list(right),
-          'pose_keypoints_3d': [], 'face_keypoints_3d': [], 'hand_left_keypoints_3d': [],
-          'hand_right_keypoints_3d': []}
+  return {
+      'person_id': [-1], 'pose_keypoints_2d': list(pose_flat), 'face_keypoints_2d': [],
+      'hand_left_keypoints_2d': list(left), 'hand_right_keypoints_2d': list(right),
+      'pose_keypoints_3d': [], 'face_keypoints_3d': [], 'hand_left_keypoints_3d': [],
+      'hand_right_keypoints_3d': []
+  }
 
 
 def _write(path, people, version=1.3):
@@ -68,20 +70,20 @@ def test_body25_one_person_hand_written(tmp_path):
 
 def test_coco18_converted_to_body25(tmp_path):
   coco = np.zeros((18, 3))
-  coco[0] = (10, 11, 0.5)    # Nose
-  coco[4] = (40, 41, 0.6)    # RWrist
+  coco[0] = (10, 11, 0.5)  # Nose
+  coco[4] = (40, 41, 0.6)  # RWrist
   coco[8] = (100, 200, 0.8)  # RHip
   coco[11] = (140, 210, 0.6)  # LHip
-  coco[17] = (70, 71, 0.7)   # LEar
+  coco[17] = (70, 71, 0.7)  # LEar
   path = _write(tmp_path / 'c_000000000000_keypoints.json', [_person(coco.reshape(-1))])
   pose, _, _ = openpose.read_frame(path)
   expected = np.zeros((25, 3))
   expected[0] = (10, 11, 0.5)
   expected[4] = (40, 41, 0.6)
-  expected[9] = (100, 200, 0.8)     # RHip: COCO 8 -> BODY_25 9
-  expected[12] = (140, 210, 0.6)    # LHip: COCO 11 -> BODY_25 12
-  expected[18] = (70, 71, 0.7)      # LEar: COCO 17 -> BODY_25 18
-  expected[8] = (120, 205, 0.6)     # MidHip: mean of the hips, min confidence
+  expected[9] = (100, 200, 0.8)  # RHip: COCO 8 -> BODY_25 9
+  expected[12] = (140, 210, 0.6)  # LHip: COCO 11 -> BODY_25 12
+  expected[18] = (70, 71, 0.7)  # LEar: COCO 17 -> BODY_25 18
+  expected[8] = (120, 205, 0.6)  # MidHip: mean of the hips, min confidence
   np.testing.assert_allclose(pose, expected, rtol=0, atol=1e-5)
 
 
@@ -116,10 +118,10 @@ def test_all_zero_frame_is_written_without_people(tmp_path):
 
 def test_two_people_pick_highest_summed_confidence(tmp_path):
   weak = np.zeros((25, 3))
-  weak[:, 2] = 0.3            # sum 7.5, but many joints
+  weak[:, 2] = 0.3  # sum 7.5, but many joints
   weak[:, :2] = 5.0
   strong = np.zeros((25, 3))
-  strong[:10, 2] = 0.9        # sum 9.0
+  strong[:10, 2] = 0.9  # sum 9.0
   strong[:10, :2] = 50.0
   strong_right = np.full((21, 3), 7.0)
   people = [_person(weak.reshape(-1)), _person(strong.reshape(-1), right=strong_right.reshape(-1))]

@@ -25,9 +25,10 @@ def one_step(devices):
   variables = model.init(jax.random.PRNGKey(0), np.ones((16, 8), np.float32))
   mask = freeze.trainable_mask((('.*', True),), variables['params'])
   tx = freeze.masked_optimizer(loop.make_optimizer(toy.config().optim), mask)
-  state = {'params': variables['params'], 'batch_stats': variables['batch_stats'],
-           'opt_state': tx.init(variables['params']), 'step': np.int32(0),
-           'rng': jax.random.PRNGKey(1)}
+  state = {
+      'params': variables['params'], 'batch_stats': variables['batch_stats'],
+      'opt_state': tx.init(variables['params']), 'step': np.int32(0), 'rng': jax.random.PRNGKey(1)
+  }
   fn = jax.jit(steps.make_train_step(model.apply, tx, mask, frozenset(), toy.preprocess),
                in_shardings=(rep, dat, rep), out_shardings=(rep, rep))
   batch = toy.blobs(16, seed=5)[np.arange(16)]
@@ -43,13 +44,16 @@ def main():
   s8, m8, shards = one_step(jax.devices())
 
   def diff(a, b):
-    return max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))))
-               for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    return max(
+        float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))))
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
-  out = {'devices': len(jax.devices()), 'state_devices': shards,
-         'step_params': diff(s1['params'], s8['params']),
-         'step_stats': diff(s1['batch_stats'], s8['batch_stats']),
-         'step_loss': abs(float(m1['loss']) - float(m8['loss']))}
+  out = {
+      'devices': len(jax.devices()), 'state_devices': shards,
+      'step_params': diff(s1['params'],
+                          s8['params']), 'step_stats': diff(s1['batch_stats'], s8['batch_stats']),
+      'step_loss': abs(float(m1['loss']) - float(m8['loss']))
+  }
   with tempfile.TemporaryDirectory() as d:
     r1 = loop.train_and_evaluate(toy.config(), os.path.join(d, 'one'), toy.task(),
                                  devices=jax.devices()[:1])

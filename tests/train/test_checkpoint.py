@@ -36,8 +36,10 @@ def _truncate_manifest(step_dir):
     f.truncate(10)
 
 
-DAMAGES = {'truncated arrays': _truncate_arrays, 'deleted arrays': _delete_arrays,
-           'garbled metadata': _garble_meta, 'truncated manifest': _truncate_manifest}
+DAMAGES = {
+    'truncated arrays': _truncate_arrays, 'deleted arrays': _delete_arrays,
+    'garbled metadata': _garble_meta, 'truncated manifest': _truncate_manifest
+}
 
 
 def _quiet(capfd):
@@ -47,8 +49,8 @@ def _quiet(capfd):
 
 
 @pytest.mark.parametrize('damage', sorted(DAMAGES))
-def test_resume_falls_back_to_the_newest_intact_step(tmp_path, killed_run, full_run, damage,
-                                                     caplog, capfd):
+def test_resume_falls_back_to_the_newest_intact_step(tmp_path, killed_run, full_run, damage, caplog,
+                                                     capfd):
   workdir = str(tmp_path / 'run')
   shutil.copytree(killed_run, workdir)
   DAMAGES[damage](os.path.join(workdir, 'checkpoints', '9'))
@@ -132,15 +134,18 @@ def test_resuming_with_another_model_names_the_parameters(tmp_path, killed_run):
 def test_check_same_tree_names_missing_and_unexpected_entries():
   import jax
   import numpy as np
-  abstract = {'params': {'a': jax.ShapeDtypeStruct((2,), np.float32),
-                         'b': jax.ShapeDtypeStruct((3,), np.float32)},
-              'opt_state': {'mu': jax.ShapeDtypeStruct((2,), np.float32)}}
+  abstract = {
+      'params': {
+          'a': jax.ShapeDtypeStruct((2,), np.float32), 'b': jax.ShapeDtypeStruct((3,), np.float32)
+      }, 'opt_state': {'mu': jax.ShapeDtypeStruct((2,), np.float32)}
+  }
   ckpt_lib.check_same_tree('here', {'params/a': (2,), 'params/b': (3,), 'opt_state/mu': (2,)},
                            abstract)
-  with pytest.raises(ckpt_lib.ModelMismatchError,
-                     match=r'^here: the run folder holds another model than the config builds; '
-                           r'2 entries differ: params/b \(not in the checkpoint\); params/c '
-                           r'\(only in the checkpoint\)\. Use a new --workdir'):
+  with pytest.raises(
+      ckpt_lib.ModelMismatchError,
+      match=r'^here: the run folder holds another model than the config builds; '
+      r'2 entries differ: params/b \(not in the checkpoint\); params/c '
+      r'\(only in the checkpoint\)\. Use a new --workdir'):
     ckpt_lib.check_same_tree('here', {'params/a': (2,), 'params/c': (3,), 'opt_state/mu': (2,)},
                              abstract)
   with pytest.raises(ckpt_lib.ModelMismatchError, match='holds another optimizer state'):
@@ -159,6 +164,6 @@ def test_short_cause_is_the_innermost_first_line():
   assert ckpt_lib.short_cause(KeyError()) == 'KeyError'
   error = OSError('Error reading "a/0" in OCDBT database at local file "/r/8/state/": '
                   'Error decoding local file "/r/8/state/d/x"')
-  assert ckpt_lib.short_cause(error, '/r/8') == (
-      'OSError: Error reading "a/0": Error decoding local file "state/d/x"')
+  assert ckpt_lib.short_cause(
+      error, '/r/8') == ('OSError: Error reading "a/0": Error decoding local file "state/d/x"')
   assert len(ckpt_lib.short_cause(ValueError('z' * 1000))) == len('ValueError: ') + 240

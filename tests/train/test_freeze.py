@@ -14,42 +14,42 @@ def _params():
   """Inception-like names; distinct non-zero values so that any update shows."""
   rng = np.random.default_rng(0)
   leaf = lambda *shape: rng.uniform(0.5, 1.5, shape).astype(np.float32)
-  return {'stem': {'conv_1a_3x3': {'kernel': leaf(3, 3, 3, 2), 'bias': leaf(2)}},
-          'mixed9': {'branch3x3_1': {'kernel': leaf(1, 1, 2, 4), 'bias': leaf(4)},
-                     'branch_pool': {'kernel': leaf(1, 1, 2, 3), 'bias': leaf(3)}},
-          'embedding': {'kernel': leaf(5, 6), 'bias': leaf(6)},
-          'classifier': {'kernel': leaf(6, 2), 'bias': leaf(2)}}
+  return {
+      'stem': {'conv_1a_3x3': {'kernel': leaf(3, 3, 3, 2), 'bias': leaf(2)}}, 'mixed9': {
+          'branch3x3_1': {'kernel': leaf(1, 1, 2, 4), 'bias': leaf(4)},
+          'branch_pool': {'kernel': leaf(1, 1, 2, 3), 'bias': leaf(3)}
+      }, 'embedding': {'kernel': leaf(5, 6), 'bias': leaf(6)},
+      'classifier': {'kernel': leaf(6, 2), 'bias': leaf(2)}
+  }
 
 
 def _mask(stem, branch3x3_1, branch_pool, embedding, classifier):
   """A mask whose units are all True or all False; (kernel, bias) pairs where given."""
   unit = lambda v: dict(zip(('kernel', 'bias'), v)) if isinstance(v, tuple) else \
       {'kernel': v, 'bias': v}
-  return {'stem': {'conv_1a_3x3': unit(stem)},
-          'mixed9': {'branch3x3_1': unit(branch3x3_1), 'branch_pool': unit(branch_pool)},
-          'embedding': unit(embedding), 'classifier': unit(classifier)}
+  return {
+      'stem': {'conv_1a_3x3': unit(stem)},
+      'mixed9': {'branch3x3_1': unit(branch3x3_1), 'branch_pool': unit(branch_pool)},
+      'embedding': unit(embedding), 'classifier': unit(classifier)
+  }
 
 
 MASK_CASES = {
-    'head only': (
-        [('(embedding|classifier)/.*', True), ('.*', False)],
-        _mask(False, False, False, True, True), {'stem', 'mixed9'}),
-    'first match wins': (
-        [('mixed9/branch_pool/.*', False), ('mixed9/.*', True), ('.*', False)],
-        _mask(False, True, False, False, False), {'stem', 'embedding', 'classifier'}),
-    'same rules, other order': (
-        [('mixed9/.*', True), ('mixed9/branch_pool/.*', False), ('.*', False)],
-        _mask(False, True, True, False, False), {'stem', 'embedding', 'classifier'}),
-    'full match, not search': (
-        [('kernel', True), ('stem', True), ('.*', False)],
-        _mask(False, False, False, False, False),
-        {'stem', 'mixed9', 'embedding', 'classifier'}),
-    'leaf-level rule': (
-        [('.*/kernel', True), ('.*', False)],
-        _mask((True, False), (True, False), (True, False), (True, False), (True, False)),
-        set()),
-    'everything, rules as lists': (
-        [['.*', True]], _mask(True, True, True, True, True), set()),
+    'head only': ([('(embedding|classifier)/.*', True),
+                   ('.*', False)], _mask(False, False, False, True, True), {'stem', 'mixed9'}),
+    'first match wins': ([('mixed9/branch_pool/.*', False), ('mixed9/.*', True),
+                          ('.*', False)], _mask(False, True, False, False,
+                                                False), {'stem', 'embedding', 'classifier'}),
+    'same rules, other order': ([('mixed9/.*', True), ('mixed9/branch_pool/.*', False),
+                                 ('.*', False)], _mask(False, True, True, False,
+                                                       False), {'stem', 'embedding', 'classifier'}),
+    'full match, not search': ([('kernel', True), ('stem', True), ('.*', False)],
+                               _mask(False, False, False, False,
+                                     False), {'stem', 'mixed9', 'embedding', 'classifier'}),
+    'leaf-level rule': ([('.*/kernel', True), ('.*', False)],
+                        _mask((True, False), (True, False), (True, False), (True, False),
+                              (True, False)), set()),
+    'everything, rules as lists': ([['.*', True]], _mask(True, True, True, True, True), set()),
 }
 
 
@@ -70,22 +70,22 @@ def test_count():
 
 
 ERROR_CASES = {
-    'orphans named': (
-        [('stem/.*', True), ('embedding/.*', False)],
-        re.escape('6 parameters match no freeze rule: classifier/bias, classifier/kernel, '
-                  'mixed9/branch3x3_1/bias, mixed9/branch3x3_1/kernel, '
-                  'mixed9/branch_pool/bias, mixed9/branch_pool/kernel. '
-                  "Add a catch-all rule such as ('.*', False).")),
-    'more than 8 orphans': (
-        [], re.escape('10 parameters match no freeze rule: classifier/bias, ') + r'.* \.\.\.\. '),
+    'orphans named':
+        ([('stem/.*', True), ('embedding/.*', False)],
+         re.escape('6 parameters match no freeze rule: classifier/bias, classifier/kernel, '
+                   'mixed9/branch3x3_1/bias, mixed9/branch3x3_1/kernel, '
+                   'mixed9/branch_pool/bias, mixed9/branch_pool/kernel. '
+                   "Add a catch-all rule such as ('.*', False).")),
+    'more than 8 orphans':
+        ([], re.escape('10 parameters match no freeze rule: classifier/bias, ') + r'.* \.\.\.\. '),
     'bad regex': ([('.*', False), ('[', True)], r"freeze rule 1: bad regex '\['"),
-    'non-bool decision': ([('.*', 'yes')],
-                          r"freeze rule 0 must be \(regex, bool\), got \('\.\*', 'yes'\)"),
+    'non-bool decision':
+        ([('.*', 'yes')], r"freeze rule 0 must be \(regex, bool\), got \('\.\*', 'yes'\)"),
     'schedule instead of bool': ([('.*', None)], r'freeze rule 0 must be \(regex, bool\)'),
     'one-element rule': ([('.*',)], r'freeze rule 0 must be \(regex, bool\)'),
     'three-element rule': ([('.*', True, 1)], r'freeze rule 0 must be \(regex, bool\)'),
-    'not a pair': ([('.*', True), 'stem/.*'],
-                   r"freeze rule 1 must be \(regex, bool\), got 'stem/\.\*'"),
+    'not a pair': ([('.*', True),
+                    'stem/.*'], r"freeze rule 1 must be \(regex, bool\), got 'stem/\.\*'"),
     'regex not a string': ([(None, True)], r'freeze rule 0 must be \(regex, bool\)'),
 }
 
@@ -100,8 +100,7 @@ def test_rule_errors(case):
 def test_frozen_leaves_are_bit_identical_after_steps_and_keep_no_state():
   params = _params()
   mask = freeze.trainable_mask(MASK_CASES['first match wins'][0], params)
-  tx = freeze.masked_optimizer(optax.chain(optax.add_decayed_weights(0.1), optax.adam(0.1)),
-                               mask)
+  tx = freeze.masked_optimizer(optax.chain(optax.add_decayed_weights(0.1), optax.adam(0.1)), mask)
   state = tx.init(params)
   # The optimizer keeps state only for the trainable leaves (Adam's mu and nu).
   n_state = sum(np.size(a) for a in jax.tree.leaves(state))
@@ -114,8 +113,7 @@ def test_frozen_leaves_are_bit_identical_after_steps_and_keep_no_state():
     return optax.apply_updates(params, updates), state, updates
 
   # Even non-finite gradients of frozen leaves never reach them.
-  grads = jax.tree.map(lambda p, m: np.ones_like(p) if m else np.full_like(p, np.inf),
-                       params, mask)
+  grads = jax.tree.map(lambda p, m: np.ones_like(p) if m else np.full_like(p, np.inf), params, mask)
   new, state_1 = params, state
   for _ in range(3):
     new, state_1, updates = step(new, state_1, grads)

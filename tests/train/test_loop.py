@@ -18,9 +18,10 @@ def _init_state(model, rules, tx_base):
   variables = model.init(jax.random.PRNGKey(0), x)
   mask = freeze.trainable_mask(rules, variables['params'])
   tx = freeze.masked_optimizer(tx_base, mask)
-  state = {'params': variables['params'], 'batch_stats': variables['batch_stats'],
-           'opt_state': tx.init(variables['params']), 'step': np.int32(0),
-           'rng': jax.random.PRNGKey(1)}
+  state = {
+      'params': variables['params'], 'batch_stats': variables['batch_stats'],
+      'opt_state': tx.init(variables['params']), 'step': np.int32(0), 'rng': jax.random.PRNGKey(1)
+  }
   return state, mask, tx
 
 
@@ -143,9 +144,10 @@ def test_nan_after_resume_names_the_range_and_keeps_the_checkpoints(tmp_path, ki
   bad = next(i for i in range(9, 16) if in_batch(i)) + 1
   since, until = (10, 12) if bad <= 12 else (13, 16)
   config = toy.config(**{'train.log_every_steps': 4, 'train.checkpoint_every_steps': 0})
-  with pytest.raises(loop.NonFiniteError,
-                     match=rf"between steps {since} and {until} in phase 'all' \(first at step "
-                           rf"{bad}: loss nan\).*non-finite values in \['x'\]"):
+  with pytest.raises(
+      loop.NonFiniteError,
+      match=rf"between steps {since} and {until} in phase 'all' \(first at step "
+      rf"{bad}: loss nan\).*non-finite values in \['x'\]"):
     loop.train_and_evaluate(config, workdir, toy.task(nan=True))
   # The last good checkpoints are kept and nothing non-finite was saved.
   saved = sorted(int(d) for d in os.listdir(os.path.join(workdir, 'checkpoints')) if d.isdigit())
@@ -163,9 +165,10 @@ def test_read_back_checks_every_pending_step():
     asked.append(i)
     return {'x': np.array([1.0, np.nan]), 'label': np.array([1])}
 
-  with pytest.raises(loop.NonFiniteError, match=r"between steps 10 and 12 in phase 'p' \(first at "
-                     r"step 11: loss nan\): the input batch of step 11 has non-finite values in "
-                     r"\['x'\]"):
+  with pytest.raises(
+      loop.NonFiniteError, match=r"between steps 10 and 12 in phase 'p' \(first at "
+      r"step 11: loss nan\): the input batch of step 11 has non-finite values in "
+      r"\['x'\]"):
     loop.read_back([ok, nan, nan], step=12, phase='p', batch_at=batch_at)
   assert asked == [10]  # The 0-based index of step 11's batch.
   with pytest.raises(loop.NonFiniteError, match=r"at step 7 in phase 'p' .*model diverged"):
@@ -188,8 +191,9 @@ def _learning_rates(optim: dict, num_steps: int, count: int) -> list[float]:
 
 
 def test_cosine_schedule_warms_up_then_decays_over_the_phase():
-  rates = _learning_rates(dict(learning_rate=2.0, schedule='cosine', warmup_steps=4,
-                               final_lr_fraction=0.0), num_steps=12, count=13)
+  rates = _learning_rates(
+      dict(learning_rate=2.0, schedule='cosine', warmup_steps=4, final_lr_fraction=0.0),
+      num_steps=12, count=13)
   # Linear warm-up 0 -> 2 over 4 steps, then 2 * (1 + cos(pi * k / 8)) / 2.
   expected = [0.0, 0.5, 1.0, 1.5] + [1.0 + np.cos(np.pi * k / 8) for k in range(9)]
   np.testing.assert_allclose(rates, expected, atol=1e-6)

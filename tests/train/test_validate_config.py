@@ -12,17 +12,17 @@ from tests.train import toy
 @pytest.mark.parametrize('overrides, message', [
     ({'train.batch_size': 0}, r'^config\.train\.batch_size=0 must be an integer >= 1$'),
     ({'train.batch_size': -8}, r'^config\.train\.batch_size=-8 must be an integer >= 1$'),
-    ({'train.batch_size': 128},
-     r'^config\.train\.batch_size=128 is larger than the training split \(64 examples\)$'),
+    ({'train.batch_size': 128
+     }, r'^config\.train\.batch_size=128 is larger than the training split \(64 examples\)$'),
     ({'train.eval_batch_size': 0}, r'^config\.train\.eval_batch_size=0 must be an integer >= 1$'),
     ({'train.log_every_steps': 0}, r'^config\.train\.log_every_steps=0 must be an integer >= 1$'),
-    ({'train.checkpoint_every_steps': -1},
-     r'^config\.train\.checkpoint_every_steps=-1 must be an integer >= 0$'),
+    ({'train.checkpoint_every_steps': -1
+     }, r'^config\.train\.checkpoint_every_steps=-1 must be an integer >= 0$'),
     ({'phases.all.epochs': -1}, r'^config\.phases\.all\.epochs=-1 must be an integer >= 0$'),
-    ({'phases.head.epochs': 0, 'phases.all.epochs': 0},
-     r'^config\.phases\.\{head,all\}\.epochs are all 0: nothing would be trained'),
-    ({'phase_order': ('head', 'missing')},
-     r"^config\.phase_order names 'missing' but config\.phases has no such entry "
+    ({'phases.head.epochs': 0, 'phases.all.epochs': 0
+     }, r'^config\.phases\.\{head,all\}\.epochs are all 0: nothing would be trained'),
+    ({'phase_order': ('head', 'missing')
+     }, r"^config\.phase_order names 'missing' but config\.phases has no such entry "
      r'\(has: all, head\)$'),
     ({'phase_order': ()}, r'^config\.phase_order=\(\) must be a non-empty sequence'),
     ({'checkpoint.keep': 0}, r'^config\.checkpoint\.keep=0 must be an integer >= 1$'),
@@ -50,7 +50,7 @@ def _node(config, dotted):
 def test_batch_must_split_over_the_devices():
   loop.validate_config(toy.config(), num_devices=4)  # 16 and 16 split four ways.
   with pytest.raises(ConfigError, match=r'^config\.train\.batch_size=16 must be divisible by '
-                                        r'the 3 devices$'):
+                     r'the 3 devices$'):
     loop.validate_config(toy.config(), num_devices=3)
   config = toy.config(**{'train.eval_batch_size': 10})
   with pytest.raises(ConfigError, match=r'^config\.train\.eval_batch_size=10 must be divisible'):

@@ -52,10 +52,11 @@ def preprocess(key, batch, consts, train):
 def config(**overrides):
   c = ml_collections.ConfigDict()
   c.seed = 0
-  c.train = ml_collections.ConfigDict(dict(batch_size=16, eval_batch_size=16, log_every_steps=2,
-                                           checkpoint_every_steps=3, label_smoothing=0.0))
-  c.optim = ml_collections.ConfigDict(dict(name='adam', learning_rate=1e-2, decay=1e-3,
-                                           momentum=0.0, grad_clip_norm=0.0))
+  c.train = ml_collections.ConfigDict(
+      dict(batch_size=16, eval_batch_size=16, log_every_steps=2, checkpoint_every_steps=3,
+           label_smoothing=0.0))
+  c.optim = ml_collections.ConfigDict(
+      dict(name='adam', learning_rate=1e-2, decay=1e-3, momentum=0.0, grad_clip_norm=0.0))
   c.phase_order = ('head', 'all')
   c.phases = ml_collections.ConfigDict({
       'head': dict(epochs=2, rules=(('classifier/.*', True), ('.*', False))),
@@ -72,8 +73,7 @@ def task(nan: bool = False, num_classes: int = 3, **kwargs) -> loop.Task:
   if nan:
     train.arrays['x'][5, 2] = np.nan
   return loop.Task(model=ToyNet(num_classes),
-                   splits={'train': train, 'validation': blobs(32, 2),
-                           'test': blobs(32, 3)},
+                   splits={'train': train, 'validation': blobs(32, 2), 'test': blobs(32, 3)},
                    preprocess=preprocess, class_names=('a', 'b', 'c', 'd')[:num_classes],
                    consts={'scale': np.float32(1.0)}, **kwargs)
 

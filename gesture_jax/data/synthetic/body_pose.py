@@ -30,8 +30,8 @@ _TWO_PI = 2.0 * np.pi
 # Left/right angle pairs (body.ANGLE_NAMES): mirroring swaps them.
 _MIRROR_SWAP = ((body.LSHOULDER_X, body.RSHOULDER_X), (body.LSHOULDER_Y, body.RSHOULDER_Y),
                 (body.LSHOULDER_Z, body.RSHOULDER_Z), (body.LELBOW_X, body.RELBOW_X),
-                (body.LHIP_X, body.RHIP_X), (body.LHIP_Y, body.RHIP_Y),
-                (body.LKNEE_Y, body.RKNEE_Y))
+                (body.LHIP_X, body.RHIP_X), (body.LHIP_Y, body.RHIP_Y), (body.LKNEE_Y,
+                                                                         body.RKNEE_Y))
 # Rotations about the forward (X) or vertical (Z) axis change sign in a
 # mirror (y -> -y); the shoulder X angles already carry the side in fk.
 _MIRROR_NEGATE = (body.TRUNK_X, body.TRUNK_Z, body.NECK_X, body.LSHOULDER_Z, body.RSHOULDER_Z)
@@ -58,13 +58,16 @@ def mirror_angles(angles):
 
 
 # Keypoint permutation of a mirror image (model keypoint order).
-MIRROR_KEYPOINTS = tuple(body.KEYPOINT_NAMES.index(
-    n.replace('L', '#').replace('R', 'L').replace('#', 'R') if n[0] in 'LR' else n)
+MIRROR_KEYPOINTS = tuple(
+    body.KEYPOINT_NAMES.index(
+        n.replace('L', '#').replace('R', 'L').replace('#', 'R') if n[0] in 'LR' else n)
     for n in body.KEYPOINT_NAMES)
 
 # The 4 angle slots (shoulder X, Y, Z, elbow X) of each arm; side +1 left, -1 right (as in fk).
-ARM_ANGLES = {1.0: (body.LSHOULDER_X, body.LSHOULDER_Y, body.LSHOULDER_Z, body.LELBOW_X),
-              -1.0: (body.RSHOULDER_X, body.RSHOULDER_Y, body.RSHOULDER_Z, body.RELBOW_X)}
+ARM_ANGLES = {
+    1.0: (body.LSHOULDER_X, body.LSHOULDER_Y, body.LSHOULDER_Z, body.LELBOW_X),
+    -1.0: (body.RSHOULDER_X, body.RSHOULDER_Y, body.RSHOULDER_Z, body.RELBOW_X)
+}
 
 
 def two_bone_ik(wrist, pole, upper_arm, forearm):
@@ -93,8 +96,8 @@ def two_bone_ik(wrist, pole, upper_arm, forearm):
   fallback = fallback - np.sum(fallback * n, -1, keepdims=True) * n
   m = np.where(np.linalg.norm(m, axis=-1, keepdims=True) < 1e-6, fallback, m)
   m = m / np.linalg.norm(m, axis=-1, keepdims=True)
-  a = (upper_arm ** 2 - forearm ** 2 + d ** 2) / (2.0 * d)
-  h = np.sqrt(np.maximum(upper_arm ** 2 - a ** 2, 0.0))
+  a = (upper_arm**2 - forearm**2 + d**2) / (2.0 * d)
+  h = np.sqrt(np.maximum(upper_arm**2 - a**2, 0.0))
   elbow = a * n + h * m
   upper_dir = elbow / upper_arm
   fore = d * n - elbow
@@ -137,8 +140,8 @@ def arm_angles(upper_dir, forearm_dir, side: float, previous=None) -> np.ndarray
     return max(limits[k, 0] - value, 0.0, value - limits[k, 1])
 
   out = np.empty((len(upper_dir), 4))
-  for i, (u, w) in enumerate(zip(np.asarray(upper_dir, np.float64),
-                                 np.asarray(forearm_dir, np.float64))):
+  for i, (u, w) in enumerate(
+      zip(np.asarray(upper_dir, np.float64), np.asarray(forearm_dir, np.float64))):
     fwd, outward, up = u[0], side * u[1], u[2]
     y1 = math.asin(min(max(fwd, -1.0), 1.0))
     if math.hypot(outward, up) < 1e-6:
@@ -160,7 +163,7 @@ def arm_angles(upper_dir, forearm_dir, side: float, previous=None) -> np.ndarray
         # Near a straight elbow, Z hardly moves the wrist: its limit matters less.
         violation += excess(z, 2) * math.sin(e)
       else:
-        z = prev[2]   # straight elbow: the rotation about the arm moves nothing
+        z = prev[2]  # straight elbow: the rotation about the arm moves nothing
       cost = 100.0 * violation + abs(x - prev[0]) + abs(y - prev[1]) + 0.5 * abs(z - prev[2])
       if best is None or cost < best[0]:
         best = (cost, x, y, z, e)

@@ -28,9 +28,9 @@ import numpy as np
 
 from gesture_jax.data import backgrounds
 
-SHIFT = 4            # cv2 fractional bits: sub-pixel geometry
-ONE = 1 << SHIFT     # 1 pixel in fixed point
-MM_PER_M = 1000.0    # metres -> the depth unit of the .bin files (opensign_io.DEPTH_UNIT)
+SHIFT = 4  # cv2 fractional bits: sub-pixel geometry
+ONE = 1 << SHIFT  # 1 pixel in fixed point
+MM_PER_M = 1000.0  # metres -> the depth unit of the .bin files (opensign_io.DEPTH_UNIT)
 
 
 def fix(point) -> tuple[int, int]:
@@ -49,8 +49,10 @@ def project(points, focal_px: float, cx: float, cy: float) -> np.ndarray:
     float64 [..., 2] pixels.
   """
   points = np.asarray(points, np.float64)
-  return np.stack([focal_px * points[..., 0] / points[..., 2] + cx,
-                   focal_px * points[..., 1] / points[..., 2] + cy], axis=-1)
+  return np.stack([
+      focal_px * points[..., 0] / points[..., 2] + cx,
+      focal_px * points[..., 1] / points[..., 2] + cy
+  ], axis=-1)
 
 
 class Canvas:
@@ -67,8 +69,8 @@ class Canvas:
     self.rgb, self.depth, self.labels = rgb, depth, labels
 
   def _values(self, colour, depth_m, part):
-    return ((float(colour[0]), float(colour[1]), float(colour[2])),
-            (float(depth_m * MM_PER_M),), (int(part),))
+    return ((float(colour[0]), float(colour[1]), float(colour[2])), (float(depth_m * MM_PER_M),),
+            (int(part),))
 
   def polygon(self, points, colour, depth_m, part):
     pts = np.round(np.asarray(points, np.float64) * ONE).astype(np.int32)
@@ -100,7 +102,7 @@ class Canvas:
     c, z, p = self._values(colour, depth_m, part)
     x0, y0, x1, y1 = float(p0[0]), float(p0[1]), float(p1[0]), float(p1[1])
     dx, dy = x1 - x0, y1 - y0
-    n = (dx * dx + dy * dy) ** 0.5
+    n = (dx * dx + dy * dy)**0.5
     if n > 1e-3:
       nx, ny = -dy / n, dx / n
       quad = np.array([[x0 + r0 * nx, y0 + r0 * ny], [x1 + r1 * nx, y1 + r1 * ny],
@@ -143,7 +145,7 @@ class IndexCanvas:
 
   def _add(self, colour, depth_m, part):
     k = len(self.parts)
-    if k > 255:        # out of indices: reuse the last (never happens in practice)
+    if k > 255:  # out of indices: reuse the last (never happens in practice)
       k = 255
       self.depth_m[k], self.parts[k] = float(depth_m), int(part)
     else:
@@ -169,8 +171,7 @@ class IndexCanvas:
     centre = fix(centre)
     axes = tuple(max(v, 1) for v in fix(axes))
     cv2.ellipse(self.rgb, centre, axes, float(angle_deg), 0.0, 360.0, c, -1, cv2.LINE_AA, SHIFT)
-    cv2.ellipse(self.index, centre, axes, float(angle_deg), 0.0, 360.0, k, -1, cv2.LINE_8,
-                SHIFT)
+    cv2.ellipse(self.index, centre, axes, float(angle_deg), 0.0, 360.0, k, -1, cv2.LINE_8, SHIFT)
 
   def capsule(self, p0, p1, r0, r1, colour, depth_m, part):
     # The hot path (a hand is ~40 capsules): no numpy calls here.
@@ -199,12 +200,10 @@ def room_background(subject: dict, height: int, width: int) -> np.ndarray:
     uint8 [height + 2 * (height // 8), width + 2 * (width // 8), 3].
   """
   rng = np.random.default_rng(subject['room_seed'])
-  return backgrounds.make_background(rng, height + 2 * (height // 8),
-                                     width + 2 * (width // 8))
+  return backgrounds.make_background(rng, height + 2 * (height // 8), width + 2 * (width // 8))
 
 
-def crop_room(rng: np.random.Generator, room: np.ndarray, height: int,
-              width: int) -> np.ndarray:
+def crop_room(rng: np.random.Generator, room: np.ndarray, height: int, width: int) -> np.ndarray:
   """A random [height, width, 3] window of `room` (a contiguous copy)."""
   oy = int(rng.integers(0, room.shape[0] - height + 1))
   ox = int(rng.integers(0, room.shape[1] - width + 1))
@@ -219,8 +218,7 @@ def tilted_wall(depth_m, tilt_m, height: int, width: int) -> np.ndarray:
   """
   ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
   tilt_x, tilt_y = tilt_m
-  return (depth_m + tilt_x * (xs - width / 2.0) / width
-          + tilt_y * (ys - height / 2.0) / height)
+  return (depth_m + tilt_x * (xs - width / 2.0) / width + tilt_y * (ys - height / 2.0) / height)
 
 
 # ------------------------------------------------------------ camera effects --
@@ -235,7 +233,7 @@ def random_direction(rng: np.random.Generator) -> np.ndarray:
 
 def gamma_lut(gamma: float) -> np.ndarray:
   """uint8 [256] lookup table of a gamma curve (for `cv2.LUT`)."""
-  return np.clip(255.0 * (np.arange(256) / 255.0) ** gamma + 0.5, 0, 255).astype(np.uint8)
+  return np.clip(255.0 * (np.arange(256) / 255.0)**gamma + 0.5, 0, 255).astype(np.uint8)
 
 
 def sensor_noise(rng: np.random.Generator, k: int, shape) -> np.ndarray:
@@ -244,8 +242,8 @@ def sensor_noise(rng: np.random.Generator, k: int, shape) -> np.ndarray:
   Close enough to Gaussian (sigma ~0.8 k + 0.4) and several times cheaper
   to draw.
   """
-  return (rng.integers(0, 2 * k + 1, shape, dtype=np.int16)
-          + rng.integers(0, 2 * k + 1, shape, dtype=np.int16) - 2 * k)
+  return (rng.integers(0, 2 * k + 1, shape, dtype=np.int16) +
+          rng.integers(0, 2 * k + 1, shape, dtype=np.int16) - 2 * k)
 
 
 def camera_effects(rng: np.random.Generator, rgb: np.ndarray) -> np.ndarray:
@@ -262,8 +260,8 @@ def camera_effects(rng: np.random.Generator, rgb: np.ndarray) -> np.ndarray:
   gain = (rng.uniform(0.7, 1.25) * rng.uniform(0.9, 1.1, 3)).astype(np.float32)
   # Light falling off across the frame from a random direction.
   direction = random_direction(rng)
-  ramp = (np.linspace(-0.5, 0.5, width, dtype=np.float32)[None, :] * direction[0]
-          + np.linspace(-0.5, 0.5, height, dtype=np.float32)[:, None] * direction[1])
+  ramp = (np.linspace(-0.5, 0.5, width, dtype=np.float32)[None, :] * direction[0] +
+          np.linspace(-0.5, 0.5, height, dtype=np.float32)[:, None] * direction[1])
   light = (1.0 + rng.uniform(0.0, 0.35) * ramp).astype(np.float32)
   image = cv2.multiply(rgb, light[..., None] * gain, dtype=cv2.CV_8U)
   image = cv2.LUT(image, gamma_lut(rng.uniform(0.8, 1.25)))
@@ -283,8 +281,7 @@ def camera_effects(rng: np.random.Generator, rgb: np.ndarray) -> np.ndarray:
   return np.clip(image.astype(np.int16) + noise, 0, 255).astype(np.uint8)
 
 
-def kinect_depth(rng: np.random.Generator, depth_mm: np.ndarray,
-                 labels: np.ndarray) -> np.ndarray:
+def kinect_depth(rng: np.random.Generator, depth_mm: np.ndarray, labels: np.ndarray) -> np.ndarray:
   """Kinect V2-like noise and holes on a clean depth image.
 
   Args:

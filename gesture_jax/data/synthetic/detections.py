@@ -69,11 +69,12 @@ def openpose_keypoints(seed: int, subject: dict, class_name: str, video_index: i
   n = len(motion['angles'])
   clean = np.concatenate([motion['joints2d'], motion['head2d'][:, 1:]], axis=1).astype(np.float64)
   slots = np.array(list(body.BODY25_INDEX) + list(_HEAD_BODY25))
-  occluded = np.concatenate([render['occluded'][:, :body.NUM_KEYPOINTS],
-                             render['occluded'][:, body.NUM_KEYPOINTS + 1:]], axis=1)
+  occluded = np.concatenate(
+      [render['occluded'][:, :body.NUM_KEYPOINTS], render['occluded'][:, body.NUM_KEYPOINTS + 1:]],
+      axis=1)
   # Speed in shoulder widths per frame: fast joints blur and get lost.
-  shoulder_px = np.linalg.norm(motion['joints2d'][:, _K.RSHOULDER]
-                               - motion['joints2d'][:, _K.LSHOULDER], axis=-1)
+  shoulder_px = np.linalg.norm(
+      motion['joints2d'][:, _K.RSHOULDER] - motion['joints2d'][:, _K.LSHOULDER], axis=-1)
   speed = np.zeros(clean.shape[:2])
   speed[1:] = np.linalg.norm(np.diff(clean, axis=0), axis=-1)
   speed[0] = speed[1] if n > 1 else 0.0
@@ -84,11 +85,10 @@ def openpose_keypoints(seed: int, subject: dict, class_name: str, video_index: i
   ears = np.zeros(clean.shape[1], bool)
   ears[-2:] = True
   xy = clean + rng.normal(0.0, 1.0, clean.shape) * (sigma * (1.0 + 0.5 * fast))[..., None]
-  conf = (base - 0.2 * fast - 0.25 * occluded - 0.15 * ears
-          + rng.normal(0.0, 0.03, fast.shape))
+  conf = (base - 0.2 * fast - 0.25 * occluded - 0.15 * ears + rng.normal(0.0, 0.03, fast.shape))
   dropped = _bursts(rng, drop_rate * (1.0 + 4.0 * fast + 6.0 * occluded + 2.0 * ears))
-  inside = ((xy[..., 0] >= 0) & (xy[..., 0] <= width - 1) & (xy[..., 1] >= 0)
-            & (xy[..., 1] <= height - 1))
+  inside = ((xy[..., 0] >= 0) & (xy[..., 0] <= width - 1) & (xy[..., 1] >= 0) &
+            (xy[..., 1] <= height - 1))
   present = inside & ~dropped
   pose = np.zeros((n, skeleton.NUM_BODY_25, 3), np.float32)
   values = np.concatenate([xy, np.clip(conf, *CONFIDENCE_RANGE)[..., None]], axis=-1)
@@ -98,8 +98,8 @@ def openpose_keypoints(seed: int, subject: dict, class_name: str, video_index: i
   mid = mid + rng.normal(0.0, sigma, mid.shape)
   hips_ok = present[:, _K.RHIP] & present[:, _K.LHIP]
   mid_conf = np.minimum(values[:, _K.RHIP, 2], values[:, _K.LHIP, 2])
-  pose[:, skeleton.MIDHIP] = np.where(hips_ok[:, None],
-                                      np.concatenate([mid, mid_conf[:, None]], 1), 0.0)
+  pose[:, skeleton.MIDHIP] = np.where(hips_ok[:, None], np.concatenate([mid, mid_conf[:, None]], 1),
+                                      0.0)
 
   hands_out = {}
   wrist_depth = motion['joints3d'][:, [_K.LWRIST, _K.RWRIST], 2]
@@ -114,18 +114,20 @@ def openpose_keypoints(seed: int, subject: dict, class_name: str, video_index: i
     hand_speed[1:] = np.linalg.norm(np.diff(joints[:, 0], axis=0), axis=-1)
     hand_fast = np.clip(hand_speed / np.maximum(side_px, 1.0) / 0.5, 0.0, 1.0)
     h_xy = joints + rng.normal(0.0, 0.6 * sigma, joints.shape)
-    h_conf = (rng.uniform(0.45, 0.9) - 0.25 * hand_fast[:, None] - 0.2 * hand_occ
-              + rng.normal(0.0, 0.05, hand_occ.shape))
+    h_conf = (rng.uniform(0.45, 0.9) - 0.25 * hand_fast[:, None] - 0.2 * hand_occ +
+              rng.normal(0.0, 0.05, hand_occ.shape))
     h_drop = rng.random(hand_occ.shape) < 0.03 + 0.25 * hand_occ
-    h_inside = ((h_xy[..., 0] >= 0) & (h_xy[..., 0] <= width - 1) & (h_xy[..., 1] >= 0)
-                & (h_xy[..., 1] <= height - 1))
+    h_inside = ((h_xy[..., 0] >= 0) & (h_xy[..., 0] <= width - 1) & (h_xy[..., 1] >= 0) &
+                (h_xy[..., 1] <= height - 1))
     ok = h_inside & ~h_drop & ~missed[:, None]
     kp = np.zeros((n, skeleton.NUM_HAND_21, 3), np.float32)
     kp[..., :2] = np.where(ok[..., None], h_xy, 0.0)
     kp[..., 2] = np.where(ok, np.clip(h_conf, *CONFIDENCE_RANGE), 0.0)
     hands_out[side] = kp
-  return {'pose': _quantize_keypoints(pose), 'hand_left': _quantize_keypoints(hands_out['left']),
-          'hand_right': _quantize_keypoints(hands_out['right']), 'jitter_px': float(sigma)}
+  return {
+      'pose': _quantize_keypoints(pose), 'hand_left': _quantize_keypoints(hands_out['left']),
+      'hand_right': _quantize_keypoints(hands_out['right']), 'jitter_px': float(sigma)
+  }
 
 
 def _quantize_keypoints(keypoints: np.ndarray) -> np.ndarray:

@@ -33,19 +33,19 @@ from gesture_jax.data import opensign_io
 from gesture_jax.data.synthetic import canvas as canvas_lib
 from gesture_jax.pose import skeleton
 
-_PALM_LENGTH = 0.50                                   # wrist -> middle MCP
+_PALM_LENGTH = 0.50  # wrist -> middle MCP
 _FINGER_MCP_X = np.array([0.36, 0.12, -0.12, -0.35])  # x palm width
-_FINGER_MCP_Y = np.array([0.96, 1.0, 0.97, 0.89])     # x palm length
+_FINGER_MCP_Y = np.array([0.96, 1.0, 0.97, 0.89])  # x palm length
 _FINGER_LENGTH = 0.50 * np.array([0.93, 1.0, 0.95, 0.76])  # MCP -> tip
-_PHALANX = np.array([0.45, 0.30, 0.25])               # proximal, middle, distal
+_PHALANX = np.array([0.45, 0.30, 0.25])  # proximal, middle, distal
 _FINGER_RADIUS = 0.05 * np.array([1.0, 1.03, 0.97, 0.85])
 _TAPER = np.array([1.0, 0.92, 0.84])
-_THUMB_BASE = np.array([0.30, 0.12])                  # (x palm width, y hand length)
-_THUMB_LENGTH = np.array([0.18, 0.14, 0.115])         # metacarpal, proximal, distal
+_THUMB_BASE = np.array([0.30, 0.12])  # (x palm width, y hand length)
+_THUMB_LENGTH = np.array([0.18, 0.14, 0.115])  # metacarpal, proximal, distal
 _THUMB_RADIUS = np.array([0.075, 0.058, 0.052])
 
-EXTENDED = (0.0, 5.0, 5.0)     # straight finger, slight natural flexion (deg)
-CURLED = (85.0, 100.0, 65.0)   # finger curled into the fist
+EXTENDED = (0.0, 5.0, 5.0)  # straight finger, slight natural flexion (deg)
+CURLED = (85.0, 100.0, 65.0)  # finger curled into the fist
 _CURLED_SUM = sum(CURLED)
 # Flexion limits of every finger joint (deg).
 FLEX_RANGE = (-10.0, 110.0)
@@ -57,8 +57,9 @@ def finger_curl(flex: np.ndarray) -> np.ndarray:
 
 
 def _sign(flex, spread, thumb):
-  return {'flex': np.array(flex, np.float64), 'spread': np.array(spread, np.float64),
-          'thumb': thumb}
+  return {
+      'flex': np.array(flex, np.float64), 'spread': np.array(spread, np.float64), 'thumb': thumb
+  }
 
 
 # Per sign: flexion (MCP, PIP, DIP) of index, middle, ring, pinky; in-plane
@@ -66,32 +67,40 @@ def _sign(flex, spread, thumb):
 # ('abduct' from the finger axis, 'flex' MCP/IP) or touching a fingertip.
 SIGN_POSES = {
     # Fist, thumb straight up along the side of the index (ASL A).
-    'A': _sign([CURLED] * 4, [4, 0, -4, -8],
-               {'mode': 'angles', 'abduct': 16.0, 'flex': (0.0, 5.0)}),
+    'A':
+        _sign([CURLED] * 4, [4, 0, -4, -8], {'mode': 'angles', 'abduct': 16.0, 'flex': (0.0, 5.0)}),
     # Index and thumb touch in a circle, the other three fingers up and spread.
-    'F': _sign([(40, 75, 45), EXTENDED, EXTENDED, EXTENDED], [6, 4, -6, -16],
-               {'mode': 'touch', 'finger': 0, 'abduct': 40.0}),
+    'F':
+        _sign([(40, 75, 45), EXTENDED, EXTENDED, EXTENDED], [6, 4, -6, -16],
+              {'mode': 'touch', 'finger': 0, 'abduct': 40.0}),
     # Index up, the other fingers curl onto the thumb.
-    'D': _sign([EXTENDED, (60, 95, 45), (60, 95, 45), (60, 95, 45)], [3, 0, -4, -8],
-               {'mode': 'touch', 'finger': 1, 'abduct': 30.0}),
+    'D':
+        _sign([EXTENDED, (60, 95, 45), (60, 95, 45), (60, 95, 45)], [3, 0, -4, -8],
+              {'mode': 'touch', 'finger': 1, 'abduct': 30.0}),
     # Index up, thumb out sideways, the rest in a fist.
-    'L': _sign([EXTENDED, CURLED, CURLED, CURLED], [2, 0, -4, -8],
-               {'mode': 'angles', 'abduct': 85.0, 'flex': (0.0, 0.0)}),
+    'L':
+        _sign([EXTENDED, CURLED, CURLED, CURLED], [2, 0, -4, -8],
+              {'mode': 'angles', 'abduct': 85.0, 'flex': (0.0, 0.0)}),
     # Index, middle, pinky up; ring finger touches the thumb.
-    '7': _sign([EXTENDED, EXTENDED, (55, 80, 35), EXTENDED], [10, 2, -6, -18],
-               {'mode': 'touch', 'finger': 2, 'abduct': 35.0}),
+    '7':
+        _sign([EXTENDED, EXTENDED, (55, 80, 35), EXTENDED], [10, 2, -6, -18],
+              {'mode': 'touch', 'finger': 2, 'abduct': 35.0}),
     # Open palm, fingers spread (stop).
-    '5': _sign([EXTENDED] * 4, [14, 3, -9, -22],
-               {'mode': 'angles', 'abduct': 62.0, 'flex': (0.0, 5.0)}),
+    '5':
+        _sign([EXTENDED] * 4, [14, 3, -9, -22],
+              {'mode': 'angles', 'abduct': 62.0, 'flex': (0.0, 5.0)}),
     # Victory: index and middle in a V, thumb holds ring and pinky.
-    '2': _sign([EXTENDED, EXTENDED, CURLED, CURLED], [13, -7, -4, -8],
-               {'mode': 'touch', 'finger': 2, 'abduct': 25.0}),
+    '2':
+        _sign([EXTENDED, EXTENDED, CURLED, CURLED], [13, -7, -4, -8],
+              {'mode': 'touch', 'finger': 2, 'abduct': 25.0}),
     # Index, middle, ring up and spread; pinky touches the thumb.
-    'W': _sign([EXTENDED, EXTENDED, EXTENDED, (55, 85, 35)], [12, 1, -10, -16],
-               {'mode': 'touch', 'finger': 3, 'abduct': 30.0}),
+    'W':
+        _sign([EXTENDED, EXTENDED, EXTENDED, (55, 85, 35)], [12, 1, -10, -16],
+              {'mode': 'touch', 'finger': 3, 'abduct': 30.0}),
     # Thumb and pinky out, the rest in a fist.
-    'Y': _sign([CURLED, CURLED, CURLED, EXTENDED], [4, 0, -4, -30],
-               {'mode': 'angles', 'abduct': 85.0, 'flex': (0.0, 0.0)}),
+    'Y':
+        _sign([CURLED, CURLED, CURLED, EXTENDED], [4, 0, -4, -30],
+              {'mode': 'angles', 'abduct': 85.0, 'flex': (0.0, 0.0)}),
 }
 # Per-finger curl of each sign [9, 4], used to keep `None` poses away from the signs.
 SIGN_CURL = np.stack([finger_curl(t['flex']) for t in SIGN_POSES.values()])
@@ -99,16 +108,15 @@ SIGN_CURL = np.stack([finger_curl(t['flex']) for t in SIGN_POSES.values()])
 # least one finger (1 = fully straight vs fully curled).
 NONE_MIN_CURL_DISTANCE = 0.5
 
-
 # ------------------------------------------------------------------- poses --
 
 
 def _jittered(sign: dict, rng: np.random.Generator, subject: dict) -> dict:
   scale = subject['jitter_scale']
-  flex = (sign['flex'] + np.asarray(subject['style_flex_deg'])
-          + rng.normal(0.0, 6.0 * scale, (4, 3)))
-  spread = (sign['spread'] + np.asarray(subject['style_spread_deg'])
-            + rng.normal(0.0, 3.0 * scale, 4))
+  flex = (sign['flex'] + np.asarray(subject['style_flex_deg']) +
+          rng.normal(0.0, 6.0 * scale, (4, 3)))
+  spread = (sign['spread'] + np.asarray(subject['style_spread_deg']) +
+            rng.normal(0.0, 3.0 * scale, 4))
   thumb = dict(sign['thumb'])
   thumb['abduct'] = thumb['abduct'] + subject['style_thumb_deg'] + rng.normal(0, 5 * scale)
   if thumb['mode'] == 'angles':
@@ -138,8 +146,9 @@ def _none_pose(rng: np.random.Generator) -> dict:
     distance = np.abs(finger_curl(flex)[None, :] - SIGN_CURL).max(axis=1)
     if distance.min() >= NONE_MIN_CURL_DISTANCE:
       break
-  thumb = {'mode': 'angles', 'abduct': float(rng.uniform(0, 90)),
-           'flex': tuple(rng.uniform(0, 60, 2))}
+  thumb = {
+      'mode': 'angles', 'abduct': float(rng.uniform(0, 90)), 'flex': tuple(rng.uniform(0, 60, 2))
+  }
   return {'flex': flex, 'spread': spread, 'thumb': thumb}
 
 
@@ -165,8 +174,10 @@ def sample_hand_pose(rng: np.random.Generator, label: str, subject: dict) -> dic
 
 def relaxed_pose() -> dict:
   """The hanging, non-gesturing hand (same keys as `sample_hand_pose`)."""
-  return {'flex': np.array([(20.0, 30.0, 20.0)] * 4), 'spread': np.array([4.0, 0, -4, -8]),
-          'thumb': {'mode': 'angles', 'abduct': 15.0, 'flex': (10.0, 10.0)}}
+  return {
+      'flex': np.array([(20.0, 30.0, 20.0)] * 4), 'spread': np.array([4.0, 0, -4, -8]),
+      'thumb': {'mode': 'angles', 'abduct': 15.0, 'flex': (10.0, 10.0)}
+  }
 
 
 def blend_poses(a: dict, b: dict, w: float) -> dict:
@@ -177,12 +188,16 @@ def blend_poses(a: dict, b: dict, w: float) -> dict:
   """
   thumb_a, thumb_b = a['thumb'], b['thumb']
   if thumb_a['mode'] == thumb_b['mode'] == 'angles':
-    thumb = {'mode': 'angles', 'abduct': (1 - w) * thumb_a['abduct'] + w * thumb_b['abduct'],
-             'flex': tuple((1 - w) * np.asarray(thumb_a['flex']) + w * np.asarray(thumb_b['flex']))}
+    thumb = {
+        'mode': 'angles', 'abduct': (1 - w) * thumb_a['abduct'] + w * thumb_b['abduct'],
+        'flex': tuple((1 - w) * np.asarray(thumb_a['flex']) + w * np.asarray(thumb_b['flex']))
+    }
   else:
     thumb = thumb_b if w >= 0.5 else thumb_a
-  return {'flex': (1 - w) * a['flex'] + w * b['flex'],
-          'spread': (1 - w) * a['spread'] + w * b['spread'], 'thumb': thumb}
+  return {
+      'flex': (1 - w) * a['flex'] + w * b['flex'],
+      'spread': (1 - w) * a['spread'] + w * b['spread'], 'thumb': thumb
+  }
 
 
 # ---------------------------------------------------------------- geometry --
@@ -285,8 +300,8 @@ def hand_geometry(pose: dict, subject: dict, palm_scale: float = 1.0) -> dict:
     finger_tips.append((pts[3], zs[3]))
     radius = _FINGER_RADIUS[f] * length * thick * _TAPER
     for s in range(3):
-      capsules.append((idx[s], idx[s + 1], radius[s], radius[s] * 0.95,
-                       0.5 * (zs[s] + zs[s + 1]), float(cum[s])))
+      capsules.append((idx[s], idx[s + 1], radius[s], radius[s] * 0.95, 0.5 * (zs[s] + zs[s + 1]),
+                       float(cum[s])))
   pts, zs = _thumb(pose, palm_w, length, finger_tips)
   joints[list(skeleton.HAND_THUMB)] = pts
   z[list(skeleton.HAND_THUMB)] = zs
@@ -295,17 +310,18 @@ def hand_geometry(pose: dict, subject: dict, palm_scale: float = 1.0) -> dict:
   # The metacarpal (thenar) lies under the palm: drawn before it (z = -inf).
   capsules.append((idx[0], idx[1], radius[0], radius[0] * 0.8, -np.inf, 0.0))
   for s in (1, 2):
-    capsules.append((idx[s], idx[s + 1], radius[s], radius[s] * 0.9,
-                     0.5 * (zs[s] + zs[s + 1]) + 0.005, 0.0))
+    capsules.append(
+        (idx[s], idx[s + 1], radius[s], radius[s] * 0.9, 0.5 * (zs[s] + zs[s + 1]) + 0.005, 0.0))
   mcp = joints[[5, 9, 13, 17]]
   top = mcp + np.array([0.0, 0.03 * length])
-  palm = np.array([
-      (-0.40 * palm_w, 0.0), (0.38 * palm_w, 0.0), (0.52 * palm_w, 0.15 * length),
-      (0.50 * palm_w, 0.30 * length), (0.47 * palm_w, mcp[0, 1] * 0.97),
-      *top, (-0.50 * palm_w, mcp[3, 1] * 0.97), (-0.50 * palm_w, 0.25 * length),
-      (-0.45 * palm_w, 0.08 * length)])
-  return {'joints': joints, 'z': z, 'palm': palm, 'capsules': capsules,
-          'curl': finger_curl(pose['flex'])}
+  palm = np.array([(-0.40 * palm_w, 0.0), (0.38 * palm_w, 0.0), (0.52 * palm_w, 0.15 * length),
+                   (0.50 * palm_w, 0.30 * length), (0.47 * palm_w, mcp[0, 1] * 0.97), *top,
+                   (-0.50 * palm_w, mcp[3, 1] * 0.97), (-0.50 * palm_w, 0.25 * length),
+                   (-0.45 * palm_w, 0.08 * length)])
+  return {
+      'joints': joints, 'z': z, 'palm': palm, 'capsules': capsules,
+      'curl': finger_curl(pose['flex'])
+  }
 
 
 # ----------------------------------------------------------------- drawing --
@@ -345,18 +361,15 @@ def draw_hand(canvas, geometry: dict, wrist_xy, finger_dir, thumb_dir, px_per_m:
   rest = [i for i in order if geometry['capsules'][i][4] != -np.inf]
   for i in first:
     a, b, r0, r1, _, _ = geometry['capsules'][i]
-    canvas.capsule(joints[a], joints[b], r0 * px_per_m, r1 * px_per_m, skin * 0.97,
-                   depth_m, part)
+    canvas.capsule(joints[a], joints[b], r0 * px_per_m, r1 * px_per_m, skin * 0.97, depth_m, part)
   palm = image(geometry['palm'])
   canvas.polygon(palm, skin * 1.03, depth_m, part)
   # Palm creases: darker lines, a cue for the palm facing the camera.
   for k in range(2):
-    a = image(np.array([0.45 - 0.9 * rng.random(), 0.15 + 0.15 * k]) *
-              geometry['joints'][9, 1])
-    b = image(np.array([-0.45 + 0.3 * rng.random(), 0.2 + 0.12 * k]) *
-              geometry['joints'][9, 1])
-    cv2.line(canvas.rgb, canvas_lib.fix(a), canvas_lib.fix(b),
-             tuple(float(v) for v in skin * 0.8), 1, cv2.LINE_AA, canvas_lib.SHIFT)
+    a = image(np.array([0.45 - 0.9 * rng.random(), 0.15 + 0.15 * k]) * geometry['joints'][9, 1])
+    b = image(np.array([-0.45 + 0.3 * rng.random(), 0.2 + 0.12 * k]) * geometry['joints'][9, 1])
+    cv2.line(canvas.rgb, canvas_lib.fix(a), canvas_lib.fix(b), tuple(float(v) for v in skin * 0.8),
+             1, cv2.LINE_AA, canvas_lib.SHIFT)
   for i in rest:
     a, b, r0, r1, z, facing = geometry['capsules'][i]
     r0, r1 = r0 * px_per_m, r1 * px_per_m

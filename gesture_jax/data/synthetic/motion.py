@@ -40,17 +40,18 @@ from gesture_jax.kinematics import body
 from gesture_jax.kinematics import camera as camera_lib
 from gesture_jax.kinematics import fk
 
-FPS = 10.0                       # IsoGD-like frame rate (SPEC 2.1 brief)
-WIDTH, HEIGHT = 320, 240         # IsoGD resolution (ch. 4.2.1)
+FPS = 10.0  # IsoGD-like frame rate (SPEC 2.1 brief)
+WIDTH, HEIGHT = 320, 240  # IsoGD resolution (ch. 4.2.1)
 # Kinect V1 depth/colour camera: ~57 deg horizontal field of view over 320
 # px gives f = 160 / tan(28.5 deg) ~ 295 px; a round value close to it.
 FOCAL_PX = 290.0
-FRAMES = (40, 80)                # frames per video
-DISTANCE_M = (1.5, 5.0)          # camera distance (SPEC 2.1)
+FRAMES = (40, 80)  # frames per video
+DISTANCE_M = (1.5, 5.0)  # camera distance (SPEC 2.1)
 
 _TWO_PI = 2.0 * np.pi
 
 # ------------------------------------------------------------------ classes --
+
 
 class GestureClass(NamedTuple):
   """One parametric gesture.
@@ -205,8 +206,8 @@ CLASS_NAMES = tuple(c.name for c in GESTURES)
 _REST_WRIST = np.array([0.12, 0.1, -0.95])
 _REST_POLE = np.array([-1.0, 0.3, 0.0])
 
-
 # -------------------------------------------------------------------- motion --
+
 
 def class_index(name: str) -> int:
   """The 0-based index of a gesture class in `GESTURES` (ValueError naming the classes)."""
@@ -233,11 +234,12 @@ def _timeline(rng, t, duration, speed):
   stroke = duration - (before + raise_s + return_s + after)
   start = before + raise_s
   end = start + stroke
-  env = np.where(t < start, smoothstep((t - before) / raise_s),
-                 1.0 - smoothstep((t - end) / return_s))
+  env = np.where(t < start, smoothstep((t - before) / raise_s), 1.0 - smoothstep(
+      (t - end) / return_s))
   tau = np.clip(t - start, 0.0, stroke)
-  return env, tau, {'before_s': before, 'raise_s': raise_s, 'stroke_s': stroke,
-                    'return_s': return_s}
+  return env, tau, {
+      'before_s': before, 'raise_s': raise_s, 'stroke_s': stroke, 'return_s': return_s
+  }
 
 
 def _arm_track(gesture: GestureClass, tau, env, p, bones: body.Bones, side: float, active: bool,
@@ -253,8 +255,8 @@ def _arm_track(gesture: GestureClass, tau, env, p, bones: body.Bones, side: floa
     target, pole = np.broadcast_to(rest, (len(tau), 3)), _REST_POLE
   # (forward, outward, up) -> chest frame (x forward, y left, z up).
   to_chest = np.array([1.0, side, 1.0])
-  upper, fore = body_pose.two_bone_ik(target * arm * to_chest, np.asarray(pole) * to_chest,
-                                      bones.upper_arm, bones.forearm)
+  upper, fore = body_pose.two_bone_ik(target * arm * to_chest,
+                                      np.asarray(pole) * to_chest, bones.upper_arm, bones.forearm)
   return body_pose.arm_angles(upper, fore, side)
 
 
@@ -262,7 +264,7 @@ def _arm_track(gesture: GestureClass, tau, env, p, bones: body.Bones, side: floa
 def _geometry(angles, bones_vec, height_m, K, R, t):
   """Body joints, head points and their camera-frame positions and pixels."""
   bones = body.Bones(*bones_vec)
-  joints = fk.forward_kinematics(angles, bones)                       # [T, 14, 3]
+  joints = fk.forward_kinematics(angles, bones)  # [T, 14, 3]
   neck = joints[..., body.Keypoint.NECK, :]
   up = fk.forward_kinematics(angles, bones._replace(head_depth=0.0, head_height=1.0))
   fwd = fk.forward_kinematics(angles, bones._replace(head_depth=1.0, head_height=0.0))
@@ -272,14 +274,16 @@ def _geometry(angles, bones_vec, height_m, K, R, t):
   h = height_m
   # Head landmarks above the OpenPose neck (shoulder level, 0.818 H): eyes at
   # 0.936 H (Winter), head centre a bit lower and behind them.
-  head = jnp.stack([
-      neck + 0.11 * h * up - 0.005 * h * fwd,                            # head centre
-      neck + 0.118 * h * up + 0.045 * h * fwd - 0.018 * h * left,         # REye
-      neck + 0.118 * h * up + 0.045 * h * fwd + 0.018 * h * left,         # LEye
-      neck + 0.108 * h * up - 0.005 * h * fwd - 0.043 * h * left,         # REar
-      neck + 0.108 * h * up - 0.005 * h * fwd + 0.043 * h * left,         # LEar
-  ], axis=-2)
-  points = jnp.concatenate([joints, head], axis=-2)                   # [T, 19, 3]
+  head = jnp.stack(
+      [
+          neck + 0.11 * h * up - 0.005 * h * fwd,  # head centre
+          neck + 0.118 * h * up + 0.045 * h * fwd - 0.018 * h * left,  # REye
+          neck + 0.118 * h * up + 0.045 * h * fwd + 0.018 * h * left,  # LEye
+          neck + 0.108 * h * up - 0.005 * h * fwd - 0.043 * h * left,  # REar
+          neck + 0.108 * h * up - 0.005 * h * fwd + 0.043 * h * left,  # LEar
+      ],
+      axis=-2)
+  points = jnp.concatenate([joints, head], axis=-2)  # [T, 19, 3]
   cam = jnp.einsum('ij,tnj->tni', R, points) + t
   uv = camera_lib.project(points, K, R, t)
   return points, cam, uv
@@ -301,9 +305,9 @@ def _fk_project(angles, bones, height_m, cam: camera_lib.Camera):
 
 def sample_motion(seed: int, subject: dict, class_name: str, video_index: int, *,
                   frames: tuple[int, int] = FRAMES, fps: float = FPS,
-                  distance_m: tuple[float, float] = DISTANCE_M, width: int = WIDTH,
-                  height: int = HEIGHT, focal_px: float = FOCAL_PX,
-                  handedness: str | None = None) -> dict:
+                  distance_m: tuple[float,
+                                    float] = DISTANCE_M, width: int = WIDTH, height: int = HEIGHT,
+                  focal_px: float = FOCAL_PX, handedness: str | None = None) -> dict:
   """The clean motion of one video (no rendering, no keypoint noise).
 
   A pure function of (seed, subject, class, video_index): cheap enough to
@@ -353,10 +357,12 @@ def sample_motion(seed: int, subject: dict, class_name: str, video_index: int, *
   # A left-handed video is the mirror of a right-handed one; a directional
   # gesture then mirrors its canonical direction so it keeps its meaning.
   toward = gesture.toward * (-1 if handedness == 'left' else 1)
-  p = {'freq': gesture.freq_hz * speed, 'phase': float(rng.uniform(0, _TWO_PI)), 'amp': amp,
-       'df': offset[0], 'do': offset[1], 'du': offset[2], 'toward': toward,
-       'shoulder_ratio': bones.shoulder_half_width / arm, 'arm_m': arm,
-       'aim': (float(rng.uniform(0.3, 1.0)), float(rng.uniform(-0.05, 0.4)))}
+  p = {
+      'freq': gesture.freq_hz * speed, 'phase': float(rng.uniform(0, _TWO_PI)), 'amp': amp,
+      'df': offset[0], 'do': offset[1], 'du': offset[2], 'toward': toward,
+      'shoulder_ratio': bones.shoulder_half_width / arm, 'arm_m': arm, 'aim':
+          (float(rng.uniform(0.3, 1.0)), float(rng.uniform(-0.05, 0.4)))
+  }
   env, tau, timing = _timeline(rng, t, duration, speed)
 
   # Body sway: slow sinusoids on the trunk and neck, a fixed stance.
@@ -365,6 +371,7 @@ def sample_motion(seed: int, subject: dict, class_name: str, video_index: int, *
   def sway(amplitude):
     f = rng.uniform(0.15, 0.5)
     return amplitude * np.sin(_TWO_PI * f * t + rng.uniform(0, _TWO_PI))
+
   angles[:, body.TRUNK_Z] = np.clip(rng.normal(0.0, 0.12), -0.3, 0.3) + sway(0.03)
   angles[:, body.TRUNK_X] = rng.normal(0.0, 0.03) + sway(0.015)
   angles[:, body.TRUNK_Y] = rng.uniform(0.0, 0.1) + sway(0.015)
@@ -375,7 +382,7 @@ def sample_motion(seed: int, subject: dict, class_name: str, video_index: int, *
   angles[:, body.RHIP_X] = stance
   angles[:, body.LKNEE_Y] = angles[:, body.RKNEE_Y] = rng.uniform(0.0, 0.06)
   for side in (-1.0, 1.0):
-    active = side < 0 or gesture.two_handed     # canonical: the right arm gestures
+    active = side < 0 or gesture.two_handed  # canonical: the right arm gestures
     arm_sway = np.stack([np.zeros(n), 0.02 * np.sin(_TWO_PI * 0.3 * t + side), np.zeros(n)], 1)
     track = _arm_track(gesture, tau, env, p, bones, side, active,
                        arm_sway + rng.uniform(-0.03, 0.03, 3))
@@ -393,18 +400,19 @@ def sample_motion(seed: int, subject: dict, class_name: str, video_index: int, *
   cam = camera_lib.Camera(jnp.asarray(K), jnp.asarray(R), jnp.asarray(tr))
   points, cam_pts, uv = _fk_project(angles, bones, subject['height_m'], cam)
   mix = 0.5 * (1.0 - np.cos(_theta(tau, p))) * env if class_name == 'come_here' else np.zeros(n)
-  params = {'class': class_name, 'frames': n, 'handedness': handedness, 'speed': float(speed),
-            'amplitude': float(amp), 'phase': p['phase'], 'freq_hz': float(p['freq']),
-            'offset': [float(v) for v in offset], 'distance_m': distance,
-            'camera_height_m': cam_height, 'camera_lateral_m': lateral,
-            **{k: float(v) for k, v in timing.items()}}
-  return {'angles': angles, 'joints_body': points[:, :body.NUM_KEYPOINTS].astype(np.float32),
-          'joints3d': cam_pts[:, :body.NUM_KEYPOINTS].astype(np.float32),
-          'joints2d': uv[:, :body.NUM_KEYPOINTS].astype(np.float32),
-          'head3d': cam_pts[:, body.NUM_KEYPOINTS:].astype(np.float32),
-          'head2d': uv[:, body.NUM_KEYPOINTS:].astype(np.float32),
-          'envelope': env.astype(np.float32), 'hand_mix': mix.astype(np.float32),
-          'handedness': handedness, 'camera': cam, 'focal_px': float(focal_px),
-          'fps': float(fps), 'width': int(width), 'height': int(height), 'params': params}
-
-
+  params = {
+      'class': class_name, 'frames': n, 'handedness': handedness, 'speed': float(speed),
+      'amplitude': float(amp), 'phase': p['phase'], 'freq_hz': float(p['freq']),
+      'offset': [float(v) for v in offset], 'distance_m': distance, 'camera_height_m': cam_height,
+      'camera_lateral_m': lateral, **{k: float(v) for k, v in timing.items()}
+  }
+  return {
+      'angles': angles, 'joints_body': points[:, :body.NUM_KEYPOINTS].astype(np.float32),
+      'joints3d': cam_pts[:, :body.NUM_KEYPOINTS].astype(np.float32),
+      'joints2d': uv[:, :body.NUM_KEYPOINTS].astype(np.float32),
+      'head3d': cam_pts[:, body.NUM_KEYPOINTS:].astype(np.float32),
+      'head2d': uv[:, body.NUM_KEYPOINTS:].astype(np.float32), 'envelope': env.astype(np.float32),
+      'hand_mix': mix.astype(np.float32
+                            ), 'handedness': handedness, 'camera': cam, 'focal_px': float(focal_px),
+      'fps': float(fps), 'width': int(width), 'height': int(height), 'params': params
+  }

@@ -42,34 +42,42 @@ _K = body.Keypoint
 
 # Part labels of the render (occlusion tests for the keypoints); 0 is the
 # background (`canvas.IndexCanvas`).
-(P_BACKGROUND, P_TORSO, P_LEGS, P_HEAD, P_NECK, P_R_UPPER, P_R_FORE, P_R_HAND,
- P_L_UPPER, P_L_FORE, P_L_HAND) = range(11)
+(P_BACKGROUND, P_TORSO, P_LEGS, P_HEAD, P_NECK, P_R_UPPER, P_R_FORE, P_R_HAND, P_L_UPPER, P_L_FORE,
+ P_L_HAND) = range(11)
 # Model keypoints, then the head points (head centre, REye, LEye, REar, LEar).
 NUM_POINTS = body.NUM_KEYPOINTS + isogd.HEAD_POINTS
 
 # Keypoints owned by each part (a keypoint covered by another part is occluded).
 _OWN_PARTS = {
-    _K.NOSE: (P_HEAD,), _K.NECK: (P_TORSO, P_NECK, P_HEAD),
-    _K.RSHOULDER: (P_TORSO, P_R_UPPER), _K.RELBOW: (P_R_UPPER, P_R_FORE),
+    _K.NOSE: (P_HEAD,),
+    _K.NECK: (P_TORSO, P_NECK, P_HEAD),
+    _K.RSHOULDER: (P_TORSO, P_R_UPPER),
+    _K.RELBOW: (P_R_UPPER, P_R_FORE),
     _K.RWRIST: (P_R_FORE, P_R_HAND),
-    _K.LSHOULDER: (P_TORSO, P_L_UPPER), _K.LELBOW: (P_L_UPPER, P_L_FORE),
+    _K.LSHOULDER: (P_TORSO, P_L_UPPER),
+    _K.LELBOW: (P_L_UPPER, P_L_FORE),
     _K.LWRIST: (P_L_FORE, P_L_HAND),
-    _K.RHIP: (P_TORSO, P_LEGS), _K.RKNEE: (P_LEGS,), _K.RANKLE: (P_LEGS,),
-    _K.LHIP: (P_TORSO, P_LEGS), _K.LKNEE: (P_LEGS,), _K.LANKLE: (P_LEGS,),
+    _K.RHIP: (P_TORSO, P_LEGS),
+    _K.RKNEE: (P_LEGS,),
+    _K.RANKLE: (P_LEGS,),
+    _K.LHIP: (P_TORSO, P_LEGS),
+    _K.LKNEE: (P_LEGS,),
+    _K.LANKLE: (P_LEGS,),
 }
 _OWN_MASK = np.zeros((NUM_POINTS, 256), bool)
 for _k, _parts in _OWN_PARTS.items():
   _OWN_MASK[_k, list(_parts)] = True
-_OWN_MASK[body.NUM_KEYPOINTS:, P_HEAD] = True      # head centre, eyes, ears
+_OWN_MASK[body.NUM_KEYPOINTS:, P_HEAD] = True  # head centre, eyes, ears
 _OWN_MASK[:, P_BACKGROUND] = True
 _HAND_OWN = {'left': np.zeros(256, bool), 'right': np.zeros(256, bool)}
 _HAND_OWN['left'][[P_BACKGROUND, P_L_HAND, P_L_FORE]] = True
 _HAND_OWN['right'][[P_BACKGROUND, P_R_HAND, P_R_FORE]] = True
 
 # Per side: shoulder, elbow, wrist keypoints and the upper-arm, forearm, hand parts.
-_ARMS = {'left': (_K.LSHOULDER, _K.LELBOW, _K.LWRIST, P_L_UPPER, P_L_FORE, P_L_HAND),
-         'right': (_K.RSHOULDER, _K.RELBOW, _K.RWRIST, P_R_UPPER, P_R_FORE, P_R_HAND)}
-
+_ARMS = {
+    'left': (_K.LSHOULDER, _K.LELBOW, _K.LWRIST, P_L_UPPER, P_L_FORE, P_L_HAND),
+    'right': (_K.RSHOULDER, _K.RELBOW, _K.RWRIST, P_R_UPPER, P_R_FORE, P_R_HAND)
+}
 
 # ------------------------------------------------------------ the video look --
 
@@ -87,15 +95,15 @@ def subject_room(subject: dict, width: int, height: int) -> np.ndarray:
 
 
 class _VideoLook(NamedTuple):
-  background: np.ndarray     # uint8 [H, W, 3] RGB, lit
-  wall_grey: np.ndarray      # uint8 [H, W] encoded wall depth
-  gain: np.ndarray           # float [3] light on the person
-  lut: np.ndarray            # uint8 [256] gamma
+  background: np.ndarray  # uint8 [H, W, 3] RGB, lit
+  wall_grey: np.ndarray  # uint8 [H, W] encoded wall depth
+  gain: np.ndarray  # float [3] light on the person
+  lut: np.ndarray  # uint8 [256] gamma
   blur: float
-  noise_add: np.ndarray      # uint8 [K, H, W, 3] sensor noise pool (positive part)
-  noise_sub: np.ndarray      # uint8 [K, H, W, 3] (negative part)
-  holes_edge: np.ndarray     # bool [K, H, W]: depth-edge pixels that lose their depth
-  holes_any: np.ndarray      # bool [K, H, W]: scattered pixels without depth
+  noise_add: np.ndarray  # uint8 [K, H, W, 3] sensor noise pool (positive part)
+  noise_sub: np.ndarray  # uint8 [K, H, W, 3] (negative part)
+  holes_edge: np.ndarray  # bool [K, H, W]: depth-edge pixels that lose their depth
+  holes_any: np.ndarray  # bool [K, H, W]: scattered pixels without depth
 
 
 def _video_look(rng, subject, motion, room) -> _VideoLook:
@@ -119,8 +127,8 @@ def _video_look(rng, subject, motion, room) -> _VideoLook:
   holes = rng.random((pool, height, width), dtype=np.float32)
   noise = canvas_lib.sensor_noise(rng, k, (pool, height, width, 3))
   return _VideoLook(cv2.LUT(lit, lut), isogd.encode_depth(wall), gain, lut, blur,
-                    np.maximum(noise, 0).astype(np.uint8), np.maximum(-noise, 0).astype(np.uint8),
-                    holes < 0.3, holes < 0.003)
+                    np.maximum(noise, 0).astype(np.uint8),
+                    np.maximum(-noise, 0).astype(np.uint8), holes < 0.3, holes < 0.003)
 
 
 def _colour_mapper(look: _VideoLook):
@@ -134,10 +142,11 @@ def _colour_mapper(look: _VideoLook):
     key = (float(colour[0]), float(colour[1]), float(colour[2]))
     mapped = cache.get(key)
     if mapped is None:
-      mapped = tuple(float(look.lut[int(min(max(v * g, 0.0), 255.0))])
-                     for v, g in zip(key, look.gain))
+      mapped = tuple(
+          float(look.lut[int(min(max(v * g, 0.0), 255.0))]) for v, g in zip(key, look.gain))
       cache[key] = mapped
     return mapped
+
   return colour_map
 
 
@@ -173,9 +182,10 @@ def _leg_primitives(j2, z, focal, trousers) -> list:
       prims.append((sort, 'capsule', (j2[:, a], j2[:, b], r0 * focal / zz, r1 * focal / zz),
                     trousers * shade, zz - r0, P_LEGS))
     shoe = j2[:, ankle] + np.stack([np.zeros(n), 0.03 * focal / z[:, ankle]], 1)
-    prims.append((sort, 'ellipse', (shoe, np.stack([0.055 * focal / z[:, ankle],
-                                                    0.035 * focal / z[:, ankle]], 1)),
-                  (40.0, 35.0, 35.0), z[:, ankle] - 0.05, P_LEGS))
+    prims.append(
+        (sort, 'ellipse', (shoe,
+                           np.stack([0.055 * focal / z[:, ankle], 0.035 * focal / z[:, ankle]],
+                                    1)), (40.0, 35.0, 35.0), z[:, ankle] - 0.05, P_LEGS))
   return prims
 
 
@@ -200,13 +210,16 @@ def _torso_primitives(j2, z, focal, shirt, belt_colour) -> list:
   prims = []
   for k in range(3):
     a, b = k / 3.0, (k + 1) / 3.0
-    quad = np.stack([top[0] + a * (bottom[0] - top[0]), top[1] + a * (bottom[1] - top[1]),
-                     top[1] + b * (bottom[1] - top[1]), top[0] + b * (bottom[0] - top[0])], 1)
-    zz = z_top + 0.5 * (a + b) * (z_bottom - z_top) - 0.1      # chest surface
+    quad = np.stack([
+        top[0] + a * (bottom[0] - top[0]), top[1] + a * (bottom[1] - top[1]), top[1] + b *
+        (bottom[1] - top[1]), top[0] + b * (bottom[0] - top[0])
+    ], 1)
+    zz = z_top + 0.5 * (a + b) * (z_bottom - z_top) - 0.1  # chest surface
     prims.append((torso_sort, 'polygon', (quad,), shirt * (1.0 - 0.04 * k), zz, P_TORSO))
   belt = np.stack([bottom[0], bottom[1]], 1) + (up_img * 0.07 * focal / z_bottom[:, None])[:, None]
-  prims.append((torso_sort, 'line', (belt[:, 0], belt[:, 1], np.maximum(
-      1, (0.02 * focal / z_bottom).astype(np.int64))), belt_colour, None, None))
+  prims.append((torso_sort, 'line', (belt[:, 0], belt[:, 1],
+                                     np.maximum(1, (0.02 * focal / z_bottom).astype(np.int64))),
+                belt_colour, None, None))
   return prims
 
 
@@ -218,19 +231,20 @@ def _head_primitives(j2, z, h2, hz, focal, skin, hair, eye_colour, mouth_colour)
   prims = [(head_sort, 'capsule', (j2[:, _K.NECK], h2[:, 0], 0.045 * focal / z[:, _K.NECK],
                                    0.04 * hpx), skin * 0.9, z[:, _K.NECK] - 0.04, P_NECK)]
   prims.append((head_sort, 'ellipse', (h2[:, 0] - np.stack([np.zeros(n), 0.012 * hpx], 1),
-                                       np.stack([0.085 * hpx, 0.115 * hpx], 1)),
-                hair, hz[:, 0] - 0.02, P_HEAD))
-  face = (0.15 * (h2[:, 1] + h2[:, 2]) + 0.3 * j2[:, _K.NOSE] + 0.4 * h2[:, 0]
-          - np.stack([np.zeros(n), 0.01 * hpx], 1))
-  prims.append((head_sort, 'ellipse', (face, np.stack([0.075 * hpx, 0.102 * hpx], 1)), skin,
-                hz[:, 0] - 0.08, P_HEAD))
+                                       np.stack([0.085 * hpx, 0.115 * hpx],
+                                                1)), hair, hz[:, 0] - 0.02, P_HEAD))
+  face = (0.15 * (h2[:, 1] + h2[:, 2]) + 0.3 * j2[:, _K.NOSE] + 0.4 * h2[:, 0] -
+          np.stack([np.zeros(n), 0.01 * hpx], 1))
+  prims.append((head_sort, 'ellipse', (face, np.stack([0.075 * hpx, 0.102 * hpx],
+                                                      1)), skin, hz[:, 0] - 0.08, P_HEAD))
   for e in (1, 2):
-    prims.append((head_sort, 'dot', (h2[:, e], np.maximum(0.009 * hpx, 1.0 / canvas_lib.ONE)),
-                  eye_colour, None, None))
+    prims.append(
+        (head_sort, 'dot', (h2[:, e], np.maximum(0.009 * hpx,
+                                                 1.0 / canvas_lib.ONE)), eye_colour, None, None))
   mouth = j2[:, _K.NOSE] + np.stack([np.zeros(n), 0.035 * hpx], 1)
   half = np.stack([0.02 * hpx, np.zeros(n)], 1)
-  prims.append((head_sort, 'line', (mouth - half, mouth + half, np.ones(n, np.int64)),
-                mouth_colour, None, None))
+  prims.append((head_sort, 'line', (mouth - half, mouth + half, np.ones(n, np.int64)), mouth_colour,
+                None, None))
   return prims
 
 
@@ -249,8 +263,8 @@ def _arm_primitives(j2, z, focal, subject, skin, sleeve_colour) -> list:
         ra, rb = r0 + t0 * (r1 - r0), r0 + t1 * (r1 - r0)
         covered = _sleeve(subject, segment, 0.5 * (t0 + t1))
         extra = 0.005 if covered else 0.0
-        prims.append((0.5 * (za + zb), 'capsule',
-                      (a2, b2, (ra + extra) * focal / za, (rb + extra) * focal / zb),
+        prims.append((0.5 * (za + zb), 'capsule', (a2, b2, (ra + extra) * focal / za,
+                                                   (rb + extra) * focal / zb),
                       sleeve_colour if covered else skin * 0.97, 0.5 * (za + zb) - ra, part))
   return prims
 
@@ -260,12 +274,12 @@ def _arm_primitives(j2, z, focal, subject, skin, sleeve_colour) -> list:
 
 class _HandPlan(NamedTuple):
   """How one hand is drawn in every frame."""
-  index: int                 # 0 left, 1 right
-  wrist: int                 # model keypoint of the wrist
+  index: int  # 0 left, 1 right
+  wrist: int  # model keypoint of the wrist
   part: int
-  finger: np.ndarray         # [T, 2] image direction of the fingers
-  thumb: np.ndarray          # [T, 2] image direction of the thumb
-  keys: list                 # per frame: the `_HandShapes` key of its geometry
+  finger: np.ndarray  # [T, 2] image direction of the fingers
+  thumb: np.ndarray  # [T, 2] image direction of the thumb
+  keys: list  # per frame: the `_HandShapes` key of its geometry
 
 
 def _plan_hands(motion, subject, gesture, class_name, wrist_roll, palm_scale,
@@ -300,8 +314,8 @@ def _plan_hands(motion, subject, gesture, class_name, wrist_roll, palm_scale,
     finger = w_f * direction + (1.0 - w_f) * up
     finger = finger / np.maximum(np.linalg.norm(finger, axis=-1, keepdims=True), 1e-6)
     c, s_ = math.cos(wrist_roll[side]), math.sin(wrist_roll[side])
-    finger = np.stack([c * finger[:, 0] - s_ * finger[:, 1],
-                       s_ * finger[:, 0] + c * finger[:, 1]], 1)
+    finger = np.stack([c * finger[:, 0] - s_ * finger[:, 1], s_ * finger[:, 0] + c * finger[:, 1]],
+                      1)
     # Palm to the camera: a right hand's thumb points to the body midline.
     outward = -1.0 if side == 'right' else 1.0
     thumb = np.stack([-finger[:, 1], finger[:, 0]], 1) * (-outward)
@@ -329,8 +343,9 @@ class _HandShapes:
   def __init__(self, rng, gesture, class_name, subject):
     # Drawn in this order from the render stream: both gesture hands, then
     # the open and the closed hand of come_here.
-    self.gesture_pose = {s: hand_model.sample_hand_pose(rng, gesture.hand_shape, subject)
-                         for s in SIDES}
+    self.gesture_pose = {
+        s: hand_model.sample_hand_pose(rng, gesture.hand_shape, subject) for s in SIDES
+    }
     self.open_pose = hand_model.sample_hand_pose(rng, '5', subject)
     self.fist_pose = hand_model.sample_hand_pose(rng, 'A', subject)
     self.relaxed = hand_model.relaxed_pose()
@@ -345,8 +360,8 @@ class _HandShapes:
         pose, scale = self.relaxed, 0.6
       else:
         side, mix, form, scale = key
-        shape = (hand_model.blend_poses(self.open_pose, self.fist_pose, mix) if self.come_here
-                 else self.gesture_pose[side])
+        shape = (hand_model.blend_poses(self.open_pose, self.fist_pose, mix)
+                 if self.come_here else self.gesture_pose[side])
         pose = hand_model.blend_poses(self.relaxed, shape, form)
       geometry = hand_model.hand_geometry(pose, self.subject, palm_scale=scale)
       self._cache[key] = geometry
@@ -366,10 +381,10 @@ def _draw_frame(canvas, i, prims, plans, shapes, j2, z, focal, skin, crease_seed
   for _, p in items:
     if isinstance(p, _HandPlan):
       wr = p.wrist
-      hand_joints[i, p.index] = hand_model.draw_hand(
-          canvas, shapes.geometry(p.keys[i]), j2[i, wr], p.finger[i], p.thumb[i],
-          focal / z[i, wr], z[i, wr], skin, p.part,
-          np.random.default_rng([crease_seed, p.index]))
+      hand_joints[i, p.index] = hand_model.draw_hand(canvas, shapes.geometry(p.keys[i]), j2[i, wr],
+                                                     p.finger[i], p.thumb[i], focal / z[i, wr],
+                                                     z[i, wr], skin, p.part,
+                                                     np.random.default_rng([crease_seed, p.index]))
       continue
     _, kind, args, colour, depth_m, part = p
     args = [arg[i] for arg in args]
@@ -380,11 +395,11 @@ def _draw_frame(canvas, i, prims, plans, shapes, j2, z, focal, skin, crease_seed
     elif kind == 'ellipse':
       canvas.ellipse(args[0], args[1], 0.0, colour, depth_m[i], part)
     elif kind == 'line':
-      cv2.line(canvas.rgb, canvas_lib.fix(args[0]), canvas_lib.fix(args[1]), colour,
-               int(args[2]), lineType=cv2.LINE_AA, shift=canvas_lib.SHIFT)
-    else:   # 'dot': colour only (eyes)
-      cv2.circle(canvas.rgb, canvas_lib.fix(args[0]), max(int(args[1] * canvas_lib.ONE), 1),
-                 colour, -1, cv2.LINE_AA, canvas_lib.SHIFT)
+      cv2.line(canvas.rgb, canvas_lib.fix(args[0]), canvas_lib.fix(args[1]), colour, int(args[2]),
+               lineType=cv2.LINE_AA, shift=canvas_lib.SHIFT)
+    else:  # 'dot': colour only (eyes)
+      cv2.circle(canvas.rgb, canvas_lib.fix(args[0]), max(int(args[1] * canvas_lib.ONE), 1), colour,
+                 -1, cv2.LINE_AA, canvas_lib.SHIFT)
 
 
 def _visibility(parts, points, hand_joints, width, height):
@@ -449,7 +464,7 @@ def render_video(seed: int, subject: dict, class_name: str, video_index: int,
   n = len(motion['angles'])
   j2, j3 = motion['joints2d'].astype(np.float64), motion['joints3d'].astype(np.float64)
   h2, h3 = motion['head2d'].astype(np.float64), motion['head3d'].astype(np.float64)
-  z, hz = j3[..., 2], h3[..., 2]                         # [T, 14], [T, 5]
+  z, hz = j3[..., 2], h3[..., 2]  # [T, 14], [T, 5]
   skin = np.asarray(subject['skin_rgb']) * rng.uniform(0.95, 1.05)
   shirt = np.asarray(subject['shirt_rgb'])
   trousers = np.asarray(subject['trousers_rgb'])
@@ -458,11 +473,11 @@ def render_video(seed: int, subject: dict, class_name: str, video_index: int,
   crease_seed = int(rng.integers(0, 2**31))
   palm_scale = 0.55 if class_name == 'clap' else 1.0
 
-  prims = (_leg_primitives(j2, z, focal, trousers)
-           + _torso_primitives(j2, z, focal, shirt, colour_map(trousers * 0.6))
-           + _head_primitives(j2, z, h2, hz, focal, skin, np.asarray(subject['hair_rgb']),
-                              colour_map((30.0, 25.0, 25.0)), colour_map(skin * 0.6))
-           + _arm_primitives(j2, z, focal, subject, skin, shirt * 0.92))
+  prims = (_leg_primitives(j2, z, focal, trousers) +
+           _torso_primitives(j2, z, focal, shirt, colour_map(trousers * 0.6)) +
+           _head_primitives(j2, z, h2, hz, focal, skin, np.asarray(subject['hair_rgb']),
+                            colour_map((30.0, 25.0, 25.0)), colour_map(skin * 0.6)) +
+           _arm_primitives(j2, z, focal, subject, skin, shirt * 0.92))
   hand_shape = np.full((n, 2), 'None', dtype='<U4')
   plans = _plan_hands(motion, subject, gesture, class_name, wrist_roll, palm_scale, hand_shape)
 
@@ -476,8 +491,8 @@ def render_video(seed: int, subject: dict, class_name: str, video_index: int,
     canvas.reset(look.background)
     _draw_frame(canvas, i, prims, plans, shapes, j2, z, focal, skin, crease_seed, hand_joints)
     parts = cv2.LUT(canvas.index, _lut(canvas.parts, np.uint8))
-    occluded[i], hand_occluded[i] = _visibility(
-        parts, np.concatenate([j2[i], h2[i]], axis=0), hand_joints[i], width, height)
+    occluded[i], hand_occluded[i] = _visibility(parts, np.concatenate([j2[i], h2[i]], axis=0),
+                                                hand_joints[i], width, height)
     depth_frames[i] = _depth_frame(canvas, parts, look, i)
     image = canvas.rgb
     if look.blur > 0:
@@ -485,6 +500,7 @@ def render_video(seed: int, subject: dict, class_name: str, video_index: int,
     k = int(rng.integers(0, len(look.noise_add)))
     rgb_frames[i] = cv2.subtract(cv2.add(image, look.noise_add[k]), look.noise_sub[k])
 
-  return {'motion': motion, 'rgb': rgb_frames, 'depth_grey': depth_frames,
-          'hand_joints2d': hand_joints, 'hand_shape': hand_shape, 'occluded': occluded,
-          'hand_occluded': hand_occluded}
+  return {
+      'motion': motion, 'rgb': rgb_frames, 'depth_grey': depth_frames, 'hand_joints2d': hand_joints,
+      'hand_shape': hand_shape, 'occluded': occluded, 'hand_occluded': hand_occluded
+  }

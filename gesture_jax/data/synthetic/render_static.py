@@ -44,9 +44,9 @@ from gesture_jax.pose import skeleton
 SIDES = ('left', 'right')
 # The default camera: 320 x 240, focal length 336 px (about 51 deg across).
 WIDTH, HEIGHT, FOCAL_PX = 320, 240, 336.0
-HAND_DEPTH_M = (1.0, 2.0)         # SPEC 2.1: the hand 1.0-2.0 m from the camera
-WALL_DEPTH_M = (2.5, 4.0)         # SPEC 2.1: the textured background farther away
-MAX_FOREARM_ANGLE_DEG = 40.0      # the raised forearm within +-40 deg of vertical
+HAND_DEPTH_M = (1.0, 2.0)  # SPEC 2.1: the hand 1.0-2.0 m from the camera
+WALL_DEPTH_M = (2.5, 4.0)  # SPEC 2.1: the textured background farther away
+MAX_FOREARM_ANGLE_DEG = 40.0  # the raised forearm within +-40 deg of vertical
 # Where the hand centre may go: its box inside the image by this share of
 # its side, and the elbow inside by enough that the keypoint jitter keeps
 # it there.
@@ -56,7 +56,6 @@ _MM = canvas_lib.MM_PER_M
 
 # Part labels (render_frame's 'labels').
 PART_BACKGROUND, PART_BODY, PART_OTHER_ARM, PART_FOREARM, PART_HAND, PART_OTHER_HAND = range(6)
-
 
 # ----------------------------------------------------------- the camera --
 
@@ -95,10 +94,12 @@ def check_camera(width: int, height: int, focal_px: float) -> None:
   depth = HAND_DEPTH_M[0]
   forearm_m = subjects_lib.HAND_LENGTH_M[1] * subjects_lib.FOREARM_PER_HAND[1]
   margin = _BOX_MARGIN * focal_px * hands_lib.HAND_EXTENT_M / depth
-  reach = 4.0 / 3.0 * forearm_m * focal_px / depth     # centre -> elbow, upright
+  reach = 4.0 / 3.0 * forearm_m * focal_px / depth  # centre -> elbow, upright
   slant = math.sin(math.radians(MAX_FOREARM_ANGLE_DEG))
-  need = {'width': math.ceil(max(2 * margin, margin + _ELBOW_MARGIN_PX + slant * reach)),
-          'height': math.ceil(max(2 * margin, margin + _ELBOW_MARGIN_PX + reach))}
+  need = {
+      'width': math.ceil(max(2 * margin, margin + _ELBOW_MARGIN_PX + slant * reach)),
+      'height': math.ceil(max(2 * margin, margin + _ELBOW_MARGIN_PX + reach))
+  }
   for name, value in (('width', width), ('height', height)):
     if value < need[name]:
       raise ValueError(
@@ -114,14 +115,14 @@ class _Arm(NamedTuple):
   """The gesturing forearm and hand: camera-frame points (m) and pixels."""
   hand_depth: float
   body_depth: float
-  px_per_m: float            # image scale at the hand
-  side_px: float             # SPEC 3 hand box side
-  wrist: np.ndarray          # [3]
-  elbow: np.ndarray          # [3]
-  wrist_xy: np.ndarray       # [2]
-  elbow_xy: np.ndarray       # [2]
-  true_up: np.ndarray        # [2] unit, elbow -> wrist in the image
-  hand_centre: np.ndarray    # [2] wrist + (wrist - elbow) / 3
+  px_per_m: float  # image scale at the hand
+  side_px: float  # SPEC 3 hand box side
+  wrist: np.ndarray  # [3]
+  elbow: np.ndarray  # [3]
+  wrist_xy: np.ndarray  # [2]
+  elbow_xy: np.ndarray  # [2]
+  true_up: np.ndarray  # [2] unit, elbow -> wrist in the image
+  hand_centre: np.ndarray  # [2] wrist + (wrist - elbow) / 3
 
 
 def _place_forearm(rng, subject, width, height, focal_px) -> _Arm:
@@ -132,7 +133,7 @@ def _place_forearm(rng, subject, width, height, focal_px) -> _Arm:
   body_depth = hand_depth + rng.uniform(0.05, 0.35)
   px_per_m = focal_px / hand_depth
   side_px = focal_px * hands_lib.HAND_EXTENT_M / hand_depth
-  tilt = np.radians(rng.uniform(0.0, 20.0))                  # forearm towards camera
+  tilt = np.radians(rng.uniform(0.0, 20.0))  # forearm towards camera
   margin = _BOX_MARGIN * side_px
   forearm_px = length_f * np.cos(tilt) * px_per_m
   for _ in range(100):
@@ -144,19 +145,19 @@ def _place_forearm(rng, subject, width, height, focal_px) -> _Arm:
     wrist_xy = centre - up * forearm_px / 3.0
     wrist = np.array([(wrist_xy[0] - cx) * hand_depth / focal_px,
                       (wrist_xy[1] - cy) * hand_depth / focal_px, hand_depth])
-    elbow = wrist - length_f * np.array([np.sin(angle) * np.cos(tilt),
-                                         -np.cos(angle) * np.cos(tilt), -np.sin(tilt)])
+    elbow = wrist - length_f * np.array(
+        [np.sin(angle) * np.cos(tilt), -np.cos(angle) * np.cos(tilt), -np.sin(tilt)])
     elbow_xy = canvas_lib.project(elbow, focal_px, cx, cy)
-    if (_ELBOW_MARGIN_PX <= elbow_xy[0] <= width - _ELBOW_MARGIN_PX
-        and _ELBOW_MARGIN_PX <= elbow_xy[1] <= height - _ELBOW_MARGIN_PX):
+    if (_ELBOW_MARGIN_PX <= elbow_xy[0] <= width - _ELBOW_MARGIN_PX and
+        _ELBOW_MARGIN_PX <= elbow_xy[1] <= height - _ELBOW_MARGIN_PX):
       break
   else:
     raise ValueError(f'cannot fit a forearm of {length_f:.3f} m at {hand_depth:.2f} m '
                      f'into a {width}x{height} image with focal_px={focal_px}')
   true_up = (wrist_xy - elbow_xy) / np.hypot(*(wrist_xy - elbow_xy))
-  hand_centre = wrist_xy + (wrist_xy - elbow_xy) / 3.0      # ch. 3.2.2
-  return _Arm(hand_depth, body_depth, px_per_m, side_px, wrist, elbow, wrist_xy, elbow_xy,
-              true_up, hand_centre)
+  hand_centre = wrist_xy + (wrist_xy - elbow_xy) / 3.0  # ch. 3.2.2
+  return _Arm(hand_depth, body_depth, px_per_m, side_px, wrist, elbow, wrist_xy, elbow_xy, true_up,
+              hand_centre)
 
 
 def _body_points(rng, arm: _Arm, subject, outward) -> dict:
@@ -166,25 +167,23 @@ def _body_points(rng, arm: _Arm, subject, outward) -> dict:
   elbow = arm.elbow
   # Upper arm from the elbow up (and inwards) to the shoulder at body depth.
   dz = np.clip(arm.body_depth - elbow[2], -0.8 * length_u, 0.8 * length_u)
-  in_plane = np.sqrt(length_u ** 2 - dz ** 2)
+  in_plane = np.sqrt(length_u**2 - dz**2)
   beta = np.radians(rng.uniform(0.0, 75.0))
-  shoulder = elbow + np.array([-outward * np.sin(beta) * in_plane,
-                               -np.cos(beta) * in_plane, dz])
+  shoulder = elbow + np.array([-outward * np.sin(beta) * in_plane, -np.cos(beta) * in_plane, dz])
   shoulder_half = subject['shoulder_half_width_m']
   neck = shoulder + np.array([-outward * shoulder_half, -0.03, 0.0])
   other_shoulder = neck + np.array([-outward * shoulder_half, 0.03, 0.0])
   gamma = np.radians(rng.uniform(0.0, 20.0))
-  other_elbow = other_shoulder + length_u * np.array([-outward * np.sin(gamma),
-                                                      np.cos(gamma), 0.0])
+  other_elbow = other_shoulder + length_u * np.array([-outward * np.sin(gamma), np.cos(gamma), 0.0])
   gamma2 = np.radians(rng.uniform(-5.0, 25.0))
-  other_wrist = other_elbow + length_f * np.array([-outward * np.sin(gamma2),
-                                                   np.cos(gamma2), 0.0])
+  other_wrist = other_elbow + length_f * np.array([-outward * np.sin(gamma2), np.cos(gamma2), 0.0])
   head = neck + np.array([0.0, -0.15, 0.0])
   mid_hip = neck + np.array([0.0, 0.52, 0.0])
-  return {'shoulder': shoulder, 'body_z': shoulder[2], 'neck': neck,
-          'other_shoulder': other_shoulder, 'other_elbow': other_elbow,
-          'other_wrist': other_wrist, 'head': head, 'mid_hip': mid_hip,
-          'hips': [mid_hip + np.array([-0.11, 0.0, 0.0]), mid_hip + np.array([0.11, 0.0, 0.0])]}
+  return {
+      'shoulder': shoulder, 'body_z': shoulder[2], 'neck': neck, 'other_shoulder': other_shoulder,
+      'other_elbow': other_elbow, 'other_wrist': other_wrist, 'head': head, 'mid_hip': mid_hip,
+      'hips': [mid_hip + np.array([-0.11, 0.0, 0.0]), mid_hip + np.array([0.11, 0.0, 0.0])]
+  }
 
 
 def _wall_canvas(rng, subject, room, width, height) -> canvas_lib.Canvas:
@@ -226,10 +225,14 @@ def _draw_body(canvas, rng, cam: _Camera, pts: dict, subject, side, outward, ski
   trousers = np.asarray(subject['trousers_rgb'])
   shoulder, other_shoulder = pts['shoulder'], pts['other_shoulder']
   right_sh, left_sh = (shoulder, other_shoulder) if side == 'right' else (other_shoulder, shoulder)
-  torso = [right_sh + (-0.04, 0.02, 0), left_sh + (0.04, 0.02, 0),
-           hips[1] + (0.04, 0, 0), hips[0] + (-0.04, 0, 0)]
-  legs = [hips[0] + (-0.04, 0, 0), hips[1] + (0.04, 0, 0),
-          hips[1] + (0.06, 0.9, 0), hips[0] + (-0.06, 0.9, 0)]
+  torso = [
+      right_sh + (-0.04, 0.02, 0), left_sh + (0.04, 0.02, 0), hips[1] + (0.04, 0, 0),
+      hips[0] + (-0.04, 0, 0)
+  ]
+  legs = [
+      hips[0] + (-0.04, 0, 0), hips[1] + (0.04, 0, 0), hips[1] + (0.06, 0.9, 0),
+      hips[0] + (-0.06, 0.9, 0)
+  ]
   canvas.polygon(img(np.array(legs)), trousers, body_z + 0.02, PART_BODY)
   canvas.polygon(img(np.array(torso)), shirt, body_z, PART_BODY)
   neck, head = pts['neck'], pts['head']
@@ -237,15 +240,14 @@ def _draw_body(canvas, rng, cam: _Camera, pts: dict, subject, side, outward, ski
                  skin * 0.9, body_z + 0.01, PART_BODY)
   hair = np.asarray(subject['hair_rgb'])
   head_xy = img(head)
-  canvas.ellipse(head_xy + (0, -px(0.012, body_z)), (px(0.082, body_z), px(0.108, body_z)),
-                 0.0, hair, body_z, PART_BODY)
-  canvas.ellipse(head_xy + (0, px(0.012, body_z)), (px(0.07, body_z), px(0.095, body_z)),
-                 0.0, skin, body_z - 0.02, PART_BODY)
+  canvas.ellipse(head_xy + (0, -px(0.012, body_z)), (px(0.082, body_z), px(0.108, body_z)), 0.0,
+                 hair, body_z, PART_BODY)
+  canvas.ellipse(head_xy + (0, px(0.012, body_z)), (px(0.07, body_z), px(0.095, body_z)), 0.0, skin,
+                 body_z - 0.02, PART_BODY)
   eyes = [img(head + (-0.032, -0.005, -0.07)), img(head + (0.032, -0.005, -0.07))]
   for eye in eyes:
-    cv2.circle(canvas.rgb, canvas_lib.fix(eye),
-               max(int(px(0.008, body_z) * canvas_lib.ONE), 1), (30.0, 25.0, 25.0), -1,
-               cv2.LINE_AA, canvas_lib.SHIFT)
+    cv2.circle(canvas.rgb, canvas_lib.fix(eye), max(int(px(0.008, body_z) * canvas_lib.ONE), 1),
+               (30.0, 25.0, 25.0), -1, cv2.LINE_AA, canvas_lib.SHIFT)
   sleeve_colour = shirt * 0.92
   # The other arm, hanging.
   oz = other_shoulder[2]
@@ -253,19 +255,22 @@ def _draw_body(canvas, rng, cam: _Camera, pts: dict, subject, side, outward, ski
   o_elbow_xy, o_wrist_xy = img(other_elbow), img(other_wrist)
   canvas.capsule(img(other_shoulder), o_elbow_xy, px(0.05, oz), px(0.042, oz),
                  sleeve_colour if subject['sleeve'] != 'short' else skin, oz, PART_OTHER_ARM)
-  canvas.capsule(img(other_shoulder), img(other_shoulder + (other_elbow - other_shoulder) *
-                                          (subject['sleeve_end'] if subject['sleeve'] == 'short'
-                                           else 1.0)),
-                 px(0.052, oz), px(0.045, oz), sleeve_colour, oz, PART_OTHER_ARM)
+  canvas.capsule(
+      img(other_shoulder),
+      img(other_shoulder + (other_elbow - other_shoulder) *
+          (subject['sleeve_end'] if subject['sleeve'] == 'short' else 1.0)), px(0.052, oz),
+      px(0.045, oz), sleeve_colour, oz, PART_OTHER_ARM)
   canvas.capsule(o_elbow_xy, o_wrist_xy, px(0.037, oz), px(0.028, oz),
                  sleeve_colour if subject['sleeve'] == 'long' else skin, oz, PART_OTHER_ARM)
   o_dir = (o_wrist_xy - o_elbow_xy) / max(np.hypot(*(o_wrist_xy - o_elbow_xy)), 1e-6)
   o_thumb = np.array([-o_dir[1], o_dir[0]]) * (-outward)
   other_geometry = hand_model.hand_geometry(hand_model.relaxed_pose(), subject, palm_scale=0.6)
-  other_hand = hand_model.draw_hand(canvas, other_geometry, o_wrist_xy, o_dir, o_thumb,
-                                    px(1.0, oz), oz, skin, PART_OTHER_HAND, rng)
-  return {'eyes': eyes, 'other_elbow_xy': o_elbow_xy, 'other_wrist_xy': o_wrist_xy,
-          'other_hand': other_hand}
+  other_hand = hand_model.draw_hand(canvas, other_geometry, o_wrist_xy, o_dir, o_thumb, px(1.0, oz),
+                                    oz, skin, PART_OTHER_HAND, rng)
+  return {
+      'eyes': eyes, 'other_elbow_xy': o_elbow_xy, 'other_wrist_xy': o_wrist_xy,
+      'other_hand': other_hand
+  }
 
 
 def _draw_gesturing_arm(canvas, cam: _Camera, arm: _Arm, shoulder, subject, skin) -> None:
@@ -276,8 +281,8 @@ def _draw_gesturing_arm(canvas, cam: _Camera, arm: _Arm, shoulder, subject, skin
   sleeve_colour = np.asarray(subject['shirt_rgb']) * 0.92
   sh_xy, el_xy = img(shoulder), img(elbow)
   canvas.capsule(sh_xy, el_xy, px(0.05, body_z), px(0.042, elbow[2]),
-                 sleeve_colour if subject['sleeve'] != 'short' else skin,
-                 0.5 * (body_z + elbow[2]), PART_FOREARM)
+                 sleeve_colour if subject['sleeve'] != 'short' else skin, 0.5 * (body_z + elbow[2]),
+                 PART_FOREARM)
   if subject['sleeve'] == 'short':
     cut = sh_xy + (el_xy - sh_xy) * subject['sleeve_end']
     canvas.capsule(sh_xy, cut, px(0.053, body_z), px(0.047, body_z), sleeve_colour,
@@ -309,8 +314,8 @@ def _draw_gesturing_hand(canvas, rng, arm: _Arm, subject, label, outward, skin) 
   thumb_dir = np.array([-finger_dir[1], finger_dir[0]]) * (-outward)
   pose = hand_model.sample_hand_pose(rng, label, subject)
   geometry = hand_model.hand_geometry(pose, subject)
-  return hand_model.draw_hand(canvas, geometry, arm.wrist_xy, finger_dir, thumb_dir,
-                              arm.px_per_m, arm.hand_depth, skin, PART_HAND, rng)
+  return hand_model.draw_hand(canvas, geometry, arm.wrist_xy, finger_dir, thumb_dir, arm.px_per_m,
+                              arm.hand_depth, skin, PART_HAND, rng)
 
 
 # ------------------------------------------------------------- keypoints --
@@ -336,8 +341,8 @@ def _hand_keypoints(rng, joints, strength, width, height, jitter) -> np.ndarray:
   if 0 <= joints[0, 0] <= width - 1 and 0 <= joints[0, 1] <= height - 1:
     xy = joints + rng.normal(0.0, 0.5 * jitter, joints.shape)
     conf = rng.uniform(0.5, 0.9, 21) * strength
-    inside = ((xy[:, 0] >= 0) & (xy[:, 0] <= width - 1) & (xy[:, 1] >= 0)
-              & (xy[:, 1] <= height - 1))
+    inside = ((xy[:, 0] >= 0) & (xy[:, 0] <= width - 1) & (xy[:, 1] >= 0) &
+              (xy[:, 1] <= height - 1))
     kp[inside, :2] = xy[inside]
     kp[inside, 2] = conf[inside]
   return kp
@@ -351,16 +356,21 @@ def _named_joints(cam: _Camera, pts: dict, drawn: dict, arm: _Arm, side: str):
       skeleton.NOSE: img(head + (0, 0.015, -0.09)),
       skeleton.NECK: img(pts['neck']),
       skeleton.MIDHIP: img(pts['mid_hip']),
-      skeleton.RHIP: img(pts['hips'][0]), skeleton.LHIP: img(pts['hips'][1]),
-      skeleton.REYE: drawn['eyes'][0], skeleton.LEYE: drawn['eyes'][1],
-      skeleton.REAR: img(head + (-0.075, 0.0, 0.0)), skeleton.LEAR: img(head + (0.075, 0.0, 0.0)),
+      skeleton.RHIP: img(pts['hips'][0]),
+      skeleton.LHIP: img(pts['hips'][1]),
+      skeleton.REYE: drawn['eyes'][0],
+      skeleton.LEYE: drawn['eyes'][1],
+      skeleton.REAR: img(head + (-0.075, 0.0, 0.0)),
+      skeleton.LEAR: img(head + (0.075, 0.0, 0.0)),
   }
   right = (skeleton.RSHOULDER, skeleton.RELBOW, skeleton.RWRIST)
   left = (skeleton.LSHOULDER, skeleton.LELBOW, skeleton.LWRIST)
   gest, other = (right, left) if side == 'right' else (left, right)
-  named.update({gest[0]: img(pts['shoulder']), gest[1]: arm.elbow_xy, gest[2]: arm.wrist_xy,
-                other[0]: img(pts['other_shoulder']), other[1]: drawn['other_elbow_xy'],
-                other[2]: drawn['other_wrist_xy']})
+  named.update({
+      gest[0]: img(pts['shoulder']), gest[1]: arm.elbow_xy, gest[2]: arm.wrist_xy,
+      other[0]: img(pts['other_shoulder']), other[1]: drawn['other_elbow_xy'],
+      other[2]: drawn['other_wrist_xy']
+  })
   return named, gest
 
 
@@ -441,6 +451,7 @@ def render_frame(rng: np.random.Generator, subject: dict, label: str, side: str,
       'forearm_angle_deg': float(np.degrees(np.arctan2(arm.true_up[0], -arm.true_up[1]))),
       'body_depth_m': float(pts['body_z']),
   }
-  return {'rgb': rgb, 'depth': depth, 'pose': pose, 'hand_left': hands['left'],
-          'hand_right': hands['right'], 'hand_mask': hand_mask, 'labels': canvas.labels,
-          'meta': meta}
+  return {
+      'rgb': rgb, 'depth': depth, 'pose': pose, 'hand_left': hands['left'],
+      'hand_right': hands['right'], 'hand_mask': hand_mask, 'labels': canvas.labels, 'meta': meta
+  }

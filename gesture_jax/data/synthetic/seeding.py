@@ -22,8 +22,7 @@ STATIC_SUBJECT = 0
 STATIC_FRAME = 1
 
 # Upper-body videos (`upper_body`): (seed, stream, subject[, class, video]).
-(DYNAMIC_SUBJECT, DYNAMIC_MOTION, DYNAMIC_RENDER, DYNAMIC_KEYPOINTS,
- DYNAMIC_SPLIT) = range(5)
+(DYNAMIC_SUBJECT, DYNAMIC_MOTION, DYNAMIC_RENDER, DYNAMIC_KEYPOINTS, DYNAMIC_SPLIT) = range(5)
 
 
 def rng(*keys: int) -> np.random.Generator:

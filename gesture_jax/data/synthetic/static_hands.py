@@ -83,18 +83,23 @@ def render_dataset_frame(seed: int, subject_index: int, class_index: int, frame_
 
 
 def _ground_truth_line(bin_rel, json_rel, subject, label, class_index, frame_index, meta):
-  return json.dumps({
-      'bin': bin_rel, 'keypoints': json_rel, 'subject': subject['name'],
-      'label': label, 'label_index': class_index, 'frame_index': frame_index,
-      'side': meta['side'],
-      'hand_center_xy': [round(v, 3) for v in meta['hand_center_xy']],
-      'hand_side_px': round(meta['hand_side_px'], 3),
-      'hand_depth': round(meta['hand_depth'], 2),
-      'hand_depth_m': round(meta['hand_depth_m'], 5),
-      'wrist_xy': [round(v, 3) for v in meta['wrist_xy']],
-      'elbow_xy': [round(v, 3) for v in meta['elbow_xy']],
-      'forearm_angle_deg': round(meta['forearm_angle_deg'], 3),
-  }, sort_keys=True)
+  return json.dumps(
+      {
+          'bin': bin_rel,
+          'keypoints': json_rel,
+          'subject': subject['name'],
+          'label': label,
+          'label_index': class_index,
+          'frame_index': frame_index,
+          'side': meta['side'],
+          'hand_center_xy': [round(v, 3) for v in meta['hand_center_xy']],
+          'hand_side_px': round(meta['hand_side_px'], 3),
+          'hand_depth': round(meta['hand_depth'], 2),
+          'hand_depth_m': round(meta['hand_depth_m'], 5),
+          'wrist_xy': [round(v, 3) for v in meta['wrist_xy']],
+          'elbow_xy': [round(v, 3) for v in meta['elbow_xy']],
+          'forearm_angle_deg': round(meta['forearm_angle_deg'], 3),
+      }, sort_keys=True)
 
 
 def _render_recording(task) -> list[str]:
@@ -113,10 +118,11 @@ def _render_recording(task) -> list[str]:
     bin_rel = f'{subject["name"]}/{label}/{stem}.bin'
     json_rel = f'{subject["name"]}/{label}/{stem}_keypoints.json'
     opensign_io.write_bin(os.path.join(out_dir, bin_rel), frame['rgb'], frame['depth'])
-    openpose.write_frame(os.path.join(out_dir, json_rel), frame['pose'],
-                         frame['hand_left'], frame['hand_right'])
-    lines.append(_ground_truth_line(bin_rel, json_rel, subject, label, class_index,
-                                    frame_index, frame['meta']))
+    openpose.write_frame(os.path.join(out_dir, json_rel), frame['pose'], frame['hand_left'],
+                         frame['hand_right'])
+    lines.append(
+        _ground_truth_line(bin_rel, json_rel, subject, label, class_index, frame_index,
+                           frame['meta']))
   return lines
 
 
@@ -182,18 +188,21 @@ def generate_static_dataset(out_dir, *, subjects: int = 8, frames_per_class: int
   out_dir = generation.prepare_output_dir(out_dir, overwrite, OUTPUT_RE)
   start = time.perf_counter()
   tasks = [(out_dir, seed, s, c, frames_per_class, width, height, focal_px)
-           for s in range(subjects) for c in range(len(CLASSES))]
+           for s in range(subjects)
+           for c in range(len(CLASSES))]
   results = []
-  bar = tqdm.tqdm(total=len(tasks) * frames_per_class, disable=not progress,
-                  desc='static hands', unit='frame')
+  bar = tqdm.tqdm(total=len(tasks) * frames_per_class, disable=not progress, desc='static hands',
+                  unit='frame')
   with bar:
     for lines in generation.map_tasks(_render_recording, tasks, num_workers):
       results.append(lines)
       bar.update(frames_per_class)
   # Metadata last: a folder with camera.json holds a complete set.
-  camera = {'width': int(width), 'height': int(height), 'focal_px': float(focal_px),
-            'cx': width / 2.0, 'cy': height / 2.0, 'depth_unit': opensign_io.DEPTH_UNIT,
-            'hand_extent_m': hands_lib.HAND_EXTENT_M, 'keypoints_frame': 'read_bin(flip=True)'}
+  camera = {
+      'width': int(width), 'height': int(height), 'focal_px': float(focal_px), 'cx': width / 2.0,
+      'cy': height / 2.0, 'depth_unit': opensign_io.DEPTH_UNIT,
+      'hand_extent_m': hands_lib.HAND_EXTENT_M, 'keypoints_frame': 'read_bin(flip=True)'
+  }
   with files.atomic_write(os.path.join(out_dir, 'ground_truth.jsonl')) as f:
     for lines in results:
       for line in lines:
@@ -204,8 +213,10 @@ def generate_static_dataset(out_dir, *, subjects: int = 8, frames_per_class: int
     json.dump(camera, f, indent=1, sort_keys=True)
   seconds = time.perf_counter() - start
   num_frames = len(tasks) * frames_per_class
-  return {'out_dir': out_dir, 'num_frames': num_frames,
-          'subjects': [f'subject_{s:02d}' for s in range(subjects)],
-          'classes': list(CLASSES), 'width': width, 'height': height,
-          'focal_px': float(focal_px), 'depth_unit': opensign_io.DEPTH_UNIT,
-          'seconds': seconds, 'frames_per_second': num_frames / max(seconds, 1e-9)}
+  return {
+      'out_dir': out_dir, 'num_frames': num_frames,
+      'subjects': [f'subject_{s:02d}' for s in range(subjects)], 'classes': list(CLASSES),
+      'width': width, 'height': height, 'focal_px': float(focal_px),
+      'depth_unit': opensign_io.DEPTH_UNIT, 'seconds': seconds,
+      'frames_per_second': num_frames / max(seconds, 1e-9)
+  }

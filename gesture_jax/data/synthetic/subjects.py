@@ -67,31 +67,48 @@ def static_subject(seed: int, subject_index: int) -> dict:
   skin = skin * rng.uniform(0.94, 1.06, 3)
   sleeve = rng.choice(['short', 'three_quarter', 'long'])
   return {
-      'name': f'subject_{subject_index:02d}',
-      'index': int(subject_index),
-      'hand_length_m': float(hand_length),
-      'palm_width': float(rng.uniform(0.42, 0.48)),          # x hand length
-      'finger_thickness': float(rng.uniform(0.85, 1.2)),
-      'forearm_length_m': float(hand_length * rng.uniform(*FOREARM_PER_HAND)),
-      'upper_arm_length_m': float(hand_length * rng.uniform(1.55, 1.75)),
-      'shoulder_half_width_m': float(rng.uniform(0.16, 0.21)),
+      'name':
+          f'subject_{subject_index:02d}',
+      'index':
+          int(subject_index),
+      'hand_length_m':
+          float(hand_length),
+      'palm_width':
+          float(rng.uniform(0.42, 0.48)),  # x hand length
+      'finger_thickness':
+          float(rng.uniform(0.85, 1.2)),
+      'forearm_length_m':
+          float(hand_length * rng.uniform(*FOREARM_PER_HAND)),
+      'upper_arm_length_m':
+          float(hand_length * rng.uniform(1.55, 1.75)),
+      'shoulder_half_width_m':
+          float(rng.uniform(0.16, 0.21)),
       'skin_rgb': [float(v) for v in np.clip(skin, 0, 255)],
       'shirt_rgb': [float(v) for v in backgrounds.random_colour(rng)],
       'trousers_rgb': [float(v) for v in backgrounds.random_colour(rng, saturation=0.3)],
       'hair_rgb': [float(v) for v in rng.uniform(10, 120) * np.array([1.0, 0.8, 0.6])],
       # Where the sleeve ends: fraction of the upper arm (short) or forearm.
-      'sleeve': str(sleeve),
-      'sleeve_end': float(rng.uniform(0.3, 0.8) if sleeve == 'short' else
-                          rng.uniform(0.3, 0.6) if sleeve == 'three_quarter' else
-                          rng.uniform(0.8, 0.95)),
+      'sleeve':
+          str(sleeve),
+      'sleeve_end':
+          float(
+              rng.uniform(0.3, 0.8) if sleeve == 'short' else rng.uniform(0.3, 0.6) if sleeve ==
+              'three_quarter' else rng.uniform(0.8, 0.95)),
       # Personal style: every person forms a sign a little differently.
-      'style_flex_deg': rng.normal(0.0, 5.0, (4, 3)).tolist(),
-      'style_spread_deg': rng.normal(0.0, 2.5, 4).tolist(),
-      'style_thumb_deg': float(rng.normal(0.0, 5.0)),
-      'jitter_scale': float(rng.uniform(0.8, 1.2)),
-      'room_seed': int(rng.integers(0, 2**31)),
-      'wall_depth_m': float(rng.uniform(2.7, 3.8)),
-      'wall_tilt_m': rng.uniform(-0.15, 0.15, 2).tolist(),
+      'style_flex_deg':
+          rng.normal(0.0, 5.0, (4, 3)).tolist(),
+      'style_spread_deg':
+          rng.normal(0.0, 2.5, 4).tolist(),
+      'style_thumb_deg':
+          float(rng.normal(0.0, 5.0)),
+      'jitter_scale':
+          float(rng.uniform(0.8, 1.2)),
+      'room_seed':
+          int(rng.integers(0, 2**31)),
+      'wall_depth_m':
+          float(rng.uniform(2.7, 3.8)),
+      'wall_tilt_m':
+          rng.uniform(-0.15, 0.15, 2).tolist(),
   }
 
 
@@ -124,9 +141,11 @@ def dynamic_subject(seed: int, subject_index: int) -> dict:
   rng = seeding.rng(seed, seeding.DYNAMIC_SUBJECT, subject_index)
   sex = 'female' if rng.random() < 0.5 else 'male'
   height = _stature(rng, *STATURE_M[sex])
-  scale = {'upper_arm': float(rng.uniform(0.95, 1.05)), 'forearm': float(rng.uniform(0.95, 1.05)),
-           'shoulder_half_width': float(rng.uniform(0.92, 1.08)),
-           'hip_half_width': float(rng.uniform(0.92, 1.08))}
+  scale = {
+      'upper_arm': float(rng.uniform(0.95, 1.05)), 'forearm': float(rng.uniform(0.95, 1.05)),
+      'shoulder_half_width': float(rng.uniform(0.92, 1.08)),
+      'hip_half_width': float(rng.uniform(0.92, 1.08))
+  }
   bones = body.bone_lengths(height, scale)
   appearance_seed = int(rng.integers(0, 2**31))
   subject = static_subject(appearance_seed, subject_index)
@@ -144,7 +163,7 @@ def dynamic_subject(seed: int, subject_index: int) -> dict:
       'dominant_hand': 'right' if rng.random() < 0.8 else 'left',
       'speed': float(rng.uniform(0.85, 1.15)),
       'amplitude': float(rng.uniform(0.85, 1.15)),
-      'offset': rng.uniform(-0.05, 0.05, 3).tolist(),     # (forward, outward, up), arm lengths
+      'offset': rng.uniform(-0.05, 0.05, 3).tolist(),  # (forward, outward, up), arm lengths
       'wall_behind_m': float(rng.uniform(0.8, 2.0)),
   })
   return subject

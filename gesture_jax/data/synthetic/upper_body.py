@@ -108,7 +108,7 @@ def ground_truth_arrays(motion: dict, render: dict, subject: dict, label: int, c
   K = body.Keypoint
   j3, j2 = motion['joints3d'], motion['joints2d']
   wrist_depth = j3[:, [K.LWRIST, K.RWRIST], 2]
-  hand_centre = render['hand_joints2d'].mean(axis=2)                 # eq. 4.4, true joints
+  hand_centre = render['hand_joints2d'].mean(axis=2)  # eq. 4.4, true joints
   forearm = j2[:, [K.LWRIST, K.RWRIST]] - j2[:, [K.LELBOW, K.RELBOW]]
   angle = np.arctan2(forearm[..., 1], forearm[..., 0])
   side = motion['focal_px'] * hands_lib.HAND_EXTENT_M / wrist_depth
@@ -116,17 +116,26 @@ def ground_truth_arrays(motion: dict, render: dict, subject: dict, label: int, c
   cam = motion['camera']
   f32 = np.float32
   return {
-      'joints3d': j3.astype(f32), 'joints2d': j2.astype(f32),
-      'neck_depth': j3[:, K.NECK, 2].astype(f32), 'wrist_depth': wrist_depth.astype(f32),
-      'hand_boxes': boxes.astype(f32), 'angles': motion['angles'].astype(f32),
-      'subject': np.int64(subject['index']), 'label': np.int64(label),
-      'label_name': np.str_(class_name), 'fps': np.float64(motion['fps']),
-      'focal_px': np.float64(motion['focal_px']), 'handedness': np.str_(motion['handedness']),
+      'joints3d': j3.astype(f32),
+      'joints2d': j2.astype(f32),
+      'neck_depth': j3[:, K.NECK, 2].astype(f32),
+      'wrist_depth': wrist_depth.astype(f32),
+      'hand_boxes': boxes.astype(f32),
+      'angles': motion['angles'].astype(f32),
+      'subject': np.int64(subject['index']),
+      'label': np.int64(label),
+      'label_name': np.str_(class_name),
+      'fps': np.float64(motion['fps']),
+      'focal_px': np.float64(motion['focal_px']),
+      'handedness': np.str_(motion['handedness']),
       'hand_joints2d': render['hand_joints2d'].astype(f32),
-      'hand_shape': render['hand_shape'], 'head3d': motion['head3d'].astype(f32),
+      'hand_shape': render['hand_shape'],
+      'head3d': motion['head3d'].astype(f32),
       'head2d': motion['head2d'].astype(f32),
-      'camera_K': np.asarray(cam.K, f32), 'camera_R': np.asarray(cam.R, f32),
-      'camera_t': np.asarray(cam.t, f32), 'height_m': np.float64(subject['height_m']),
+      'camera_K': np.asarray(cam.K, f32),
+      'camera_R': np.asarray(cam.R, f32),
+      'camera_t': np.asarray(cam.t, f32),
+      'height_m': np.float64(subject['height_m']),
       'keypoint_jitter_px': np.float64(jitter_px),
       'envelope': motion['envelope'].astype(f32),
   }
@@ -146,18 +155,19 @@ def _render_task(task) -> int:
   os.makedirs(json_dir, exist_ok=True)
   m_name = os.path.basename(isogd.video_stem(entry.rgb))
   for i in range(len(motion['angles'])):
-    openpose.write_frame(os.path.join(json_dir, openpose.frame_filename(m_name, i)),
-                         keypoints['pose'][i], keypoints['hand_left'][i],
-                         keypoints['hand_right'][i])
+    openpose.write_frame(os.path.join(json_dir, openpose.frame_filename(m_name,
+                                                                        i)), keypoints['pose'][i],
+                         keypoints['hand_left'][i], keypoints['hand_right'][i])
   gt_path = isogd.ground_truth_path(out_dir, entry.rgb)
   os.makedirs(os.path.dirname(gt_path), exist_ok=True)
-  isogd.write_ground_truth(gt_path, ground_truth_arrays(motion, render, subject, label,
-                                                        class_name, keypoints['jitter_px']))
+  isogd.write_ground_truth(
+      gt_path,
+      ground_truth_arrays(motion, render, subject, label, class_name, keypoints['jitter_px']))
   return len(motion['angles'])
 
 
-def _check_arguments(videos_per_class, seed, num_workers, frames, distance_m, fps, focal_px,
-                     width, height) -> None:
+def _check_arguments(videos_per_class, seed, num_workers, frames, distance_m, fps, focal_px, width,
+                     height) -> None:
   if videos_per_class < 1:
     raise ValueError(f'videos_per_class must be >= 1, got {videos_per_class}')
   if seed < 0:
@@ -216,8 +226,7 @@ def generate_dynamic_dataset(out_dir, *, subjects: int = 10, classes: int | Sequ
                              progress: bool = True, overwrite: bool = False,
                              frames: tuple[int, int] = motion_lib.FRAMES,
                              fps: float = motion_lib.FPS, width: int = motion_lib.WIDTH,
-                             height: int = motion_lib.HEIGHT,
-                             focal_px: float = motion_lib.FOCAL_PX,
+                             height: int = motion_lib.HEIGHT, focal_px: float = motion_lib.FOCAL_PX,
                              distance_m: tuple[float, float] = motion_lib.DISTANCE_M) -> dict:
   """Writes a synthetic IsoGD-style data set (layout in the module docstring).
 
@@ -258,18 +267,18 @@ def generate_dynamic_dataset(out_dir, *, subjects: int = 10, classes: int | Sequ
       classes, ...) or a non-empty `out_dir` without `overwrite`.
   """
   names = _resolve_classes(classes)
-  _check_arguments(videos_per_class, seed, num_workers, frames, distance_m, fps, focal_px,
-                   width, height)
+  _check_arguments(videos_per_class, seed, num_workers, frames, distance_m, fps, focal_px, width,
+                   height)
   split_of = subject_split(seed, subjects)
   out_dir = generation.prepare_output_dir(out_dir, overwrite, OUTPUT_RE)
   start = time.perf_counter()
   people = {s: subjects_lib.dynamic_subject(seed, s) for s in range(subjects)}
   lo, hi = frames
-  motion_kw = {'frames': (int(lo), int(hi)), 'fps': float(fps), 'width': int(width),
-               'height': int(height), 'focal_px': float(focal_px),
-               'distance_m': (float(distance_m[0]), float(distance_m[1]))}
-  tasks, lists = _plan_videos(out_dir, seed, people, split_of, names, videos_per_class,
-                              motion_kw)
+  motion_kw = {
+      'frames': (int(lo), int(hi)), 'fps': float(fps), 'width': int(width), 'height': int(height),
+      'focal_px': float(focal_px), 'distance_m': (float(distance_m[0]), float(distance_m[1]))
+  }
+  tasks, lists = _plan_videos(out_dir, seed, people, split_of, names, videos_per_class, motion_kw)
   num_frames = 0
   with tqdm.tqdm(total=len(tasks), disable=not progress, desc='upper-body videos',
                  unit='video') as bar:
@@ -277,20 +286,23 @@ def generate_dynamic_dataset(out_dir, *, subjects: int = 10, classes: int | Sequ
       num_frames += count
       bar.update(1)
   gestures = {n: motion_lib.gesture(n) for n in names}
-  info = {'seed': int(seed), 'classes': list(names),
-          'hand_shapes': {n: gestures[n].hand_shape for n in names},
-          'two_handed': [n for n in names if gestures[n].two_handed],
-          'videos_per_class': int(videos_per_class), 'num_subjects': int(subjects),
-          'fps': float(fps), 'width': int(width), 'height': int(height),
-          'focal_px': float(focal_px), 'principal_point': [(width - 1) / 2.0, (height - 1) / 2.0],
-          'frames': [int(lo), int(hi)], 'distance_m': [float(v) for v in distance_m],
-          'hand_extent_m': hands_lib.HAND_EXTENT_M,
-          'depth_encoding': {'near_m': isogd.DEPTH_NEAR_M, 'step_m': isogd.DEPTH_STEP_M,
-                             'far_m': isogd.DEPTH_FAR_M, 'formula': isogd.DEPTH_FORMULA},
-          'label_base': isogd.LABEL_BASE, 'split_ratio': list(splits.FRACTIONS)}
+  info = {
+      'seed': int(seed), 'classes': list(names),
+      'hand_shapes': {n: gestures[n].hand_shape for n in names
+                     }, 'two_handed': [n for n in names if gestures[n].two_handed],
+      'videos_per_class': int(videos_per_class), 'num_subjects': int(subjects), 'fps': float(fps),
+      'width': int(width), 'height': int(height), 'focal_px': float(focal_px), 'principal_point': [
+          (width - 1) / 2.0, (height - 1) / 2.0
+      ], 'frames': [int(lo), int(hi)], 'distance_m': [float(v) for v in distance_m],
+      'hand_extent_m': hands_lib.HAND_EXTENT_M, 'depth_encoding': {
+          'near_m': isogd.DEPTH_NEAR_M, 'step_m': isogd.DEPTH_STEP_M, 'far_m': isogd.DEPTH_FAR_M,
+          'formula': isogd.DEPTH_FORMULA
+      }, 'label_base': isogd.LABEL_BASE, 'split_ratio': list(splits.FRACTIONS)
+  }
   _write_metadata(out_dir, lists, names, people, split_of, info)
   seconds = time.perf_counter() - start
-  return {'out_dir': out_dir, 'num_videos': len(tasks), 'num_frames': int(num_frames),
-          'classes': list(names), 'splits': {k: len(v) for k, v in lists.items()},
-          'subjects': split_of, 'seconds': seconds,
-          'frames_per_second': num_frames / max(seconds, 1e-9)}
+  return {
+      'out_dir': out_dir, 'num_videos': len(tasks), 'num_frames': int(num_frames),
+      'classes': list(names), 'splits': {k: len(v) for k, v in lists.items()}, 'subjects': split_of,
+      'seconds': seconds, 'frames_per_second': num_frames / max(seconds, 1e-9)
+  }
