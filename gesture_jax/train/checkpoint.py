@@ -231,7 +231,8 @@ def restore_variables(directory: str, abstract_state=None):
       newest step and the first line of the cause).
     ModelMismatchError: `abstract_state` is given and the tree differs.
   """
-  manager = _manager(directory, ocp.CheckpointManagerOptions(read_only=True))
+  manager = _manager(
+      directory, ocp.CheckpointManagerOptions(read_only=True, create=False, save_interval_steps=0))
   try:
     abstract_for = None if abstract_state is None else (lambda meta: abstract_state)
     restored = restore_newest_intact(manager, abstract_for)
