@@ -69,7 +69,7 @@ log = logging.getLogger(__name__)
 CHUNK_ROWS = 4096
 # ch. 4.3.1 / 4.3.2: thesis MSE of f_n, f_l, f_r (on normalized depth).
 THESIS_MSE = {'neck': 8.34e-4, 'left': 4.50e-4, 'right': 6.83e-4}
-# Acceptance on held-out synthetic subjects (issue 4, item 7).
+# Goals on held-out synthetic subjects (what `summary.json` reports as PASS or FAIL).
 ACCEPTANCE = {
     'neck_mean_relative_error': 0.05, 'wrist_mean_relative_error': 0.08, 'box_iou_median': 0.7
 }
