@@ -2,7 +2,8 @@
 
     gesture-jax pose3d --keypoints clip_json/ --mode upper --out runs/pose3d
 
-Reads `<video>_<12 digits>_keypoints.json` files (`gesture_jax.pose.openpose`),
+Reads a folder of OpenPose `*_keypoints.json` files in any naming OpenPose writes
+(video, webcam or image-folder output; `gesture_jax.pose.openpose`),
 fits the 19-angle body model frame by frame (`kinematics.fit.fit_sequence`:
 warm start from the previous frame), and writes to --out:
 
@@ -42,8 +43,9 @@ def add_parser(sub) -> None:
   """Adds the `pose3d` subcommand to an argparse subparsers object."""
   p = sub.add_parser('pose3d', help='3D body pose from OpenPose JSON (thesis ch. 5)',
                      description=DESCRIPTION)
-  p.add_argument('--keypoints', required=True,
-                 help='folder of OpenPose <video>_<12 digits>_keypoints.json files')
+  p.add_argument(
+      '--keypoints', required=True,
+      help='folder of OpenPose *_keypoints.json files (video, webcam or --image_dir output)')
   p.add_argument('--video', default=None, help='which video, if the folder holds several')
   p.add_argument('--out', required=True, help='output folder')
   p.add_argument('--mode', choices=('upper', 'lower', 'full'), default='upper',
@@ -148,6 +150,7 @@ def run(args, overrides=()) -> dict:
       },
       'status_counts': counts,
       'bad_files': list(seq.bad_files),
+      'nonfinite_files': list(seq.nonfinite_files),
       'frames': frames,
   }
   json_path = os.path.join(args.out, 'pose3d.json')
@@ -178,8 +181,8 @@ def run(args, overrides=()) -> dict:
 
   summary = {
       'frames': len(frames), 'status_counts': counts, 'bad_files': len(seq.bad_files),
-      'plots': int(chosen.size), 'json': os.path.abspath(json_path),
-      'npz': os.path.abspath(npz_path)
+      'nonfinite_files': len(seq.nonfinite_files), 'plots': int(chosen.size),
+      'json': os.path.abspath(json_path), 'npz': os.path.abspath(npz_path)
   }
   ok_rmse = res.reprojection_rmse[res.status == fit.OK]
   rmse = f', median reprojection RMSE {np.median(ok_rmse):.2f} px' if ok_rmse.size else ''

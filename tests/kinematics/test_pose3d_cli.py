@@ -86,3 +86,36 @@ def test_pose3d_empty_folder_is_a_clear_error(tmp_path):
   args = _parse(['pose3d', '--keypoints', str(tmp_path), '--out', str(tmp_path / 'o')])
   with pytest.raises(ValueError, match='no OpenPose files'):
     pose3d_cli.run(args)
+
+
+def test_pose3d_reads_webcam_names_and_nan_values(tmp_path):
+  clip = tmp_path / 'json'
+  clip.mkdir()
+  _write_clip(clip)
+  # As OpenPose's webcam demo names them (no video prefix), with -nan in the
+  # 3D block and in one 2D point (the nose) of frame 11.
+  for path in sorted(clip.iterdir()):
+    _, number = openpose.parse_frame_filename(path.name)
+    text = path.read_text()
+    if number == 11:
+      data = json.loads(text)
+      data['people'][0]['pose_keypoints_2d'][:3] = [0.5, 0.5, 0.5]
+      text = json.dumps(data).replace('0.5, 0.5, 0.5', '-nan, -nan, 0.5',
+                                      1).replace('"pose_keypoints_3d": []',
+                                                 '"pose_keypoints_3d": [-nan, -nan, -nan, 0]')
+    path.unlink()
+    (clip / f'{number:012d}_keypoints.json').write_text(text)
+  out = tmp_path / 'out'
+  summary = pose3d_cli.run(
+      _parse([
+          'pose3d', '--keypoints',
+          str(clip), '--out',
+          str(out), '--mode', 'upper', '--no-multi-start', '--max-plots', '0'
+      ]))
+  doc = json.loads((out / 'pose3d.json').read_text())
+  assert [f['frame_index'] for f in doc['frames']] == list(range(10, 17))
+  assert summary['nonfinite_files'] == 1 and summary['bad_files'] == 1
+  assert doc['video'] == ''
+  # Frame 11 kept its 2D data (only the nose was lost) and was fitted.
+  assert doc['frames'][1]['status'] in ('OK', 'NOT_CONVERGED')
+  assert doc['frames'][1]['reprojection_rmse_px'] < 3.0

@@ -147,7 +147,6 @@ def test_old_key_names_are_read(tmp_path):
     ('{"people":[{"pose_keypoints_2d":[1,2,3,4]}]}', '4 values'),
     ('{"people":[{"pose_keypoints_2d":[], "hand_left_keypoints_2d":[1,2,3]}]}', '3 values'),
     ('{"people":[{"pose_keypoints_2d":["a","b","c"]}]}', 'non-numeric'),
-    ('{"people":[{"pose_keypoints_2d":[NaN' + ',0' * 74 + ']}]}', 'NaN'),
     ('{"people":[3]}', 'not an object'),
 ])
 def test_bad_files_raise_naming_the_file(tmp_path, text, problem):
@@ -169,7 +168,13 @@ def test_write_rejects_wrong_shapes(tmp_path):
 def test_frame_filename():
   assert openpose.frame_filename('M_00001', 42) == 'M_00001_000000000042_keypoints.json'
   assert openpose.parse_frame_filename('a_b_000000000042_keypoints.json') == ('a_b', 42)
-  assert openpose.parse_frame_filename('a_42_keypoints.json') is None
+  # Webcam output has no video prefix; --image_dir output is named after the image.
+  assert openpose.parse_frame_filename('000000000042_keypoints.json') == ('', 42)
+  assert openpose.parse_frame_filename('COCO_val2014_000000000192_keypoints.json') == (
+      'COCO_val2014', 192)
+  assert openpose.parse_frame_filename('img7_keypoints.json') == ('img', 7)
+  assert openpose.parse_frame_filename('frontal_keypoints.json') == ('frontal', None)
+  assert openpose.parse_frame_filename('a_42.json') is None
   with pytest.raises(ValueError):
     openpose.frame_filename('x', -1)
 
@@ -214,3 +219,94 @@ def test_coco18_to_body25_under_jit():
   out = jax.jit(skeleton.coco18_to_body25)(jnp.asarray(coco))
   np.testing.assert_allclose(np.asarray(out), skeleton.coco18_to_body25(coco), rtol=1e-6)
   assert float(out[1, skeleton.MIDHIP, 2]) == 0.0 and float(out[0, skeleton.MIDHIP, 2]) > 0
+
+
+def _neck_pose(x):
+  pose = np.zeros((25, 3))
+  pose[skeleton.NECK] = (x, 10.0, 0.9)
+  return pose
+
+
+@pytest.mark.parametrize(
+    'names, order',
+    [
+        # Webcam output: 12 digits, no prefix.
+        (['000000000002', '000000000000', '000000000010'], [0, 2, 10]),
+        # --image_dir output with numbered images: by number, not by string.
+        (['img10', 'img2', 'img1'], [1, 2, 10]),
+        # --image_dir output without numbers: by name.
+        (['side', 'back', 'front'], None),
+    ])
+def test_every_openpose_naming_is_one_sequence_in_order(tmp_path, names, order):
+  for i, stem in enumerate(names):
+    openpose.write_frame(tmp_path / f'{stem}_keypoints.json', _neck_pose(100.0 + i))
+  seq = openpose.read_sequence(tmp_path)
+  assert seq.pose.shape == (3, 25, 3)
+  by_stem = {stem: 100.0 + i for i, stem in enumerate(names)}
+  if order is None:  # Natural order of the names, positions as indices.
+    expected = [by_stem[n] for n in sorted(names)]
+    np.testing.assert_array_equal(seq.frame_index, [0, 1, 2])
+  else:
+    number = {stem: int(''.join(c for c in stem if c.isdigit())) for stem in names}
+    expected = [by_stem[n] for n in sorted(names, key=number.get)]
+    np.testing.assert_array_equal(seq.frame_index, order)
+  np.testing.assert_allclose(seq.pose[:, skeleton.NECK, 0], expected)
+
+
+def test_video_selects_by_prefix(tmp_path):
+  for video in ('clip', 'clip_b'):
+    for t in range(2):
+      openpose.write_frame(tmp_path / openpose.frame_filename(video, t), _neck_pose(t))
+  assert openpose.read_sequence(tmp_path, video='clip').pose.shape == (2, 25, 3)  # Exact prefix.
+  assert openpose.read_sequence(tmp_path, video='clip_b').video == 'clip_b'
+  with pytest.raises(ValueError, match='several videos'):  # A name prefix of both.
+    openpose.read_sequence(tmp_path, video='cl')
+  other = tmp_path / 'other'
+  other.mkdir()
+  openpose.write_frame(other / openpose.frame_filename('session1', 0), _neck_pose(1.0))
+  assert openpose.read_sequence(other, video='session').video == 'session1'  # Name prefix.
+
+
+@pytest.mark.parametrize('token', ['-nan', 'nan', 'NaN', 'inf', '-inf', '-nan(ind)'])
+def test_nan_in_a_file_loses_only_those_points(tmp_path, caplog, token):
+  flat = _neck_pose(320.0).reshape(-1).tolist()
+  body = ','.join(str(v) for v in flat)
+  body = body.replace('0.0,0.0,0.0', f'{token},{token},0', 1) if token != '-nan(ind)' else body
+  # OpenPose with 3D off writes -nan inside pose_keypoints_3d.
+  text = ('{"version":1.3,"people":[{"person_id":[-1],"pose_keypoints_2d":[' + body +
+          '],"pose_keypoints_3d":[-nan,-nan,-nan,0],"hand_left_keypoints_2d":[],'
+          '"hand_right_keypoints_2d":[]}]}')
+  if token == '-nan(ind)':  # Not a number token OpenPose writes: still malformed.
+    path = tmp_path / '000000000000_keypoints.json'
+    path.write_text(text.replace('-nan,-nan,-nan', '-nan(ind)'))
+    with pytest.raises(ValueError, match='malformed JSON'):
+      openpose.read_frame(path)
+    return
+  path = tmp_path / '000000000000_keypoints.json'
+  path.write_text(text)
+  pose, _, _ = openpose.read_frame(path)
+  np.testing.assert_allclose(pose[skeleton.NECK], (320.0, 10.0, 0.9))  # 2D data survives.
+  assert not pose[0].any()  # The point that held NaN / inf is undetected.
+  assert np.all(np.isfinite(pose))
+  openpose.write_frame(tmp_path / '000000000001_keypoints.json', _neck_pose(5.0))
+  with caplog.at_level('WARNING'):
+    seq = openpose.read_sequence(tmp_path)
+  assert seq.nonfinite_files == (str(path),) and seq.bad_files == ()
+  assert '1 of 2 frames held NaN or inf' in caplog.text
+
+
+def test_old_hand_keys_are_read(tmp_path):
+  hand = np.arange(63, dtype=float).reshape(21, 3) + 1.0
+  path = tmp_path / 'old_000000000000_keypoints.json'
+  path.write_text(
+      json.dumps({
+          'version':
+              1.0, 'people': [{
+                  'pose_keypoints': _neck_pose(50.0).reshape(-1).tolist(),
+                  'hand_left_keypoints': hand.reshape(-1).tolist(), 'hand_right_keypoints': []
+              }]
+      }))
+  pose, left, right = openpose.read_frame(path)
+  np.testing.assert_allclose(pose[skeleton.NECK], (50.0, 10.0, 0.9))
+  np.testing.assert_allclose(left, hand)
+  assert not right.any()
