@@ -31,11 +31,7 @@ def add_parser(sub) -> None:
   s.add_argument('--width', type=int, default=320)
   s.add_argument('--height', type=int, default=240)
   s.add_argument('--focal-px', type=float, default=336.0)
-  s.add_argument('--num-workers', type=int, default=min(2,
-                                                        os.cpu_count() or 1),
-                 help='rendering processes')
-  s.add_argument('--overwrite', action='store_true',
-                 help='replace a set this generator wrote before')
+  _add_common(s)
   s.set_defaults(func=run_static)
   d = kinds.add_parser(
       'dynamic', help='IsoGD-style RGB + depth .avi, OpenPose JSON, 3D ground truth',
@@ -48,12 +44,17 @@ def add_parser(sub) -> None:
   d.add_argument('--classes', type=int, default=12, help='gesture classes (at most 15)')
   d.add_argument('--videos-per-class', type=int, default=2, help='videos per subject and class')
   d.add_argument('--seed', type=int, default=0)
-  d.add_argument('--num-workers', type=int, default=min(2,
-                                                        os.cpu_count() or 1),
-                 help='rendering processes')
-  d.add_argument('--overwrite', action='store_true',
-                 help='replace a set this generator wrote before')
+  _add_common(d)
   d.set_defaults(func=run_dynamic)
+
+
+def _add_common(parser) -> None:
+  """The options both generators take."""
+  parser.add_argument('--num-workers', type=int, default=min(2,
+                                                             os.cpu_count() or 1),
+                      help='rendering processes')
+  parser.add_argument('--overwrite', action='store_true',
+                      help='replace a set this generator wrote before')
 
 
 def run_static(args, overrides=()) -> dict:

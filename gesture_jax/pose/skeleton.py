@@ -77,26 +77,7 @@ RHEEL = 24
 UPPER_8 = (NOSE, NECK, RSHOULDER, RELBOW, RWRIST, LSHOULDER, LELBOW, LWRIST)
 
 # OpenPose COCO order (18 joints, no MidHip and no feet).
-COCO_18 = (
-    'Nose',
-    'Neck',
-    'RShoulder',
-    'RElbow',
-    'RWrist',
-    'LShoulder',
-    'LElbow',
-    'LWrist',
-    'RHip',
-    'RKnee',
-    'RAnkle',
-    'LHip',
-    'LKnee',
-    'LAnkle',
-    'REye',
-    'LEye',
-    'REar',
-    'LEar',
-)
+COCO_18 = tuple(name for name in BODY_25[:19] if name != 'MidHip')
 NUM_COCO_18 = len(COCO_18)
 
 # COCO18_TO_BODY25[i] is the BODY_25 index of COCO joint i.
