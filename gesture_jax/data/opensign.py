@@ -23,8 +23,27 @@ paths, sizes and modification times of the frames and ``camera.json``, and
 the builder config, are kept in the prepared set's metadata
 (`source_fingerprint`) and compared on every call.
 
-Splits are subject-independent (3:1:1 of the subjects, seeded) by default;
-``split_by='frame'`` reproduces the thesis's random 3:1:1 split of images.
+Splits are subject-independent (3:1:1 of the subjects, seeded) by default.
+``crop224_frame_split`` splits the frames 3:1:1 at random instead (subjects
+and recordings leak; original images only). ``crop224_thesis`` is the thesis
+protocol (ch. 3.3.1, 3.3.2): the thesis substituted backgrounds offline and
+split the 20,950 images (8,646 originals, 12,304 substituted copies) 3:1:1 at
+random, so its validation and test sets hold substituted images too. Here
+every frame gets ``floor(r)`` substituted copies and a seeded
+``(r - floor(r))`` share of the frames one more, r = 12304 / 8646 (so 8,646
+frames give exactly 12,304 copies); each hand crop of a frame is written as
+the original and as those copies (fixed seed: the same bytes every time,
+backgrounds from ``background_dir`` photos or the procedural pool), and the
+originals and copies together are split 3:1:1 at random. Frames of one
+recording, and the copies of one frame, then fall into different splits:
+the accuracy measured on it is optimistic, and a warning says so.
+
+A regular expression over the frames' relative paths (``path_filter``,
+`re.search` on ``<subject>/<label>/<name>.bin``) selects recordings, e.g.
+the 1.5 m sessions the thesis fine-tuned on; `builder_config` makes a
+builder config of its own (a distinct prepared set) for every filter and
+background source, and both are in the source fingerprint.
+
 Unreadable or inconsistent frames are skipped and counted; the count and the
 reasons are kept in the prepared data set's metadata (`bad_sample_report`).
 """
@@ -33,9 +52,11 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
@@ -45,7 +66,7 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from gesture_jax import config as config_lib
-from gesture_jax.data import opensign_io, splits
+from gesture_jax.data import background_photos, image_ops, opensign_io, splits
 from gesture_jax.kinematics import camera
 from gesture_jax.pose import hands, openpose, skeleton
 
@@ -54,6 +75,8 @@ log = logging.getLogger(__name__)
 # ch. 3.2.3: joints below this confidence are not trusted.
 MIN_CONFIDENCE = 0.5
 SIDES = {'right': (skeleton.RELBOW, skeleton.RWRIST), 'left': (skeleton.LELBOW, skeleton.LWRIST)}
+# ch. 3.3.1: 12,304 substituted-background images made from 8,646 originals.
+THESIS_COPIES_PER_FRAME = 12304 / 8646
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,16 +103,51 @@ def frame_files(manual_dir: str, suffixes: tuple[str, ...] = ('.bin',)):
           yield subject, label, name
 
 
-def find_frames(manual_dir: str) -> list[Frame]:
-  """Lists `<subject>/<label>/*.bin` frames with their keypoint files, sorted."""
+def compile_path_filter(path_filter: str, what: str = 'config.data.path_filter') -> re.Pattern:
+  """`path_filter` compiled; a bad regular expression is a ConfigError naming it."""
+  if not isinstance(path_filter, str):
+    raise config_lib.ConfigError(f'{what}={path_filter!r} must be a string (a regular '
+                                 'expression, or empty for all recordings)')
+  try:
+    return re.compile(path_filter)
+  except re.error as e:
+    raise config_lib.ConfigError(f'{what}={path_filter!r} is not a regular expression: {e}') from e
+
+
+def selected(rel_path: str, path_filter: str) -> bool:
+  """Whether `path_filter` (regex, `re.search`; '' = all) selects a ``/``-separated path."""
+  return not path_filter or re.search(path_filter, rel_path) is not None
+
+
+def find_frames(manual_dir: str, path_filter: str = '',
+                what: str = 'config.data.path_filter') -> list[Frame]:
+  """Lists `<subject>/<label>/*.bin` frames with their keypoint files, sorted.
+
+  Args:
+    manual_dir: the OpenSign-format folder.
+    path_filter: a regular expression searched in each frame's relative path
+      ``<subject>/<label>/<name>.bin`` (``/``-separated); '' selects all.
+    what: how the user named `path_filter`, for the messages.
+
+  Raises:
+    FileNotFoundError: no folder, or no frames in it.
+    ConfigError: a bad `path_filter`, or one that selects no frame.
+  """
   if not os.path.isdir(manual_dir):
     raise FileNotFoundError(f'OpenSign manual_dir does not exist: {manual_dir}')
-  frames = []
+  compile_path_filter(path_filter, what)
+  frames, total = [], 0
   for subject, label, name in frame_files(manual_dir):
+    total += 1
+    if not selected(f'{subject}/{label}/{name}', path_filter):
+      continue
     stem = os.path.join(manual_dir, subject, label, name[:-4])
     frames.append(Frame(stem + '.bin', stem + '_keypoints.json', subject, label))
-  if not frames:
+  if not total:
     raise FileNotFoundError(f'no <subject>/<label>/*.bin frames under {manual_dir}')
+  if not frames:
+    raise config_lib.ConfigError(f'{what}={path_filter!r} selects none of the {total} frames '
+                                 f'(<subject>/<label>/<name>.bin) under {manual_dir}')
   return frames
 
 
@@ -152,9 +210,45 @@ def extract_hands(rgb: np.ndarray, depth_mm: np.ndarray, pose: np.ndarray, focal
 
 @dataclasses.dataclass
 class OpenSignConfig(tfds.core.BuilderConfig):
+  """How hand crops are made from the frames and split.
+
+  Attributes:
+    crop_size: output side in pixels.
+    split_by: 'subject' (subject-independent 3:1:1) or 'frame' (random 3:1:1
+      of the images; subjects and recordings leak).
+    split_seed: seeds the split.
+    path_filter: regular expression selecting frames by relative path
+      (`find_frames`); '' selects all.
+    copies_per_frame: offline background-substituted copies per frame (r:
+      floor(r) each, one more for a seeded share of the frames; 0 = none; the
+      thesis: `THESIS_COPIES_PER_FRAME`). Originals are always kept.
+    substitution_seed: seeds which frames get the extra copy and each copy's
+      background.
+    background_dir, num_backgrounds, background_seed, background_crops: the
+      copies' background pool (`background_photos.substitution_pool`).
+    mask_tolerance, mask_dilation_px: the hand mask of the copies
+      (`image_ops.background_mask`).
+  """
   crop_size: int = 224
-  split_by: str = 'subject'  # 'subject' (independent) or 'frame' (thesis, leaks subjects)
+  split_by: str = 'subject'
   split_seed: int = 0
+  path_filter: str = ''
+  copies_per_frame: float = 0.0
+  substitution_seed: int = 0
+  background_dir: str = ''
+  num_backgrounds: int = 64
+  background_seed: int = 1
+  background_crops: int = 1
+  mask_tolerance: float = image_ops.BACKGROUND_TOLERANCE
+  mask_dilation_px: int = 2
+
+
+# The fields of `OpenSignConfig` that a prepared set depends on, beyond the
+# original three: in the fingerprint (and a custom config's name) only when
+# they are not the default, so that sets prepared before they existed stay valid.
+SELECTION_FIELDS = ('path_filter',)
+SUBSTITUTION_FIELDS = ('copies_per_frame', 'substitution_seed', 'background_dir', 'num_backgrounds',
+                       'background_seed', 'background_crops', 'mask_tolerance', 'mask_dilation_px')
 
 
 class OpenSign(tfds.core.GeneratorBasedBuilder):
@@ -163,10 +257,22 @@ class OpenSign(tfds.core.GeneratorBasedBuilder):
   VERSION = tfds.core.Version('1.0.0')
   RELEASE_NOTES = {'1.0.0': 'Hand crops from .bin RGB-D frames and OpenPose keypoints.'}
   BUILDER_CONFIGS = [
-      OpenSignConfig(name='crop224', crop_size=224, description='Thesis set-up: 224x224 crops.'),
+      OpenSignConfig(name='crop224', crop_size=224,
+                     description='224x224 crops, subject-independent 3:1:1 split.'),
       OpenSignConfig(name='crop64', crop_size=64, description='CPU-sized: 64x64 crops.'),
-      OpenSignConfig(name='crop224_frame_split', crop_size=224, split_by='frame',
-                     description='Thesis protocol: random 3:1:1 of images (subjects leak).'),
+      OpenSignConfig(
+          name='crop224_frame_split', crop_size=224, split_by='frame',
+          description='Random 3:1:1 split of the original images (subjects and '
+          'recordings leak); not the thesis protocol: see crop224_thesis.'),
+      OpenSignConfig(
+          name='crop224_thesis', crop_size=224, split_by='frame',
+          copies_per_frame=THESIS_COPIES_PER_FRAME,
+          description='Thesis protocol (ch. 3.3.1-3.3.2): originals plus offline '
+          'background-substituted copies (12304 per 8646 frames), random 3:1:1 split '
+          'of all images (recordings and copies leak across splits).'),
+      OpenSignConfig(name='crop64_thesis', crop_size=64, split_by='frame',
+                     copies_per_frame=THESIS_COPIES_PER_FRAME,
+                     description='crop224_thesis at CPU size: 64x64 crops.'),
   ]
   DEFAULT_CONFIG_NAME = 'crop224'
   MANUAL_DOWNLOAD_INSTRUCTIONS = """
@@ -181,80 +287,112 @@ class OpenSign(tfds.core.GeneratorBasedBuilder):
 
   def _info(self) -> tfds.core.DatasetInfo:
     s = self.builder_config.crop_size
+    features = {
+        'image': tfds.features.Image(shape=(s, s, 3), encoding_format='png'),
+        'depth': tfds.features.Tensor(shape=(s, s), dtype=np.float32),
+        'wrist_depth': tfds.features.Scalar(dtype=np.float32),
+        'label': tfds.features.ClassLabel(names=opensign_io.CLASSES),
+        'subject': tfds.features.Text(),
+        'side': tfds.features.ClassLabel(names=('left', 'right')),
+        'source': tfds.features.Text(),
+    }
+    if self.builder_config.copies_per_frame > 0:
+      # 0: the original crop; k >= 1: its k-th substituted copy, whose
+      # background is pool image `background` (-1 for originals).
+      features['copy'] = tfds.features.Scalar(dtype=np.int32)
+      features['background'] = tfds.features.Scalar(dtype=np.int32)
     return self.dataset_info_from_configs(
-        features=tfds.features.FeaturesDict({
-            'image': tfds.features.Image(shape=(s, s, 3), encoding_format='png'),
-            'depth': tfds.features.Tensor(shape=(s, s), dtype=np.float32),
-            'wrist_depth': tfds.features.Scalar(dtype=np.float32),
-            'label': tfds.features.ClassLabel(names=opensign_io.CLASSES),
-            'subject': tfds.features.Text(),
-            'side': tfds.features.ClassLabel(names=('left', 'right')),
-            'source': tfds.features.Text(),
-        }),
+        features=tfds.features.FeaturesDict(features),
         supervised_keys=('image', 'label'),
         metadata=tfds.core.MetadataDict(),
     )
 
   def _split_generators(self, dl_manager):
     manual_dir = os.fspath(dl_manager.manual_dir)
-    frames = find_frames(manual_dir)
+    cfg = self.builder_config
+    frames = find_frames(manual_dir, cfg.path_filter)
     # Taken before reading: a file changed while preparing shows up next time.
-    self.info.metadata['source_fingerprint'] = source_fingerprint(manual_dir, self.builder_config)
+    self.info.metadata['source_fingerprint'] = source_fingerprint(manual_dir, cfg)
     unknown = sorted({f.label for f in frames} - set(opensign_io.CLASSES))
     if unknown:
       raise ValueError(f'{manual_dir}: unknown label folders {unknown}; '
                        f'expected {opensign_io.CLASSES}')
-    cfg = self.builder_config
+    # Per frame, the copies (0 = original) each split holds.
     if cfg.split_by == 'subject':
       assign = split_subjects([f.subject for f in frames], cfg.split_seed)
-      splits = {k: [f for f in frames if f.subject in v] for k, v in assign.items()}
+      units = {k: {i: [0] for i, f in enumerate(frames) if f.subject in v} for k, v in assign.items()}
     elif cfg.split_by == 'frame':
-      order = np.random.default_rng(cfg.split_seed).permutation(len(frames))
-      n_tr, n_va = round(len(frames) * 0.6), round(len(frames) * 0.2)
-      idx = {
-          'train': order[:n_tr], 'validation': order[n_tr:n_tr + n_va], 'test': order[n_tr + n_va:]
-      }
-      splits = {k: [frames[i] for i in sorted(v)] for k, v in idx.items()}
-      log.warning('OpenSign split_by=frame: the same subjects appear in train and test '
-                  '(the thesis protocol); accuracy is not subject-independent.')
+      counts = background_photos.substitution_counts(len(frames), cfg.copies_per_frame,
+                                                     cfg.substitution_seed)
+      items = [(i, c) for i in range(len(frames)) for c in range(1 + int(counts[i]))]
+      units = {}
+      for k, idx in splits.split_random(len(items), cfg.split_seed).items():
+        units[k] = collections.defaultdict(list)
+        for j in sorted(idx):
+          units[k][items[j][0]].append(items[j][1])
+      log.warning(
+          'OpenSign %s: random 3:1:1 split of %d images (%d frames%s): the same subjects, '
+          'frames of one recording (near-duplicates, ~20 fps)%s appear in train, validation '
+          'and test; accuracy on it is optimistic and not subject-independent.', cfg.name,
+          len(items), len(frames),
+          f', {len(items) - len(frames)} substituted copies' if cfg.copies_per_frame else '',
+          ' and copies of one frame with other backgrounds' if cfg.copies_per_frame else '')
     else:
       raise ValueError(f"split_by must be 'subject' or 'frame', got {cfg.split_by!r}")
+    pool = None
+    if cfg.copies_per_frame > 0:
+      pool = background_photos.substitution_pool(cfg.crop_size, background_dir=cfg.background_dir,
+                                                 num_backgrounds=cfg.num_backgrounds,
+                                                 seed=cfg.background_seed,
+                                                 crops_per_photo=cfg.background_crops)
     self._bad = collections.Counter()
     self._bad_examples: list[str] = []
     focal = read_focal(manual_dir)
-    return {k: self._generate_examples(v, focal, k, manual_dir) for k, v in splits.items()}
+    return {
+        k:
+            self._generate_examples([(frames[i], tuple(c))
+                                     for i, c in sorted(v.items())], focal, k, manual_dir, pool)
+        for k, v in units.items()
+    }
 
-  def _generate_examples(self, frames: Sequence[Frame], focal_px: float, split: str,
-                         root: str) -> Iterator[tuple[str, dict]]:
-    size = self.builder_config.crop_size
-    for frame in frames:
+  def _generate_examples(self, frames: Sequence[tuple[Frame, tuple[int, ...]]], focal_px: float,
+                         split: str, root: str,
+                         pool: np.ndarray | None) -> Iterator[tuple[str, dict]]:
+    cfg = self.builder_config
+    for frame, copies in frames:
       try:
         rgb, depth = opensign_io.read_bin(frame.bin_path)
         pose, _, _ = openpose.read_frame(frame.keypoints_path)
       except (ValueError, OSError) as e:  # Corrupt/missing: skip and count.
         self._record_bad(split, f'{type(e).__name__}: {e}')
         continue
-      found, _ = extract_hands(rgb, depth, pose, focal_px, size)
+      found, _ = extract_hands(rgb, depth, pose, focal_px, cfg.crop_size)
       if not found:
         continue  # Both hands low or undetected: nothing to classify (ch. 3.3).
+      rel = os.path.relpath(frame.bin_path, root)
       for h in found:
-        # TFDS orders examples by a hash of the key: relative to the data
-        # root, so the same data gives the same order wherever it lies.
-        key = f'{os.path.relpath(frame.bin_path, root)}:{h["side"]}'
-        # Pre-encoded PNG: TFDS encodes arrays with TensorFlow, which we avoid.
-        png = cv2.imencode('.png', np.ascontiguousarray(h['image'][..., ::-1]))[1].tobytes()
-        yield key, {
-            'image':
-                png, 'depth':
-                    h['depth'], 'wrist_depth':
-                        h['wrist_depth'], 'label':
-                            frame.label, 'subject':
-                                frame.subject, 'side':
-                                    h['side'],
-            'source':
-                os.path.relpath(frame.bin_path,
-                                os.path.dirname(os.path.dirname(os.path.dirname(frame.bin_path))))
-        }
+        for copy in copies:
+          # TFDS orders examples by a hash of the key: relative to the data
+          # root, so the same data gives the same order wherever it lies.
+          key = f'{rel}:{h["side"]}' + (f':{copy}' if copy else '')
+          image, extra = h['image'], {}
+          if pool is not None:
+            background = -1
+            if copy:
+              image, background = background_photos.substituted_copy(h['image'], h['depth'],
+                                                                     h['wrist_depth'], pool,
+                                                                     key.replace(os.sep, '/'),
+                                                                     cfg.substitution_seed,
+                                                                     cfg.mask_tolerance,
+                                                                     cfg.mask_dilation_px)
+            extra = {'copy': copy, 'background': background}
+          # Pre-encoded PNG: TFDS encodes arrays with TensorFlow, which we avoid.
+          png = cv2.imencode('.png', np.ascontiguousarray(image[..., ::-1]))[1].tobytes()
+          yield key, {
+              'image': png, 'depth': h['depth'], 'wrist_depth': h['wrist_depth'],
+              'label': frame.label, 'subject': frame.subject, 'side': h['side'], 'source': rel,
+              **extra
+          }
     self._write_bad_report()
 
   def _record_bad(self, split: str, reason: str) -> None:
@@ -310,28 +448,89 @@ def check_manual_dir(manual_dir: str, what: str = 'config.data.manual_dir') -> s
   return manual_dir
 
 
+CONFIG_NAMES = tuple(c.name for c in OpenSign.BUILDER_CONFIGS)
+_DEFAULTS = {f.name: f.default for f in dataclasses.fields(OpenSignConfig)}
+
+
+def builder_config(name: str, *, path_filter: str = '', background_dir: str = '',
+                   num_backgrounds: int = 64, background_seed: int = 1, background_crops: int = 1,
+                   mask_tolerance: float = image_ops.BACKGROUND_TOLERANCE,
+                   mask_dilation_px: int = 2) -> OpenSignConfig:
+  """The builder config `name` with a recording filter and, if it substitutes, a background pool.
+
+  The background settings only matter to configs that write substituted
+  copies (``*_thesis``); other configs ignore them. A config that differs
+  from the registered one gets a name of its own, ``<name>_<8 hex digits>``
+  of the differing settings, so each filter or pool is a prepared set of
+  its own next to the others.
+
+  Args:
+    name: one of `CONFIG_NAMES`.
+    path_filter: see `find_frames`.
+    background_dir, num_backgrounds, background_seed, background_crops: see
+      `background_photos.substitution_pool` (``background_crops`` is its
+      ``crops_per_photo``).
+    mask_tolerance, mask_dilation_px: the copies' hand mask.
+
+  Returns:
+    An `OpenSignConfig` to pass as ``OpenSign(config=...)``.
+
+  Raises:
+    ConfigError: an unknown name or a bad filter.
+  """
+  registered = {c.name: c for c in OpenSign.BUILDER_CONFIGS}
+  if name not in registered:
+    raise config_lib.ConfigError(f'config.data.builder_config must be one of {CONFIG_NAMES}, got '
+                                 f'{name!r}')
+  compile_path_filter(path_filter)
+  base = registered[name]
+  changes = {'path_filter': path_filter}
+  if base.copies_per_frame > 0:
+    changes.update(background_dir=os.path.abspath(background_dir) if background_dir else '',
+                   background_seed=int(background_seed), mask_tolerance=float(mask_tolerance),
+                   mask_dilation_px=int(mask_dilation_px))
+    # Photos: every one is used, and `num_backgrounds` is not read; textures: no crops.
+    if background_dir:
+      changes['background_crops'] = int(background_crops)
+    else:
+      changes['num_backgrounds'] = int(num_backgrounds)
+  changes = {k: v for k, v in changes.items() if v != getattr(base, k)}
+  if not changes:
+    return base
+  digest = hashlib.sha256(json.dumps(changes, sort_keys=True).encode()).hexdigest()[:8]
+  return dataclasses.replace(base, name=f'{name}_{digest}', **changes)
+
+
 def source_fingerprint(manual_dir: str, builder_config: OpenSignConfig) -> dict:
   """What a prepared set was made from: source files (size, mtime) and builder config.
 
   Returns:
     ``{'config': {...}, 'files': {relative path: [size, mtime_ns]}}`` for
     ``camera.json`` and every ``<subject>/<label>/*.bin`` and
-    ``*_keypoints.json`` (the files `find_frames` and `read_focal` read).
+    ``*_keypoints.json`` that the config's ``path_filter`` selects (the files
+    `find_frames` and `read_focal` read); for a config that substitutes from
+    background photos, also ``<background_dir>/<path>`` for each photo.
   """
+  cfg = builder_config
   paths = ['camera.json'] if os.path.isfile(os.path.join(manual_dir, 'camera.json')) else []
-  paths += [
-      os.path.join(subject, label, name)
-      for subject, label, name in frame_files(manual_dir, ('.bin', '_keypoints.json'))
-  ]
+  for subject, label, name in frame_files(manual_dir, ('.bin', '_keypoints.json')):
+    stem = name[:-len('_keypoints.json')] if name.endswith('_keypoints.json') else name[:-4]
+    if selected(f'{subject}/{label}/{stem}.bin', cfg.path_filter):  # A frame's two files.
+      paths.append(os.path.join(subject, label, name))
   files = {}
   for path in paths:
     stat = os.stat(os.path.join(manual_dir, path))
     files[path.replace(os.sep, '/')] = [int(stat.st_size), int(stat.st_mtime_ns)]
   config = {
-      'name': builder_config.name, 'crop_size': builder_config.crop_size,
-      'split_by': builder_config.split_by, 'split_seed': builder_config.split_seed,
-      'version': str(OpenSign.VERSION)
+      'name': cfg.name, 'crop_size': cfg.crop_size, 'split_by': cfg.split_by,
+      'split_seed': cfg.split_seed, 'version': str(OpenSign.VERSION)
   }
+  # New settings only when set: sets prepared before they existed keep their fingerprint.
+  fields = SELECTION_FIELDS + (SUBSTITUTION_FIELDS if cfg.copies_per_frame > 0 else ())
+  config.update({k: getattr(cfg, k) for k in fields if getattr(cfg, k) != _DEFAULTS[k]})
+  if cfg.copies_per_frame > 0 and cfg.background_dir and os.path.isdir(cfg.background_dir):
+    for name, stat in background_photos.files_fingerprint(cfg.background_dir).items():
+      files[f'<background_dir>/{name}'] = stat
   return {'config': config, 'files': files}
 
 
@@ -361,8 +560,8 @@ def prepare(builder_kwargs: Mapping[str, Any], manual_dir: str, on_change: str =
   """The prepared OpenSign set of `manual_dir`: built once, rebuilt when its source changed.
 
   Args:
-    builder_kwargs: `OpenSign` arguments (``config``, ``data_dir``,
-      ``file_format``, ...).
+    builder_kwargs: `OpenSign` arguments (``config``: a name or a
+      `builder_config`, ``data_dir``, ``file_format``, ...).
     manual_dir: the OpenSign-format folder.
     on_change: when the prepared set's source fingerprint differs from the
       folder's: 'rebuild' (delete the prepared version and prepare again,
@@ -373,13 +572,15 @@ def prepare(builder_kwargs: Mapping[str, Any], manual_dir: str, on_change: str =
     The prepared builder.
 
   Raises:
-    ConfigError, FileNotFoundError: see `check_manual_dir`.
+    ConfigError, FileNotFoundError: see `check_manual_dir` and `find_frames`
+      (a path filter that selects nothing).
     ValueError: the source changed and ``on_change='error'``.
   """
   if on_change not in ON_CHANGE:
     raise ValueError(f'on_change must be one of {ON_CHANGE}, got {on_change!r}')
   check_manual_dir(manual_dir, what)
   builder = OpenSign(**builder_kwargs)
+  find_frames(manual_dir, builder.builder_config.path_filter)  # No frame selected: an error now.
   if builder.is_prepared():
     change = describe_change(builder.info.metadata.get('source_fingerprint'),
                              source_fingerprint(manual_dir, builder.builder_config))

@@ -10,6 +10,10 @@ everywhere.
     >>> splits.split_subjects([f's{i}' for i in range(10)], seed=3)
     {'train': [...6 names], 'validation': [...2], 'test': [...2]}
 
+`split_random` is the other protocol, a random 3:1:1 split of items (images
+or frames) that ignores who is in them; only the thesis-reproduction
+protocols use it, and they warn that it leaks subjects.
+
 The split names are `SPLITS` in all Python code. On-disk folder names of a
 real data set stay as the data set has them (IsoGD's ``valid``:
 `gesture_jax.data.isogd.SPLIT_FOLDERS`).
@@ -97,3 +101,33 @@ def split_subjects(subjects: Iterable[Hashable], seed: int | Sequence[int] = 0,
     out[name] = sorted(order[start:start + sizes[name]])
     start += sizes[name]
   return {name: out[name] for name in SPLITS}
+
+
+def split_random(num_items: int, seed: int | Sequence[int] = 0,
+                 fractions: Sequence[float] = FRACTIONS) -> dict[str, np.ndarray]:
+  """A random train / validation / test split of item indices (subjects leak).
+
+  The items are shuffled by ``np.random.default_rng(seed)``; validation and
+  test take ``round(N x share)`` each after the ``round(N x share)`` of train,
+  and test the rest.
+
+  Args:
+    num_items: N.
+    seed: a non-negative integer or a sequence of them.
+    fractions: (train, validation, test) weights.
+
+  Returns:
+    {'train': int64 [n], 'validation': [n], 'test': [n]}: disjoint indices
+    covering range(N), each in shuffled order.
+  """
+  if len(fractions) != len(SPLITS) or any(not f >= 0 for f in fractions) or fractions[0] <= 0:
+    raise ValueError(f'fractions must be (train, validation, test) weights >= 0 with train > 0, '
+                     f'got {tuple(fractions)}')
+  total = sum(fractions)
+  order = np.random.default_rng(seed).permutation(num_items)
+  n_train = round(num_items * (fractions[0] / total))
+  n_val = round(num_items * (fractions[1] / total))
+  return {
+      'train': order[:n_train], 'validation': order[n_train:n_train + n_val],
+      'test': order[n_train + n_val:]
+  }

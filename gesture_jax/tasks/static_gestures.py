@@ -5,10 +5,15 @@
     >>> summary['test']['accuracy']
 
 `train_static` prepares the OpenSign-format TFDS data set from
-``config.data.manual_dir`` (hand crops, `gesture_jax.data.opensign`), builds
+``config.data.manual_dir`` (hand crops, `gesture_jax.data.opensign`; the
+recordings ``config.data.path_filter`` selects), builds
 the model named by ``config.model.name`` (``small_cnn`` or ``inception_v3``,
 optionally initialized from a Keras .h5 file), and runs the shared training
-loop with the thesis's augmentation inside the jitted step.
+loop with the thesis's augmentation inside the jitted step. Background
+substitution draws from the photos in ``config.data.background_dir``
+(`gesture_jax.data.background_photos`) or, by default, from procedural
+textures; the ``*_thesis`` builder configs also use that pool for the
+substituted copies they write when preparing.
 """
 
 from __future__ import annotations
@@ -19,11 +24,13 @@ import os
 
 import ml_collections
 
+import numpy as np
+
+from gesture_jax import config as config_lib
 from gesture_jax import files
-from gesture_jax.data import augment, opensign, pipeline
-from gesture_jax.data import backgrounds
+from gesture_jax.data import augment, background_photos, opensign, pipeline
 from gesture_jax.models import classifier, preprocessing
-from gesture_jax.train import loop
+from gesture_jax.train import early_stopping, loop
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +68,58 @@ def make_preprocess(aug: augment.AugmentConfig):
 
 MODEL_NAMES = ('small_cnn', 'inception_v3')
 
+# Every key of ``config.data``, with its default.
+DATA_KEYS = dict(
+    manual_dir='',  # OpenSign-format frames (see gesture_jax.data.opensign).
+    data_dir='',  # Where TFDS writes the prepared set ('' = ~/tensorflow_datasets).
+    # crop224 | crop64 | crop224_frame_split | crop224_thesis | crop64_thesis.
+    builder_config='crop224',
+    # Regular expression searched in '<subject>/<label>/<name>.bin' ('' = all
+    # recordings), e.g. the 1.5 m sessions of ch. 3.3.1; a prepared set of its own.
+    path_filter='',
+    # Folder of background photos (jpg/png/bmp/...; ch. 3.3.2: ~1100 pattern and
+    # indoor images); '' = procedural textures (gesture_jax.data.backgrounds).
+    background_dir='',
+    num_backgrounds=64,  # Procedural textures only: the pool size.
+    background_seed=1,  # The textures' seed, or the photos' random-crop seed.
+    background_crops=1,  # Photos only: crop-size squares per photo (centre first).
+)
+
+
+def validate_data(config: ml_collections.ConfigDict, check_data: bool = True) -> None:
+  """Checks ``config.data``: known keys, builder config, filter, background photos.
+
+  Args:
+    config: the experiment config.
+    check_data: also check the folders (``manual_dir`` and the frames the
+      filter selects; ``background_dir`` has at least one readable image).
+
+  Raises:
+    ConfigError, FileNotFoundError: one line naming the key and the problem.
+  """
+  data = config.data
+  unknown = sorted(set(data.keys()) - set(DATA_KEYS))
+  if unknown:
+    raise config_lib.ConfigError(f'config.data has unknown keys {unknown}; valid: '
+                                 f'{sorted(DATA_KEYS)}')
+  if data.builder_config not in opensign.CONFIG_NAMES:
+    raise config_lib.ConfigError(f'config.data.builder_config must be one of '
+                                 f'{opensign.CONFIG_NAMES}, got {data.builder_config!r}')
+  opensign.compile_path_filter(data.get('path_filter', ''))
+  for key, minimum in (('num_backgrounds', 1), ('background_seed', 0), ('background_crops', 1)):
+    value = data.get(key, DATA_KEYS[key])
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+      raise config_lib.ConfigError(f'config.data.{key}={value!r} must be an integer >= {minimum}')
+  background_dir = data.get('background_dir', '')
+  if not isinstance(background_dir, str):
+    raise config_lib.ConfigError(f'config.data.background_dir={background_dir!r} must be a '
+                                 "folder path or '' (procedural textures)")
+  if check_data:
+    if background_dir:
+      background_photos.check_background_dir(background_dir)
+    opensign.check_manual_dir(data.manual_dir)
+    opensign.find_frames(data.manual_dir, data.get('path_filter', ''))
+
 
 def validate(config: ml_collections.ConfigDict, workdir: str, check_data: bool = True) -> None:
   """Checks everything a run can check before long work; raises a one-line error.
@@ -68,17 +127,13 @@ def validate(config: ml_collections.ConfigDict, workdir: str, check_data: bool =
   Args:
     config: the experiment config.
     workdir: the run directory (created and checked for writing).
-    check_data: also check ``config.data.manual_dir`` (False when the caller
+    check_data: also check the data folders (False when the caller
       generates the data after this check, as the demo does).
   """
-  from gesture_jax import config as config_lib
   if config.model.name not in MODEL_NAMES:
     raise config_lib.ConfigError(f'config.model.name must be one of {MODEL_NAMES}, got '
                                  f'{config.model.name!r}')
-  names = [c.name for c in opensign.OpenSign.BUILDER_CONFIGS]
-  if config.data.builder_config not in names:
-    raise config_lib.ConfigError(f'config.data.builder_config must be one of {names}, got '
-                                 f'{config.data.builder_config!r}')
+  validate_data(config, check_data=False)
   augment_config(config)
   weights = config.model.get('keras_weights')
   if weights and not os.path.isfile(weights):
@@ -86,7 +141,19 @@ def validate(config: ml_collections.ConfigDict, workdir: str, check_data: bool =
   loop.validate_config(config)
   files.check_writable_dir(workdir, '--workdir')
   if check_data:
-    opensign.check_manual_dir(config.data.manual_dir)
+    validate_data(config)
+
+
+def builder_config(config: ml_collections.ConfigDict) -> opensign.OpenSignConfig:
+  """The OpenSign builder config of ``config.data`` (filter and background pool applied)."""
+  data = config.data
+  return opensign.builder_config(data.builder_config, path_filter=data.get('path_filter', ''),
+                                 background_dir=data.get('background_dir',
+                                                         ''), num_backgrounds=data.num_backgrounds,
+                                 background_seed=data.background_seed,
+                                 background_crops=data.get('background_crops', 1),
+                                 mask_tolerance=config.augment.mask_tolerance,
+                                 mask_dilation_px=config.augment.mask_dilation_px)
 
 
 def prepare_dataset(config: ml_collections.ConfigDict):
@@ -94,7 +161,7 @@ def prepare_dataset(config: ml_collections.ConfigDict):
   data = config.data
   builder = opensign.prepare(
       {
-          'config': data.builder_config, 'data_dir': data.data_dir or None,
+          'config': builder_config(config), 'data_dir': data.data_dir or None,
           'file_format': 'array_record'
       }, data.manual_dir)
   report = opensign.bad_sample_report(builder)
@@ -106,13 +173,28 @@ def prepare_dataset(config: ml_collections.ConfigDict):
   return builder, splits
 
 
+def training_pool(config: ml_collections.ConfigDict, size: int) -> tuple[np.ndarray, int]:
+  """The training-time background pool [N, size, size, 3] and the unreadable photos' count."""
+  data = config.data
+  if not config.augment.p_background:
+    # No substitution in the step (e.g. the thesis protocol, which substituted
+    # offline): one blank image keeps the step's inputs the same.
+    return np.zeros((1, size, size, 3), np.uint8), 0
+  if data.get('background_dir'):
+    pool, skipped = background_photos.load_background_photos(
+        data.background_dir, size, crops_per_photo=data.get('background_crops', 1),
+        seed=data.background_seed)
+    return pool, len(skipped)
+  return background_photos.substitution_pool(size, num_backgrounds=data.num_backgrounds,
+                                             seed=data.background_seed), 0
+
+
 def build_task(config: ml_collections.ConfigDict) -> loop.Task:
   builder, splits = prepare_dataset(config)
   class_names = tuple(builder.info.features['label'].names)
   size = builder.builder_config.crop_size
   model = build_model(config, len(class_names))
-  pool = backgrounds.background_pool(config.data.background_seed, config.data.num_backgrounds, size,
-                                     size)
+  pool, bad_backgrounds = training_pool(config, size)
   init_variables = None
   if config.model.get('keras_weights'):
     from gesture_jax.models import inception_v3
@@ -126,8 +208,8 @@ def build_task(config: ml_collections.ConfigDict) -> loop.Task:
   return loop.Task(model=model, splits=splits, preprocess=make_preprocess(augment_config(config)),
                    class_names=class_names, consts={'backgrounds': pool},
                    init_variables=init_variables,
-                   meta={'input_size': size,
-                         'model': config.model.to_dict()}, summary={'bad_samples': report['total']})
+                   meta={'input_size': size, 'model': config.model.to_dict()},
+                   summary={'bad_samples': report['total'], 'bad_backgrounds': bad_backgrounds})
 
 
 def train_static(config: ml_collections.ConfigDict, workdir: str, **kwargs) -> dict:
@@ -141,14 +223,7 @@ def base_config() -> ml_collections.ConfigDict:
   """Every key the static pipeline reads, with the thesis's defaults (ch. 3.3)."""
   c = ml_collections.ConfigDict()
   c.seed = 0
-  c.data = ml_collections.ConfigDict(
-      dict(
-          manual_dir='',  # OpenSign-format frames (see gesture_jax.data.opensign).
-          data_dir='',  # Where TFDS writes the prepared set ('' = ~/tensorflow_datasets).
-          builder_config='crop224',  # crop224 | crop64 | crop224_frame_split.
-          num_backgrounds=64,  # Procedural pattern pool for background substitution.
-          background_seed=1,
-      ))
+  c.data = ml_collections.ConfigDict(DATA_KEYS)
   c.model = ml_collections.ConfigDict(
       dict(
           name='inception_v3',
@@ -167,7 +242,9 @@ def base_config() -> ml_collections.ConfigDict:
           eval_batch_size=100,
           log_every_steps=20,
           checkpoint_every_steps=200,
-          label_smoothing=0.0))
+          label_smoothing=0.0,
+          # Off (patience 0); see gesture_jax.train.early_stopping.
+          early_stopping=ml_collections.ConfigDict(early_stopping.DEFAULTS)))
   c.optim = ml_collections.ConfigDict(
       dict(
           name='adam',

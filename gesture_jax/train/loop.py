@@ -9,7 +9,8 @@ Config keys read here (see `gesture_jax/configs/static_synthetic.py`): ``seed``,
 label_smoothing}``, ``optim.{name, learning_rate, decay, momentum,
 grad_clip_norm}``, ``phase_order`` and ``phases.<name>.{epochs, rules}``,
 ``checkpoint.{keep, best_metric, best_mode}`` (best_mode 'max' by default;
-'min' for a loss).
+'min' for a loss), optionally ``train.early_stopping``
+(`gesture_jax.train.early_stopping`).
 
 `validate_config` checks these keys; tasks call it before they make or
 prepare data, and `train_and_evaluate` calls it before it writes anything.
@@ -21,9 +22,10 @@ The loop, in the order things happen:
      intact checkpoint (exact resume: the step fixes phase, epoch and batch);
   3. phases: each builds its masked optimizer once and compiles its step;
      epochs of steps, validation at each epoch end (best-by-metric
-     checkpoint), periodic logging and checkpoints. The steps' measurements
-     stay on the device and are read back only on logging, checkpoint and
-     epoch-end steps, so the host never makes the device wait in between;
+     checkpoint; early stopping ends training there), periodic logging and
+     checkpoints. The steps' measurements stay on the device and are read
+     back only on logging, checkpoint and epoch-end steps, so the host never
+     makes the device wait in between;
      the NaN guard then checks every step since the last read-back;
   4. final evaluation of the best checkpoint on validation and test, and
      ``summary.json`` (with the task's own facts, `Task.summary`).
@@ -54,7 +56,7 @@ from gesture_jax import config as config_lib
 from gesture_jax import files, plots
 from gesture_jax.data import pipeline
 from gesture_jax.train import checkpoint as ckpt_lib
-from gesture_jax.train import freeze
+from gesture_jax.train import early_stopping, freeze
 from gesture_jax.train import metrics as metrics_lib
 from gesture_jax.train import steps
 
@@ -106,7 +108,7 @@ class Task:
 
 # The keys of summary.json that the loop writes itself.
 SUMMARY_KEYS = ('workdir', 'final_step', 'best_step', 'classes', 'num_devices', 'phase_starts',
-                'phases', 'train_steps_per_s', 'validation', 'test')
+                'phases', 'train_steps_per_s', 'early_stopped_at', 'validation', 'test')
 
 
 def make_optimizer(config: ml_collections.ConfigDict,
@@ -245,6 +247,7 @@ def validate_config(config: ml_collections.ConfigDict, num_train_examples: int |
     raise config_lib.ConfigError(
         f'config.phases.{{{",".join(order)}}}.epochs are all 0: nothing would be trained '
         '(set at least one phase\'s epochs >= 1)')
+  early_stopping.validate_config(config, order)
 
 
 _REQUIRED = object()  # `_value`'s default: the key must be there.
@@ -425,6 +428,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
   bar = None
   try:
     restored = ckpt.restore_latest(abstract_for)
+    stopper, stopping = early_stopping.from_config(config), early_stopping.initial_state()
     if restored is None:
       start_step, state_phase = 0, schedule.phase_of(0)
       _, tx = build_phase(state_phase)
@@ -435,6 +439,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
     else:
       ckpt.discard_after(restored)
       start_step, state_phase = restored.step, int(restored.meta['phase'])
+      stopping = dict(restored.meta.get('early_stopping', stopping))
       state = restored.state
       log.info('resumed from step %d (phase %s)', start_step, phase_names[state_phase])
     # Written only now: a folder that holds another model keeps its own config.
@@ -445,7 +450,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
     base_meta = {'class_names': list(task.class_names), **dict(task.meta)}
 
     def save(step, phase, metrics=None):
-      ckpt.save(step, state, meta={**base_meta, 'step': step, 'phase': phase}, metrics=metrics)
+      meta = {**base_meta, 'step': step, 'phase': phase, 'early_stopping': stopping}
+      ckpt.save(step, state, meta=meta, metrics=metrics)
 
     eval_fn = jax.jit(steps.make_eval_step(task.model.apply, task.preprocess, task.loss_fn),
                       in_shardings=(replicated, replicated, data_sharding, replicated))
@@ -455,6 +461,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
     timed_steps, timed_s = 0, 0.0  # Training throughput, compile and evaluation left out.
     for p, phase in enumerate(phase_names):
       phase_end = schedule.phase_starts[p] + schedule.phase_epochs[p] * steps_per_epoch
+      if stopping['stopped_at'] is not None:
+        break  # Stopped early (maybe before a resume): the best checkpoint is the result.
       if step >= phase_end or schedule.phase_epochs[p] == 0:
         continue
       mask, tx = build_phase(p)
@@ -475,7 +483,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
                  desc=f'phase {p + 1}/{len(phase_names)} {phase}', unit='step')
       synced = None  # (time, step) of the last read-back; None until the step is compiled.
       pending = []  # Device measurements of the steps since the last read-back.
-      while step < phase_end:
+      while step < phase_end and stopping['stopped_at'] is None:
         epoch = step // steps_per_epoch
         start_batch = step - epoch * steps_per_epoch
         for batch in pipeline.iterate_batches(train_src, batch_size, seed=seed, epoch=epoch,
@@ -512,6 +520,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
             if task.loss_fn is None:
               val['val/accuracy'] = float(np.mean(res['preds'] == res['labels']))
             writer.write(step, val)
+            stopping = early_stopping.update(stopper, stopping, val, phase, step)
+            if stopping['stopped_at'] is not None:
+              log.info(
+                  'early stopping at step %d: no %s improvement over %.4f (step %s) in %d '
+                  'validations', step, stopper.monitor, stopping['best'], stopping['best_step'],
+                  stopper.patience)
             save(step, p, metrics=val)
           elif save_now:
             save(step, p)
@@ -519,7 +533,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
             synced = (time.perf_counter(), step)  # Evaluation and saving are not training.
           if stop_now:
             raise KeyboardInterrupt(f'interrupted at step {step} (testing aid)')
-          if step >= phase_end:
+          if step >= phase_end or stopping['stopped_at'] is not None:
             break
       bar.close()
     ckpt.wait()
@@ -538,7 +552,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
       'workdir': os.path.abspath(workdir), 'final_step': step,
       'best_step': None if best is None else best.step, 'classes': list(task.class_names),
       'num_devices': len(devices), 'phase_starts': list(schedule.phase_starts),
-      'phases': list(phase_names), 'train_steps_per_s': timed_steps / timed_s if timed_s else None
+      'phases': list(phase_names), 'train_steps_per_s': timed_steps / timed_s if timed_s else None,
+      'early_stopped_at': stopping['stopped_at']
   }
   summary.update(evaluate_splits(config, workdir, task, final, devices=devices))
   summary.update(task.summary)

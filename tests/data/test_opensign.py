@@ -223,3 +223,77 @@ def test_manual_dir_errors_are_one_line(tmp_path):
   with pytest.raises(ConfigError, match=r'^config\.data\.manual_dir is empty'):
     opensign.check_manual_dir('')
   assert not (tmp_path / 'open_sign').exists()  # Nothing was prepared.
+
+
+def _write_sessions(manual):
+  """Subjects s0..s4, labels A and L, one frame at 1.5 m and one at 3 m per (subject, label)."""
+  for si, subject in enumerate(SUBJECTS):
+    for li, label in enumerate(['A', 'L']):
+      d = manual / subject / label
+      d.mkdir(parents=True)
+      for distance in ('d150', 'd300'):
+        _frame(str(d / f'{subject}_{label}_{distance}_000000000000'), (200, 10 * li, 10 * si))
+  (manual / 'camera.json').write_text('{"focal_px": %f}' % FOCAL)
+
+
+def _prepare_filtered(root, path_filter, name='crop64'):
+  config = opensign.builder_config(name, path_filter=path_filter)
+  return opensign.prepare(
+      {'config': config, 'data_dir': str(root / 'tfds'), 'file_format': 'array_record'},
+      str(root / 'manual'))
+
+
+def test_path_filter_selects_exactly_the_matching_recordings(tmp_path):
+  _write_sessions(tmp_path / 'manual')
+  builder = _prepare_filtered(tmp_path, r'_d150_')
+  sources = sorted(
+      x['source'].decode() for split in builder.as_data_source().values() for x in split)
+  assert sources == sorted(
+      os.path.join(s, label, f'{s}_{label}_d150_000000000000.bin')
+      for s in SUBJECTS
+      for label in ('A', 'L'))
+  # Only the selected frames are in the fingerprint: a new 3 m frame does not rebuild it.
+  fingerprint = builder.info.metadata['source_fingerprint']
+  assert fingerprint['config']['path_filter'] == '_d150_'
+  assert sorted(fingerprint['files']) == ['camera.json'] + sorted(
+      f'{s}/{label}/{s}_{label}_d150_000000000000{ext}' for s in SUBJECTS for label in ('A', 'L')
+      for ext in ('.bin', '_keypoints.json'))
+  # A filter on subjects: its own builder config (a distinct prepared set).
+  other = _prepare_filtered(tmp_path, r'^s[012]/')
+  assert other.builder_config.name != builder.builder_config.name
+  assert other.data_dir != builder.data_dir
+  assert {x['subject'].decode() for split in other.as_data_source().values() for x in split
+         } == {'s0', 's1', 's2'}
+  assert sum(len(v) for v in other.as_data_source().values()) == 12
+  # Nothing to filter: the registered config, unchanged fingerprint (no path_filter key).
+  plain = opensign.builder_config('crop64')
+  assert plain is next(c for c in opensign.OpenSign.BUILDER_CONFIGS if c.name == 'crop64')
+  assert 'path_filter' not in opensign.source_fingerprint(str(tmp_path / 'manual'), plain)['config']
+
+
+def test_path_filter_without_matches_is_an_error_naming_it(tmp_path):
+  _write_sessions(tmp_path / 'manual')
+  with pytest.raises(
+      ConfigError, match=r"^config\.data\.path_filter='_d500_' selects none of the "
+      r'20 frames \(<subject>/<label>/<name>\.bin\) under \S+/manual$'):
+    _prepare_filtered(tmp_path, '_d500_')
+  with pytest.raises(ConfigError, match=r"path_filter='\[' is not a regular expression"):
+    opensign.builder_config('crop64', path_filter='[')
+  assert not (tmp_path / 'tfds').exists()  # Refused before anything was prepared.
+
+
+def test_changing_the_background_photos_rebuilds_a_thesis_set(tmp_path, caplog):
+  import cv2
+  caplog.set_level(logging.WARNING, logger='gesture_jax.data.opensign')
+  _write_manual(tmp_path / 'manual')
+  photos = tmp_path / 'photos'
+  photos.mkdir()
+  cv2.imwrite(str(photos / 'a.png'), np.full((70, 80, 3), 90, np.uint8))
+  config = opensign.builder_config('crop64_thesis', background_dir=str(photos))
+  kwargs = {'config': config, 'data_dir': str(tmp_path / 'tfds'), 'file_format': 'array_record'}
+  first = opensign.prepare(kwargs, str(tmp_path / 'manual'))
+  assert first.info.metadata['source_fingerprint']['files']['<background_dir>/a.png']
+  cv2.imwrite(str(photos / 'b.jpg'), np.full((70, 80, 3), 10, np.uint8))
+  opensign.prepare(kwargs, str(tmp_path / 'manual'))
+  (warning,) = _warnings(caplog)
+  assert '1 files added (e.g. <background_dir>/b.jpg)' in warning
