@@ -485,3 +485,17 @@ def test_loader_is_one_jitted_function_equal_to_the_pieces(trained):
     predict(np.zeros((3, 21, 3), np.float32))
   with pytest.raises(FileNotFoundError, match='not a depth run'):
     inference.load_depth_estimators(data)
+
+
+def test_confidence_thresholds_are_validated_before_any_work(tmp_path):
+  from gesture_jax.configs import depth_estimators as configs
+  config = configs.get_config('tiny')
+  config.data.confidence.body_joints = {'RHand': 0.3}  # not a BODY_25 name
+  with pytest.raises(config_lib.ConfigError, match="config.data.confidence.body_joints: unknown "
+                     "joint 'RHand'"):
+    de.validate(config, str(tmp_path / 'run'))
+  config.data.confidence.body_joints = {}
+  config.data.confidence.hand = 2.0
+  with pytest.raises(config_lib.ConfigError, match=r'config.data.confidence.hand must be in'):
+    de.validate(config, str(tmp_path / 'run'))
+  assert not os.path.exists(tmp_path / 'run')  # nothing was started

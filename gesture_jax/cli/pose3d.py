@@ -16,6 +16,12 @@ warm start from the previous frame), and writes to --out:
                 (yellow) over the model's projection (green / red), beside a
                 3D view of the fitted skeleton.
 
+With several people in the files, one person is followed through the clip
+(`openpose.read_sequence`: by default the largest, most confident one;
+`--person INDEX` or `--person X,Y` picks another); frames without that person
+are missing, never someone else. Points at or below `--body-confidence` /
+`--hand-confidence` are missing (`gesture_jax.pose.confidence`).
+
 Frames without a person, without neck or hips, or from unreadable files get a
 status (NOT_FITTABLE) instead of stopping the run; the counts are printed at
 the end. A thin layer: `add_parser` for `gesture_jax.cli`, `run` does the work.
@@ -23,10 +29,12 @@ the end. A thin layer: `add_parser` for `gesture_jax.cli`, `run` does the work.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 
 from gesture_jax import batching, files, plots
+from gesture_jax.pose import confidence
 
 DESCRIPTION = """\
 Fits the 19-angle kinematic body model (thesis ch. 5) to OpenPose BODY_25
@@ -39,6 +47,23 @@ status NOT_FITTABLE; the run goes on.
 CHUNK_FRAMES = 32  # frames per jitted call (one compile; the progress bar's step)
 
 
+def _person(text: str):
+  """--person: an index ('0') or a pixel ('640,300')."""
+  parts = text.split(',')
+  try:
+    if len(parts) == 1:
+      index = int(parts[0])
+      if index < 0:
+        raise ValueError
+      return index
+    if len(parts) == 2:
+      return (float(parts[0]), float(parts[1]))
+  except ValueError:
+    pass
+  raise argparse.ArgumentTypeError(f'expected an index (e.g. 0) or a pixel X,Y (e.g. 640,300), '
+                                   f'got {text!r}')
+
+
 def add_parser(sub) -> None:
   """Adds the `pose3d` subcommand to an argparse subparsers object."""
   p = sub.add_parser('pose3d', help='3D body pose from OpenPose JSON (thesis ch. 5)',
@@ -47,6 +72,17 @@ def add_parser(sub) -> None:
       '--keypoints', required=True,
       help='folder of OpenPose *_keypoints.json files (video, webcam or --image_dir output)')
   p.add_argument('--video', default=None, help='which video, if the folder holds several')
+  p.add_argument(
+      '--person', default=None, type=_person,
+      help='whom to follow when several people are in view: an index in OpenPose\'s order '
+      '(e.g. 0) or a pixel X,Y near their neck (e.g. 640,300); default: the largest, most '
+      'confident person over the first 30 frames')
+  p.add_argument(
+      '--body-confidence', type=float, default=confidence.DEFAULT_BODY,
+      help='body points at or below this confidence are missing (default: '
+      'OpenPose\'s --render_threshold)')
+  p.add_argument('--hand-confidence', type=float, default=confidence.DEFAULT_HAND,
+                 help='hand points at or below this confidence are missing')
   p.add_argument('--out', required=True, help='output folder')
   p.add_argument('--mode', choices=('upper', 'lower', 'full'), default='upper',
                  help='which keypoints and angles to fit (ch. 5.7)')
@@ -112,8 +148,14 @@ def run(args, overrides=()) -> dict:
     raise ValueError(f'--height-m must be a positive height in metres, got {args.height_m}')
   if not os.path.isdir(args.keypoints):
     raise FileNotFoundError(f'--keypoints {args.keypoints}: no such folder')
+  try:
+    thresholds = confidence.from_config(
+        {'body': args.body_confidence, 'hand': args.hand_confidence})
+  except ValueError as e:
+    raise ValueError(f'--body-confidence / --hand-confidence: {e}') from None
   files.check_writable_dir(args.out, '--out')
-  seq = openpose.read_sequence(args.keypoints, video=args.video, strict=False)
+  seq = openpose.read_sequence(args.keypoints, video=args.video, strict=False, person=args.person,
+                               thresholds=thresholds)
   bones = body.bone_lengths(args.height_m)
   cam = None
   if args.focal_px is not None:
@@ -130,6 +172,8 @@ def run(args, overrides=()) -> dict:
     frames.append({
         'frame_index': int(frame_number),
         'status': names[i],
+        'person_present': bool(seq.present[i]),
+        'people_in_view': int(seq.num_people[i]),
         'angles': [float(v) for v in res.angles[i]] if ok else None,
         'joints3d': np.round(res.joints3d[i], 5).tolist() if ok else None,
         'loss': float(res.loss[i]),
@@ -149,6 +193,13 @@ def run(args, overrides=()) -> dict:
           'reprojection_rmse_px': 'input pixels'
       },
       'status_counts': counts,
+      'person': {
+          'rule': ('largest_confident' if args.person is None else
+                   'index' if isinstance(args.person, int) else 'point'), 'track_id': seq.track_id,
+          'handed_over_to': list(seq.handed_over_to), 'frames_present': int(seq.present.sum()),
+          'max_people_in_view': int(seq.num_people.max(initial=0))
+      },
+      'confidence_thresholds': {'body': args.body_confidence, 'hand': args.hand_confidence},
       'bad_files': list(seq.bad_files),
       'nonfinite_files': list(seq.nonfinite_files),
       'frames': frames,
@@ -181,6 +232,7 @@ def run(args, overrides=()) -> dict:
 
   summary = {
       'frames': len(frames), 'status_counts': counts, 'bad_files': len(seq.bad_files),
+      'person_frames': int(seq.present.sum()), 'track_id': seq.track_id,
       'nonfinite_files': len(seq.nonfinite_files), 'plots': int(chosen.size),
       'json': os.path.abspath(json_path), 'npz': os.path.abspath(npz_path)
   }
@@ -189,5 +241,9 @@ def run(args, overrides=()) -> dict:
   print(f'pose3d: {len(frames)} frames: {counts["OK"]} OK, {counts["NOT_CONVERGED"]} not '
         f'converged, {counts["NOT_FITTABLE"]} not fittable ({len(seq.bad_files)} unreadable '
         f'files){rmse}')
+  if int(seq.num_people.max(initial=0)) > 1:
+    print(f'pose3d: followed one person (track {seq.track_id}) through '
+          f'{int(seq.present.sum())} of {len(frames)} frames; up to '
+          f'{int(seq.num_people.max())} people in view')
   print(f'wrote {json_path}, {npz_path} and {int(chosen.size)} PNGs to {plot_dir}')
   return summary

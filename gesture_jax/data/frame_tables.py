@@ -36,7 +36,7 @@ import numpy as np
 
 from gesture_jax import batching
 from gesture_jax.data import isogd
-from gesture_jax.pose import filtering, openpose, skeleton
+from gesture_jax.pose import confidence, filtering, openpose, skeleton
 
 log = logging.getLogger(__name__)
 
@@ -95,8 +95,10 @@ def _filter_videos(videos: list[dict], window: int) -> None:
         v[k] = o[..., a:b, :]
 
 
-def read_synthetic(root: str, split: str, filter_window: int = filtering.DEFAULT_WINDOW,
-                   skips: collections.Counter | None = None) -> dict[str, np.ndarray]:
+def read_synthetic(
+    root: str, split: str, filter_window: int = filtering.DEFAULT_WINDOW,
+    skips: collections.Counter | None = None, *,
+    thresholds: confidence.Thresholds = confidence.Thresholds()) -> dict[str, np.ndarray]:
   """Frame table of one split of the synthetic upper-body world.
 
   Args:
@@ -105,6 +107,8 @@ def read_synthetic(root: str, split: str, filter_window: int = filtering.DEFAULT
     split: 'train', 'validation' or 'test' (``valid_list.txt`` on disk).
     filter_window: skeleton filter window K (odd; 1 = no filtering).
     skips: Counter that receives the reasons for skipped videos/frames.
+    thresholds: per-joint confidence thresholds (``pose.confidence``): weaker
+      points are missing before filtering.
 
   Returns:
     The frame table (see the module docstring).
@@ -138,7 +142,7 @@ def read_synthetic(root: str, split: str, filter_window: int = filtering.DEFAULT
       continue
     t_gt = len(gt['neck_depth'])
     try:
-      seq = openpose.read_sequence(kp_dir, strict=False)
+      seq = openpose.read_sequence(kp_dir, strict=False, thresholds=thresholds)
     except (OSError, ValueError) as e:
       count_skip(skips, 'missing_keypoints', f'{kp_dir}: {e}')
       continue
@@ -206,8 +210,10 @@ def patch_median_depth(depth: np.ndarray, xy, patch: int = DEPTH_PATCH) -> np.nd
   return out.reshape(xy.shape[:-1])
 
 
-def read_opensign(manual_dir: str, patch: int = DEPTH_PATCH, min_confidence: float = 0.0,
-                  skips: collections.Counter | None = None) -> dict[str, np.ndarray]:
+def read_opensign(
+    manual_dir: str, patch: int = DEPTH_PATCH, min_confidence: float = 0.0,
+    skips: collections.Counter | None = None, *,
+    thresholds: confidence.Thresholds = confidence.Thresholds()) -> dict[str, np.ndarray]:
   """Frame table of OpenSign-format RGB-D frames (``.bin`` + OpenPose JSON).
 
   The depth of the Neck and of each wrist is the median of the valid values
@@ -227,7 +233,7 @@ def read_opensign(manual_dir: str, patch: int = DEPTH_PATCH, min_confidence: flo
       count_skip(skips, 'missing_keypoints', f'{frame.keypoints_path}: not found')
       continue
     try:
-      pose, hand_left, hand_right = openpose.read_frame(frame.keypoints_path)
+      pose, hand_left, hand_right = openpose.read_frame(frame.keypoints_path, thresholds)
     except ValueError as e:
       count_skip(skips, 'bad_keypoints', str(e))
       continue

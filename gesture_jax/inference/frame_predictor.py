@@ -32,7 +32,7 @@ from gesture_jax import batching
 from gesture_jax.inference import depth as depth_lib
 from gesture_jax.inference import frames, inputs, streaming
 from gesture_jax.inference import static as static_lib
-from gesture_jax.pose import hands
+from gesture_jax.pose import confidence, hands
 
 # Frames per padded chunk: 32 frames of 640 x 480 are ~30 MB of uint8.
 CHUNK = 32
@@ -53,6 +53,8 @@ class FramePredictor:
       HandOutputs [N, 2, ...]``; keypoints with missing joints zeroed.
     step_jitted: ``(variables, StreamState, rgb [H, W, 3], keypoints [25, 3],
       depth [H, W] | None) -> (StreamState, StreamOutputs)``.
+    thresholds: per-joint confidence thresholds applied to every input
+      (``pose.confidence``: a point at or below its threshold is missing).
   """
   class_names: tuple[str, ...]
   input_size: int
@@ -61,6 +63,7 @@ class FramePredictor:
   variables: Any
   jitted: Callable
   step_jitted: Callable
+  thresholds: confidence.Thresholds = confidence.Thresholds()
 
   def names(self, labels) -> np.ndarray:
     """Label names of label codes [...] (``frames.label_names``)."""
@@ -68,7 +71,7 @@ class FramePredictor:
 
   def _checked(self, rgb, keypoints, depth):
     rgb = inputs.image_batch(rgb, 'rgb', integer=True)
-    keypoints = inputs.keypoint_batch(keypoints)
+    keypoints = confidence.drop_weak(inputs.keypoint_batch(keypoints), self.thresholds.body)
     inputs.check_batch_sizes('rgb, keypoints', rgb, keypoints)
     if depth is None:
       if not self.has_estimators:
@@ -134,9 +137,11 @@ def _one(x):
   return np.asarray(x)[None] if isinstance(x, inputs.ARRAY_TYPES) else x
 
 
-def make_frame_predictor(classifier: static_lib.StaticClassifier,
-                         estimators: depth_lib.DepthEstimators | None, focal_px: float,
-                         hand_extent_m: float = hands.HAND_EXTENT_M) -> FramePredictor:
+def make_frame_predictor(
+    classifier: static_lib.StaticClassifier, estimators: depth_lib.DepthEstimators | None,
+    focal_px: float, hand_extent_m: float = hands.HAND_EXTENT_M, *,
+    thresholds: confidence.Thresholds = confidence.Thresholds(),
+    arm_min_confidence: float = 0.0) -> FramePredictor:
   """The frame-level predictor of a static classifier (and optional depth estimators).
 
   Args:
@@ -145,6 +150,12 @@ def make_frame_predictor(classifier: static_lib.StaticClassifier,
     focal_px: the camera's focal length in pixels (box side = focal_px x
       hand_extent_m / depth).
     hand_extent_m: physical box side (SPEC 3: 0.25 m).
+    thresholds: per-joint confidence thresholds for the input keypoints
+      (``pose.confidence``; default OpenPose's display thresholds).
+    arm_min_confidence: elbows and wrists at or below this are missing for
+      the hand crops (``frames.hand_outputs``; default 0: any detected arm,
+      its depth gated as in ch. 3.2.3; ``hands.ARM_CONFIDENCE_THRESHOLD``:
+      only arms as confident as the training crops').
   """
   focal_px = float(focal_px)
   if not focal_px > 0:
@@ -154,7 +165,8 @@ def make_frame_predictor(classifier: static_lib.StaticClassifier,
                             focal_px=focal_px, input_size=int(classifier.input_size),
                             num_classes=len(classifier.class_names),
                             none_label=frames.none_label_of(classifier.class_names),
-                            hand_extent_m=float(hand_extent_m))
+                            hand_extent_m=float(hand_extent_m),
+                            arm_min_confidence=float(arm_min_confidence))
   variables = {'static': classifier.variables}
   if estimators is not None:
     variables['depth'] = estimators.variables
@@ -162,7 +174,8 @@ def make_frame_predictor(classifier: static_lib.StaticClassifier,
                         input_size=int(classifier.input_size), focal_px=focal_px,
                         has_estimators=estimators is not None, variables=variables,
                         jitted=jax.jit(functools.partial(streaming.batch_outputs, pieces)),
-                        step_jitted=jax.jit(functools.partial(streaming.step, pieces)))
+                        step_jitted=jax.jit(functools.partial(streaming.step,
+                                                              pieces)), thresholds=thresholds)
 
 
 def load_frame_predictor(static_run: str, depth_run: str | None = None, *, focal_px: float,

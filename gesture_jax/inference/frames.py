@@ -13,7 +13,10 @@ The static detector of thesis ch. 3.2-3.3 (SPEC 3), per frame and per hand
 
 1. **missing**: the elbow or the wrist is not detected
    (``skeleton.present_mask``: (0, 0), NaN / inf or a negative confidence)
-   -> label ``MISSING``, score 0, no box.
+   or not confident enough: at most ``arm_min_confidence`` (default 0, any
+   detected arm, as the thesis's runtime; ``hands.ARM_CONFIDENCE_THRESHOLD``
+   = 0.5 classifies only arms as confident as the training crops',
+   ``data.opensign``) -> label ``MISSING``, score 0, no box.
 2. **None**: the wrist is strictly below the elbow (``hands.hand_is_low``,
    ch. 3.3: the forearm points into the lower two quadrants) -> the label
    None, score 1 (the rule is certain), whatever the classifier would say.
@@ -37,11 +40,9 @@ batch needs the classifier (all arms down or missing) it is skipped
 
 Wrist depth comes from a depth map (``measured_joint_depth``: mean of the
 valid values in the 6 x 6 patch at each joint, ``hands.wrist_depth_jax``) or
-from the depth estimators f_l, f_r (``estimated_joint_depth``). Low-confidence
-joints are still localized here (the training crops were cut only from
-elbows and wrists with confidence > 0.5, ``data.opensign``); their depth is
-gated in the streaming form (``inference.streaming``), which has a previous
-value to keep.
+from the depth estimators f_l, f_r (``estimated_joint_depth``). The depth of
+the other joints is gated by confidence in the streaming form
+(``inference.streaming``), which has a previous value to keep.
 """
 
 from __future__ import annotations
@@ -133,7 +134,8 @@ def estimated_joint_depth(estimate: Callable, depth_variables, keypoints):
 
 def hand_outputs(classify: Callable, static_variables, rgb, keypoints, wrist_depth, *,
                  focal_px: float, input_size: int, num_classes: int, none_label: int,
-                 hand_extent_m: float = hands.HAND_EXTENT_M) -> HandOutputs:
+                 hand_extent_m: float = hands.HAND_EXTENT_M,
+                 arm_min_confidence: float = 0.0) -> HandOutputs:
   """The rules of the module docstring for both hands of every frame (pure, jit-able).
 
   Args:
@@ -148,13 +150,16 @@ def hand_outputs(classify: Callable, static_variables, rgb, keypoints, wrist_dep
     num_classes: C (static).
     none_label: the label of the None rule (``none_label_of``; static).
     hand_extent_m: physical box side (SPEC 3: 0.25 m).
+    arm_min_confidence: an elbow or wrist at or below this confidence is
+      missing (rule 1).
 
   Returns:
     HandOutputs with arrays [N, 2, ...] (``names`` None).
   """
   elbow = keypoints[:, ELBOWS, :]
   wrist = keypoints[:, WRISTS, :]
-  arm_ok = skeleton.present_mask(elbow) & skeleton.present_mask(wrist)
+  arm_ok = (skeleton.present_mask(elbow) & skeleton.present_mask(wrist) &
+            (elbow[..., 2] > arm_min_confidence) & (wrist[..., 2] > arm_min_confidence))
   elbow_xy = jnp.where(arm_ok[..., None], elbow[..., :2], 0.0)
   wrist_xy = jnp.where(arm_ok[..., None], wrist[..., :2], 0.0)
   low = hands.hand_is_low(elbow_xy, wrist_xy)

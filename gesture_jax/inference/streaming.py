@@ -85,8 +85,8 @@ class Pieces(NamedTuple):
     classify: ``(static_variables, crops) -> (labels, probs)``.
     estimate: ``(depth_variables, keypoints [N, 25, 3]) -> (neck, left,
       right)`` or None (then every step needs a depth map).
-    focal_px, input_size, num_classes, none_label, hand_extent_m: as
-      ``frames.hand_outputs``.
+    focal_px, input_size, num_classes, none_label, hand_extent_m,
+      arm_min_confidence: as ``frames.hand_outputs``.
   """
   classify: Callable
   estimate: Callable | None
@@ -95,6 +95,7 @@ class Pieces(NamedTuple):
   num_classes: int
   none_label: int
   hand_extent_m: float = hands.HAND_EXTENT_M
+  arm_min_confidence: float = 0.0
 
 
 def init_state() -> StreamState:
@@ -122,7 +123,8 @@ def batch_outputs(pieces: Pieces, variables, rgb, keypoints, depth=None) -> fram
   return frames.hand_outputs(pieces.classify, variables['static'], rgb, keypoints, wrist,
                              focal_px=pieces.focal_px, input_size=pieces.input_size,
                              num_classes=pieces.num_classes, none_label=pieces.none_label,
-                             hand_extent_m=pieces.hand_extent_m)
+                             hand_extent_m=pieces.hand_extent_m,
+                             arm_min_confidence=pieces.arm_min_confidence)
 
 
 def activation(state: StreamState, label):
@@ -154,7 +156,8 @@ def step(pieces: Pieces, variables, state: StreamState, rgb, keypoints, depth=No
   out = frames.hand_outputs(pieces.classify, variables['static'], rgb[None], keypoints[None],
                             kept[None, frames.WRISTS], focal_px=pieces.focal_px,
                             input_size=pieces.input_size, num_classes=pieces.num_classes,
-                            none_label=pieces.none_label, hand_extent_m=pieces.hand_extent_m)
+                            none_label=pieces.none_label, hand_extent_m=pieces.hand_extent_m,
+                            arm_min_confidence=pieces.arm_min_confidence)
   out = jax.tree.map(lambda a: a[0], out)
   count, fired, held = activation(state, out.label)
   new_state = StreamState(joint_depth=kept.astype(jnp.float32), label=out.label, count=count)

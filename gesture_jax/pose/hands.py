@@ -50,6 +50,12 @@ HAND_EXTENT_M = 0.25
 WRIST_PATCH = 6
 # ch. 3.2.3: a joint's depth is only updated when its confidence exceeds 0.5.
 DEPTH_CONFIDENCE_THRESHOLD = 0.5
+# The static training crops are cut only from an elbow and a wrist above this
+# confidence (ch. 3.2.3's 0.5, `data.opensign`). At run time the thesis still
+# localizes weaker arms and keeps their last confident depth (ch. 3.2.3), so
+# the frame predictor's `arm_min_confidence` defaults to 0 (any detected arm);
+# pass this to classify only arms as confident as the training crops'.
+ARM_CONFIDENCE_THRESHOLD = DEPTH_CONFIDENCE_THRESHOLD
 
 _INTERPOLATION = {
     "nearest": cv2.INTER_NEAREST,

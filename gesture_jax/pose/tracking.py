@@ -58,6 +58,17 @@ Rules (``select_track``), on tracked detections only:
 - ``'point'``: the track whose neck, where first seen, is nearest to the pixel
   ``point`` (x, y); a track whose neck is never seen is placed at the mean of
   its first pose's present joints.
+
+Hand-over (``hand_over_chain``): a track closes when its person is missing
+for more than ``max_missed`` frames, and a person who comes back later gets a
+new id. To keep following a lone user through such a gap, the followed
+track hands over to a track that *starts after it was last seen*, the
+earliest such start first (between tracks starting in the same frame:
+``'largest_confident'`` over their first frames), and so on. A track that
+existed while the followed one was alive is never taken: that is someone
+else, standing beside the user. (So a stranger who arrives after the user
+has left is followed; pass ``hand_over=False`` to the readers to stop at
+the first track's end.)
 """
 
 from __future__ import annotations
@@ -330,3 +341,43 @@ def follow(frames: Sequence[np.ndarray], track_id: int,
     if len(hits):
       data[t], present[t] = a[hits[0]], True
   return data, present
+
+
+def hand_over_chain(frames: Sequence[np.ndarray], track_ids: Sequence[np.ndarray], track_id: int, *,
+                    first_frames: int = 30, min_confidence: float = 0.0) -> list[int]:
+  """The tracks to follow in turn, starting with ``track_id`` (module docstring: hand-over).
+
+  Args:
+    frames: T arrays [P_t, 25, 3], as given to ``track_people``.
+    track_ids: T int arrays [P_t] from ``track_people``.
+    track_id: the first track (``select_track``).
+    first_frames, min_confidence: as in ``select_track``, to choose between
+      tracks that start in the same frame.
+
+  Returns:
+    [track_id, next, ...]: tracks that do not overlap in time, in order.
+  """
+  people = _check_ids(frames, track_ids)
+  first: dict[int, int] = {}
+  last: dict[int, int] = {}
+  for t, ids in enumerate(track_ids):
+    for k in np.asarray(ids):
+      if k >= 0:
+        first.setdefault(int(k), t)
+        last[int(k)] = t
+  if track_id not in last:
+    raise ValueError(f'track {track_id} is in no frame')
+  chain = [int(track_id)]
+  while True:
+    later = [k for k in first if first[k] > last[chain[-1]]]
+    if not later:
+      return chain
+    start = min(first[k] for k in later)
+    starting = {k for k in later if first[k] == start}
+    if len(starting) == 1:
+      chain.append(starting.pop())
+      continue
+    masked = [np.where(np.isin(ids, list(starting)), ids, UNTRACKED) for ids in track_ids[start:]]
+    chain.append(
+        select_track(people[start:], masked, first_frames=first_frames,
+                     min_confidence=min_confidence))

@@ -59,7 +59,7 @@ from gesture_jax import batching, files
 from gesture_jax import plots as plots_lib
 from gesture_jax.data import frame_tables, pipeline, scalers
 from gesture_jax.models import depth_mlp
-from gesture_jax.pose import depth_features, filtering, focus, hands
+from gesture_jax.pose import confidence, depth_features, filtering, focus, hands
 from gesture_jax.train import loop
 
 log = logging.getLogger(__name__)
@@ -233,12 +233,15 @@ def load_frames(config: ml_collections.ConfigDict, run_dir: str,
       with np.load(os.path.join(cache, f'{s}.npz')) as z:
         out[s] = {k: z[k] for k in frame_tables.TABLE_KEYS}
     return out
+  thresholds = confidence.from_config(data.confidence, 'config.data.confidence')
   if data.source == 'synthetic':
     root = data.dir or os.path.join(run_dir, 'data', 'synthetic')
     if not data.dir and not os.path.exists(os.path.join(root, 'test_list.txt')):
       generate_synthetic(config, root)
     tables = {
-        s: frame_tables.read_synthetic(root, s, int(data.filter_window), skips)
+        s:
+            frame_tables.read_synthetic(root, s, int(data.filter_window), skips,
+                                        thresholds=thresholds)
         for s in ('train', 'validation', 'test')
     }
   elif data.source == 'opensign':
@@ -247,7 +250,7 @@ def load_frames(config: ml_collections.ConfigDict, run_dir: str,
       raise ValueError("config.data.dir is empty: point it at OpenSign-format frames "
                        "(<subject>/<label>/*.bin + *_keypoints.json)")
     table = frame_tables.read_opensign(data.dir, int(data.depth_patch), float(data.min_confidence),
-                                       skips)
+                                       skips, thresholds=thresholds)
     if len(table['pose']) == 0:
       raise ValueError(f'{data.dir}: no usable OpenSign frames (skips: {dict(skips)})')
     tables = frame_tables.split_by_subject(
@@ -435,6 +438,10 @@ def validate(config: ml_collections.ConfigDict, run_dir: str) -> None:
     raise config_lib.ConfigError(f'config.model.target_transform must be one of '
                                  f'{scalers.TARGET_TRANSFORMS}, got '
                                  f'{config.model.target_transform!r}')
+  try:
+    confidence.from_config(config.data.confidence, 'config.data.confidence')
+  except ValueError as e:
+    raise config_lib.ConfigError(str(e)) from None
   if config.data.dir and not os.path.isdir(config.data.dir):
     raise FileNotFoundError(f'config.data.dir={config.data.dir}: no such folder')
   if config.data.source == 'opensign' and not config.data.dir:
@@ -503,6 +510,9 @@ def base_config() -> ml_collections.ConfigDict:
           filter_window=filtering.DEFAULT_WINDOW,  # ch. 4.3.1 K = 7; 1 = off (synthetic).
           depth_patch=frame_tables.DEPTH_PATCH,  # OpenSign: median over this square at the joint.
           min_confidence=0.0,  # OpenSign: joints at or below this have no depth.
+          # Per-joint thresholds (pose.confidence): weaker points are missing
+          # everywhere (filtering, features); defaults: OpenPose's display ones.
+          confidence=confidence.default_config(),
           split_seed=0,  # OpenSign: subject split 3:1:1.
           generate=ml_collections.ConfigDict(
               dict(  # Synthetic world when dir is ''.

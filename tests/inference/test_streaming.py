@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from gesture_jax.inference import frame_predictor, frames, streaming
-from gesture_jax.pose import skeleton
+from gesture_jax.pose import confidence, skeleton
 from tests.inference import fakes
 
 A, B, NONE_CLASS = 0, 1, 9
@@ -80,9 +80,9 @@ def test_joint_depth_is_updated_only_above_confidence_one_half():
   state = predict.init_state()
   steps = [(0.4, 2.0, np.nan), (0.9, 2.0, 2.0), (0.4, 3.0, 2.0), (0.5, 3.0, 2.0), (0.6, 3.0, 3.0),
            (0.9, np.nan, 3.0)]  # (confidence, depth map, kept)
-  for confidence, measured, kept in steps:
+  for conf, measured, kept in steps:
     kp = fakes.pose(left=((30, 50), (30, 30)), right=None)
-    kp[skeleton.LWRIST, 2] = confidence
+    kp[skeleton.LWRIST, 2] = conf
     state, out = predict.step(state, _frame(A), kp, np.full((H, W), measured, np.float32))
     np.testing.assert_allclose(out.joint_depth[skeleton.LWRIST], kept)
     np.testing.assert_allclose(out.hands.wrist_depth[0], kept)
@@ -140,3 +140,20 @@ def test_step_takes_one_frame():
   with pytest.raises(ValueError, match='step takes one frame'):
     predict.step(predict.init_state(), np.zeros((1, H, W, 3), np.uint8), fakes.pose(),
                  np.ones((H, W), np.float32))
+
+
+def test_confidence_thresholds_make_weak_arms_missing():
+  depth = np.full((H, W), 2.0, np.float32)
+  kp = fakes.pose(left=((30, 50), (30, 30)), right=((60, 50), (60, 30)))  # both arms up
+  kp[skeleton.LWRIST, 2] = 0.04  # below the default body threshold (0.05)
+  kp[skeleton.RWRIST, 2] = 0.4  # above it, below the training crops' 0.5
+  out = _predictor()(_frame(A)[None], kp[None], depth[None])
+  assert list(out.names[0]) == ['missing', 'A']
+  strict = frame_predictor.make_frame_predictor(fakes.intensity_classifier(), None, FOCAL,
+                                                arm_min_confidence=0.5)
+  assert list(strict(_frame(A)[None], kp[None], depth[None]).names[0]) == ['missing', 'missing']
+  state, step_out = strict.step(strict.init_state(), _frame(A), kp, depth)
+  assert list(step_out.hands.names) == ['missing', 'missing']
+  lenient = frame_predictor.make_frame_predictor(fakes.intensity_classifier(), None, FOCAL,
+                                                 thresholds=confidence.Thresholds(body=0.0))
+  assert list(lenient(_frame(A)[None], kp[None], depth[None]).names[0]) == ['A', 'A']

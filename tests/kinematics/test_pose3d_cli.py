@@ -119,3 +119,55 @@ def test_pose3d_reads_webcam_names_and_nan_values(tmp_path):
   # Frame 11 kept its 2D data (only the nose was lost) and was fitted.
   assert doc['frames'][1]['status'] in ('OK', 'NOT_CONVERGED')
   assert doc['frames'][1]['reprojection_rmse_px'] < 3.0
+
+
+def test_pose3d_on_a_crowd_follows_one_person(tmp_path):
+  # The user (the model, raising an arm) and two more confident bystanders,
+  # listed in a different order in every file, as OpenPose does.
+  from tests.pose import crowds
+  user_dir = tmp_path / 'user'
+  user_dir.mkdir()
+  t = _write_clip(user_dir, t=8) - 1
+  rng = np.random.default_rng(7)
+  clip = tmp_path / 'crowd'
+  clip.mkdir()
+  for i in range(t):
+    user, _, _ = openpose.read_frame(user_dir / openpose.frame_filename('clip', 10 + i))
+    people = [
+        crowds.person((200.0 + 3 * i, 400.0), 60.0, 0.95, rng, 1.0),
+        crowds.person((1700.0, 380.0), 70.0, 0.95, rng, 1.0)
+    ]
+    if user.any():
+      people.append(user)
+    order = rng.permutation(len(people))
+    openpose.write_people(clip / openpose.frame_filename('crowd', i),
+                          np.stack([people[k] for k in order]))
+  out = tmp_path / 'out'
+  summary = pose3d_cli.run(
+      _parse([
+          'pose3d', '--keypoints',
+          str(clip), '--out',
+          str(out), '--mode', 'upper', '--no-multi-start', '--max-plots', '0'
+      ]))
+  doc = json.loads((out / 'pose3d.json').read_text())
+  present = [f['person_present'] for f in doc['frames']]
+  assert present == [i != 2 for i in range(t)]  # nobody stands in for the user in frame 2
+  assert doc['person']['rule'] == 'largest_confident' and doc['person']['max_people_in_view'] == 3
+  assert summary['status_counts']['NOT_FITTABLE'] == 1
+  npz = np.load(out / 'pose3d.npz')
+  expected = np.stack([
+      openpose.read_frame(user_dir / openpose.frame_filename('clip', 10 + i))[0] for i in range(t)
+  ])
+  np.testing.assert_allclose(npz['keypoints'], expected)  # the user's points, every frame
+  for i in (0, 1, 3, 4, 5, 6, 7):
+    assert doc['frames'][i]['reprojection_rmse_px'] < 3.0
+  # --person picks a bystander by the pixel near their neck instead.
+  other = pose3d_cli.run(
+      _parse([
+          'pose3d', '--keypoints',
+          str(clip), '--out',
+          str(tmp_path / 'out2'), '--person', '1700,380', '--no-multi-start', '--max-plots', '0'
+      ]))
+  assert other['person_frames'] == t and other['track_id'] != summary['track_id']
+  with pytest.raises(SystemExit):
+    _parse(['pose3d', '--keypoints', str(clip), '--out', str(out), '--person', 'left'])

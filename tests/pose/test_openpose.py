@@ -47,7 +47,7 @@ def test_round_trip(tmp_path):
   assert person['person_id'] == [-1] and len(person['pose_keypoints_2d']) == 75
   assert len(person['hand_left_keypoints_2d']) == 63
   assert person['hand_right_keypoints_2d'] == [] and person['face_keypoints_2d'] == []
-  p, hl, hr = openpose.read_frame(path)
+  p, hl, hr = openpose.read_frame(path, thresholds=None)  # every point, however weak
   assert p.dtype == np.float32 and p.shape == (25, 3)
   np.testing.assert_array_equal(p, pose.astype(np.float32))  # exact float32 round trip
   np.testing.assert_array_equal(hl, left.astype(np.float32))
@@ -184,13 +184,14 @@ def test_read_sequence_sorts_by_frame_number(tmp_path):
   # numbers would not do that) and the gap at 5 stays visible.
   for index in (10, 2, 0, 5):
     pose = np.zeros((25, 3))
-    pose[skeleton.NECK] = (index, 2 * index, 0.5)
+    for joint, dx in ((skeleton.NECK, 0), (skeleton.RSHOULDER, -20), (skeleton.LSHOULDER, 20)):
+      pose[joint] = (100 + index + dx, 2 * index + 1, 0.5)
     openpose.write_frame(tmp_path / openpose.frame_filename('vid', index), pose)
   (tmp_path / 'notes.txt').write_text('ignored')
   seq = openpose.read_sequence(tmp_path)
   np.testing.assert_array_equal(seq.frame_index, [0, 2, 5, 10])
   assert seq.pose.shape == (4, 25, 3) and seq.hand_left.shape == (4, 21, 3)
-  np.testing.assert_array_equal(seq.pose[:, skeleton.NECK, 0], [0, 2, 5, 10])
+  np.testing.assert_array_equal(seq.pose[:, skeleton.NECK, 0], [100, 102, 105, 110])
   assert seq.video == 'vid' and seq.bad_files == ()
 
 
@@ -222,8 +223,11 @@ def test_coco18_to_body25_under_jit():
 
 
 def _neck_pose(x):
+  # Neck and shoulders: the 3 points a detection needs to be tracked.
   pose = np.zeros((25, 3))
   pose[skeleton.NECK] = (x, 10.0, 0.9)
+  pose[skeleton.RSHOULDER] = (x - 20.0, 10.0, 0.9)
+  pose[skeleton.LSHOULDER] = (x + 20.0, 10.0, 0.9)
   return pose
 
 
