@@ -6,6 +6,8 @@ Example::
 
     # frames: list over time of [P_t, 25, 3] (x, y, confidence), P_t may be 0
     ids = tracking.track_people(frames)            # list of int [P_t], -1 = untracked
+    state = tracking.init_tracker()                # the same, frame by frame (camera loop):
+    state, ids_t = tracking.track_step(state, people_t)
     user = tracking.select_track(frames, ids)      # or index=0, or point=(320, 240)
     pose, present = tracking.follow(frames, user, ids)   # [T, 25, 3], bool [T]
     hands, _ = tracking.follow(hand_frames, user, ids)   # [T, 2, 21, 3], same rule
@@ -74,6 +76,7 @@ the first track's end.)
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 from scipy import optimize
@@ -164,57 +167,101 @@ def _assign(dist: np.ndarray, gate: np.ndarray) -> list[tuple[int, int]]:
   return [(r, c) for r, c in zip(rows, cols) if inside[r, c]]
 
 
-def track_people(frames: Sequence[np.ndarray], *, gate_px: float | None = None,
-                 gate_fraction: float = 0.5, max_missed: int = 15, min_joints: int = 3,
-                 min_confidence: float = 0.0) -> list[np.ndarray]:
+class TrackerState(NamedTuple):
+  """What ``track_step`` carries from frame to frame (one entry per track ever started).
+
+  Attributes:
+    last: [K, 25, 3] each track's last seen pose.
+    last_present: bool [K, 25] its joints that counted.
+    last_seen: int [K] the frame index it was last seen in.
+    gates: [K] its gate in pixels.
+    frame: the index of the next frame.
+  """
+  last: np.ndarray
+  last_present: np.ndarray
+  last_seen: np.ndarray
+  gates: np.ndarray
+  frame: int
+
+
+def init_tracker() -> TrackerState:
+  """The state before the first frame."""
+  return TrackerState(last=np.zeros((0, skeleton.NUM_BODY_25, 3)), last_present=np.zeros(
+      (0, skeleton.NUM_BODY_25), bool), last_seen=np.zeros((0,), int), gates=np.zeros((0,)),
+                      frame=0)
+
+
+def _check_options(max_missed, min_joints):
+  if max_missed < 0 or min_joints < 1:
+    raise ValueError(f'need max_missed >= 0 and min_joints >= 1, got {max_missed}, {min_joints}')
+
+
+def track_step(state: TrackerState, people, *, gate_px: float | None = None,
+               gate_fraction: float = 0.5, max_missed: int = 15, min_joints: int = 3,
+               min_confidence: float = 0.0) -> tuple[TrackerState, np.ndarray]:
+  """One frame of ``track_people``, for a camera loop: ``(state, people) -> (state, ids)``.
+
+  Args:
+    state: ``init_tracker()`` or the previous step's state (not modified).
+    people: [P, 25, 3] this frame's people (x, y, confidence), any order.
+    gate_px, gate_fraction, max_missed, min_joints, min_confidence: as in
+      ``track_people``.
+
+  Returns:
+    (the next state, int [P] track ids, -1 for untracked people).
+  """
+  _check_options(max_missed, min_joints)
+  people = _as_people(people)
+  last, last_present = state.last.copy(), state.last_present.copy()
+  last_seen, gates, t = state.last_seen.copy(), state.gates.copy(), state.frame
+  present = joints_present(people, min_confidence)
+  ids = np.full(len(people), UNTRACKED, int)
+  trackable = np.flatnonzero(present.sum(axis=-1) >= min_joints)
+  missed = t - 1 - last_seen
+  dist = _distances(people[trackable], present[trackable], last, last_present, min_joints)
+  left = list(range(len(trackable)))
+  for stage in (missed == 0, (missed >= 1) & (missed <= max_missed)):
+    tracks = np.flatnonzero(stage)
+    pairs = _assign(dist[np.ix_(left, tracks)], gates[tracks])
+    for r, c in pairs:
+      ids[trackable[left[r]]] = tracks[c]
+    taken = {left[r] for r, _ in pairs}
+    left = [i for i in left if i not in taken]
+  for i in left:
+    ids[trackable[i]] = len(last)
+    last = np.concatenate([last, people[trackable[i]][None]])
+    last_present = np.concatenate([last_present, present[trackable[i]][None]])
+    last_seen = np.append(last_seen, t)
+    gates = np.append(gates, 0.0)
+  for p in np.flatnonzero(ids >= 0):
+    k = ids[p]
+    last[k], last_present[k], last_seen[k] = people[p], present[p], t
+    size = person_size(people[p], present[p])
+    gates[k] = gate_px if gate_px is not None else gate_fraction * size
+  return TrackerState(last, last_present, last_seen, gates, t + 1), ids
+
+
+def track_people(frames: Sequence[np.ndarray], **options) -> list[np.ndarray]:
   """Track ids for every person of every frame (rules in the module docstring).
 
   Args:
     frames: T arrays [P_t, 25, 3] (x, y, confidence), BODY_25, people in any
       order; P_t may be 0 (an empty array of any shape).
-    gate_px: the gate in pixels; None: ``gate_fraction`` x ``person_size``.
-    gate_fraction: the gate relative to the track's size, when ``gate_px`` is None.
-    max_missed: how many frames a track may be missing and still be picked up.
-    min_joints: present joints a detection needs to be tracked, and joints a
-      detection and a track need in common to match.
-    min_confidence: a joint counts when its confidence is above this.
+    **options: gate_px (the gate in pixels; None: gate_fraction x
+      ``person_size``), gate_fraction (default 0.5), max_missed (frames a
+      track may be missing and still be picked up; default 15), min_joints
+      (present joints a detection needs to be tracked, and joints a detection
+      and a track need in common to match; default 3), min_confidence (a
+      joint counts when its confidence is above this; default 0). The
+      streaming form is ``track_step``.
 
   Returns:
     T int arrays [P_t]: the track id of each person, -1 for untracked ones.
   """
-  if max_missed < 0 or min_joints < 1:
-    raise ValueError(f'need max_missed >= 0 and min_joints >= 1, got {max_missed}, {min_joints}')
-  last = np.zeros((0, skeleton.NUM_BODY_25, 3))  # [K, 25, 3] last seen pose per track
-  last_present = np.zeros((0, skeleton.NUM_BODY_25), bool)
-  last_seen = np.zeros((0,), int)  # frame index where each track was last seen
-  gates = np.zeros((0,))
-  out = []
-  for t, frame in enumerate(frames):
-    people = _as_people(frame)
-    present = joints_present(people, min_confidence)
-    ids = np.full(len(people), UNTRACKED, int)
-    trackable = np.flatnonzero(present.sum(axis=-1) >= min_joints)
-    missed = t - 1 - last_seen
-    dist = _distances(people[trackable], present[trackable], last, last_present, min_joints)
-    left = list(range(len(trackable)))
-    for stage in (missed == 0, (missed >= 1) & (missed <= max_missed)):
-      tracks = np.flatnonzero(stage)
-      pairs = _assign(dist[np.ix_(left, tracks)], gates[tracks])
-      for r, c in pairs:
-        ids[trackable[left[r]]] = tracks[c]
-      taken = {left[r] for r, _ in pairs}
-      left = [i for i in left if i not in taken]
-    for i in left:
-      ids[trackable[i]] = len(last)
-      last = np.concatenate([last, people[trackable[i]][None]])
-      last_present = np.concatenate([last_present, present[trackable[i]][None]])
-      last_seen = np.append(last_seen, t)
-      gates = np.append(gates, 0.0)
-    for p in np.flatnonzero(ids >= 0):
-      k = ids[p]
-      last[k], last_present[k], last_seen[k] = people[p], present[p], t
-      size = person_size(people[p], present[p])
-      gates[k] = gate_px if gate_px is not None else gate_fraction * size
+  _check_options(options.get('max_missed', 15), options.get('min_joints', 3))
+  state, out = init_tracker(), []
+  for frame in frames:
+    state, ids = track_step(state, frame, **options)
     out.append(ids)
   return out
 

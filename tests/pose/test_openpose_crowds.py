@@ -148,3 +148,24 @@ def test_write_people_round_trip_in_order(tmp_path):
   assert not people.hand_right.any()
   with pytest.raises(ValueError, match=r'hand_left_keypoints_2d must be \[3, 21, 3\]'):
     openpose.write_people(path, poses, hand_left=hands[:2])
+
+
+def test_streaming_tracker_matches_the_batch_one_and_keeps_its_input_state(tmp_path):
+  from gesture_jax.pose import tracking
+  rng = np.random.default_rng(6)
+  t = 30
+  xs = np.linspace(200.0, 1000.0, t)
+  frames = [[
+      crowds.person((xs[i], 300.0), 150.0, 0.7, rng, 1.0), None if 10 <= i < 14 else crowds.person(
+          (xs[::-1][i], 330.0), 100.0, 0.9, rng, 1.0)
+  ] for i in range(t)]
+  crowds.write_crowd(tmp_path, frames, rng)
+  crowd = openpose.read_people(tmp_path)
+  state = tracking.init_tracker()
+  for people, batch_ids in zip(crowd.pose, crowd.track_ids):
+    before = state
+    state, ids = tracking.track_step(state, people)
+    np.testing.assert_array_equal(ids, batch_ids)
+    assert before.frame == state.frame - 1 and len(before.last) <= len(state.last)
+  again, ids = tracking.track_step(before, crowd.pose[-1])  # a step does not change its input
+  np.testing.assert_array_equal(ids, crowd.track_ids[-1])
