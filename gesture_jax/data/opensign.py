@@ -72,8 +72,9 @@ from gesture_jax.pose import hands, openpose, skeleton
 
 log = logging.getLogger(__name__)
 
-# ch. 3.2.3: joints below this confidence are not trusted.
-MIN_CONFIDENCE = 0.5
+# ch. 3.2.3: crops are cut only from an elbow and a wrist above this confidence
+# (the same constant the frame predictor's `arm_min_confidence` can be set to).
+MIN_CONFIDENCE = hands.ARM_CONFIDENCE_THRESHOLD
 SIDES = {'right': (skeleton.RELBOW, skeleton.RWRIST), 'left': (skeleton.LELBOW, skeleton.LWRIST)}
 # ch. 3.3.1: 12,304 substituted-background images made from 8,646 originals.
 THESIS_COPIES_PER_FRAME = 12304 / 8646
