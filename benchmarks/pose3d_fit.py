@@ -45,8 +45,10 @@ import numpy as np
 import scipy.optimize
 
 from gesture_jax.kinematics import body, camera, fit, fk, normalize, objective
+from gesture_jax.kinematics import bones as bones_lib
 from gesture_jax.pose import skeleton
 
+SECTIONS = ('frames', 'scipy', 'sequences', 'bones')
 NOISE_PX = 2.0
 RESTART_PX = 1.5 * NOISE_PX  # adaptive multi-start: restart frames fitting worse than this
 DROP = 0.05
@@ -66,9 +68,9 @@ def random_cameras(rng, n):
   return camera.Camera(*(jnp.stack(x) for x in zip(*cams)))
 
 
-def observe(angles, cams, rng, drop=DROP):
+def observe(angles, cams, rng, drop=DROP, bones=body.DEFAULT_BONES):
   """BODY_25 keypoints [n, 25, 3] of `angles` seen by `cams`, noisy, some dropped."""
-  joints = fk.forward_kinematics(jnp.asarray(angles, jnp.float32))
+  joints = fk.forward_kinematics(jnp.asarray(angles, jnp.float32), bones)
   clean = np.asarray(camera.project(joints, cams.K, cams.R, cams.t), np.float64)
   n = angles.shape[0]
   kp = np.zeros((n, 25, 3), np.float32)
@@ -288,6 +290,11 @@ def main():
   parser.add_argument('--restart-budget', type=int, default=8,
                       help='restart_iterations of the "r" rows (each restart round\'s budget)')
   parser.add_argument('--seed', type=int, default=0)
+  parser.add_argument('--sections', nargs='+', default=list(SECTIONS), choices=SECTIONS,
+                      help='what to run (default: all)')
+  parser.add_argument('--subjects', type=int, default=4,
+                      help='scaled-bone subjects of the "bones" section')
+  parser.add_argument('--bones-len', type=int, default=120, help='frames per subject clip')
   args = parser.parse_args()
 
   load = os.getloadavg()[0] if hasattr(os, 'getloadavg') else float('nan')
@@ -310,18 +317,24 @@ def main():
   for mode in args.modes:
     # (row name, fit_pose_3d keyword arguments)
     fb, ms, rp, rb = args.fast_budget, args.multi_start, RESTART_PX, args.restart_budget
+    # Every row spells out its setting (the defaults of fit_pose_3d changed:
+    # "lm" is the old default, one 20-iteration pass); "default" is what a
+    # user gets with no arguments.
+    single = dict(solver='lm', restart_above_px=None)
     short = dict(solver='lm', max_iterations=fb, restart_above_px=rp, restart_iterations=rb)
-    configs = [('lm', dict(solver='lm')), ('lm 10it', dict(solver='lm', max_iterations=10)),
-               (f'lm {fb}it', dict(solver='lm', max_iterations=fb)),
-               (f'lm>{rp:g}', dict(solver='lm', restart_above_px=rp)),
+    configs = [('lm', single), ('lm 10it', dict(single, max_iterations=10)),
+               (f'lm {fb}it', dict(single, max_iterations=fb)),
+               (f'lm>{rp:g}', dict(solver='lm', max_iterations=20, restart_above_px=rp)),
                (f'lm{fb}>{rp:g} r{rb} 1rd', dict(short, restart_rounds=1)),
-               (f'lm{fb}>{rp:g} r{rb}', short)]
+               (f'lm{fb}>{rp:g} r{rb}', short), ('default', {})]
     if ms:
-      configs += [(f'lm+ms{ms}', dict(solver='lm', multi_start=ms)),
+      configs += [(f'lm+ms{ms}', dict(single, multi_start=ms)),
                   (f'lm{fb}+ms{ms}>{rp:g} r{rb}', dict(short, multi_start=ms))]
-    configs.append(('bfgs', dict(solver='bfgs')))
+    configs.append(('bfgs', dict(solver='bfgs', restart_above_px=None)))
+    if 'frames' not in args.sections:
+      configs = []
     for name, kw in configs:
-      n = args.num if kw['solver'] == 'lm' else min(args.bfgs_num or args.num, args.num)
+      n = args.num if kw.get('solver', 'lm') == 'lm' else min(args.bfgs_num or args.num, args.num)
       x = kp[:n]
       run = functools.partial(fit.fit_pose_3d, x, mode=mode, **kw)
       _, compile_s = timed(run)
@@ -355,16 +368,26 @@ def main():
     print(f'  {mode:6s} rows meeting all three: {", ".join(met) if met else "none"}')
 
   # ----------------------------------------------------- SciPy baseline --
+  if 'scipy' in args.sections and rows:
+    scipy_section(args, kp, clean, gt3d, rows)
+  if 'sequences' in args.sections:
+    sequence_section(args, rng)
+  if 'bones' in args.sections:
+    bones_section(args)
+
+
+def scipy_section(args, kp, clean, gt3d, rows):
   print(f'\nSciPy L-BFGS-B (NumPy float64 objective, finite-difference gradient, Table 5.1 '
         f'bounds, same closed-form start) on the first {args.scipy_num} frames:')
   sub = slice(0, args.scipy_num)
   vcams = fit_cameras(kp[sub])
   for mode in args.modes:
     worst = check_numpy_reference(kp[sub], vcams, mode)
-    guess = fit.fit_pose_3d(kp[sub], mode=mode, max_iterations=0)  # the closed-form start
+    guess = fit.fit_pose_3d(kp[sub], mode=mode, max_iterations=0,
+                            restart_above_px=None)  # the closed-form start
     starts = np.asarray(guess.angles)
     sp_angles, sp_s = scipy_baseline(kp[sub], starts, vcams, mode, args.scipy_num)
-    ours = fit.fit_pose_3d(kp[sub], mode=mode)
+    ours = fit.fit_pose_3d(kp[sub], mode=mode, restart_above_px=None)
     # The SciPy result, measured exactly like ours (projection + metrics of `fit`).
     sp_res = fit.evaluate_pose(kp[sub], sp_angles.astype(np.float32), mode=mode)
     m_sp = metrics(sp_res, kp[sub], clean[sub], gt3d[sub], mode)
@@ -376,7 +399,8 @@ def main():
           f'{m_us["within"]:.0%}) | speed-up {sp_s / latency:.0f}x single-frame, '
           f'{sp_s / per_frame_batched:.0f}x batched')
 
-  # ---------------------------------------------------------- sequences --
+
+def sequence_section(args, rng):
   print(f'\nfit_sequence on {args.seq_len} frames of smooth synthetic motion (30 fps, one camera '
         f'at 3.5 m), noise {NOISE_PX} px, {DROP:.0%} dropped:')
   motion = smooth_motion(rng, args.seq_len)
@@ -387,7 +411,7 @@ def main():
   print(f'  ground-truth motion: mean |delta joints3d| {gt_jitter:.1f} mm/frame')
   for mode in args.modes:
     variants = [
-        ('independent fit_pose_3d', lambda: fit.fit_pose_3d(skp, mode=mode)),
+        ('independent fit_pose_3d (default)', lambda: fit.fit_pose_3d(skp, mode=mode)),
         ('fit_sequence warm start', lambda: fit.fit_sequence(skp, mode=mode, multi_start=False)),
         ('fit_sequence + flips', lambda: fit.fit_sequence(skp, mode=mode)),
         ('fit_sequence + flips, smoothness 10',
@@ -404,6 +428,74 @@ def main():
       print(f'  {mode:6s} {name:36s} iters/frame {m["iters"]:5.1f}  jitter {jitter:6.1f} mm  '
             f'2D RMSE {m["rmse_med"]:.2f} px  MPJPE {m["mpjpe"]:.0f} mm  <=1.5sd '
             f'{m["within"]:.0%}  {1e3 * secs / args.seq_len:.2f} ms/frame')
+
+
+def bones_section(args):
+  """fit_sequence on subjects whose segments are not Winter's: fixed vs estimated bones."""
+  rng = np.random.default_rng(args.seed + 1)
+  free = [n for n in body.Bones._fields if n not in bones_lib.FIXED_SEGMENTS]
+  print(f'\nScaled-bone subjects: {args.subjects} clips of {args.bones_len} frames (smooth motion, '
+        f'one camera at 3-4.5 m each), every segment but the trunk scaled by U(0.8, 1.2) '
+        f'(head depth too, which the estimate keeps), noise {NOISE_PX} px, {DROP:.0%} dropped; '
+        f'fit_sequence with body.DEFAULT_BONES ("fixed", the baseline of the ratios), with '
+        f'estimate_bones=True ("estimated"), with the true bones ("true"), and fit_pose_3d '
+        f'(default setting) with the estimated bones fed back:')
+  clips = []
+  for _ in range(args.subjects):
+    factors = {n: rng.uniform(0.8, 1.2) for n in free + ['head_depth']}
+    truth = body.Bones(
+        *(v * factors.get(n, 1.0) for n, v in zip(body.Bones._fields, body.DEFAULT_BONES)))
+    motion = smooth_motion(rng, args.bones_len)
+    cam = random_cameras(rng, 1)
+    cams = jax.tree.map(lambda x: jnp.broadcast_to(x[0], (args.bones_len,) + x.shape[1:]), cam)
+    kp, clean, gt = observe(motion, cams, rng, bones=truth)
+    clips.append((truth, kp, clean, gt))
+  header = (f'  {"mode":6s} {"bones":26s} {"2D RMSE px":>10s} {"PA-MPJPE":>9s} {"ms/frame":>9s} '
+            f'{"bone err":>9s}   ratios vs fixed (RMSE, PA-MPJPE, time)')
+  print(header)
+  for mode in args.modes:
+    variants = [
+        ('fixed', lambda kp, truth: fit.fit_sequence(kp, mode=mode)),
+        ('estimated', lambda kp, truth: fit.fit_sequence(kp, mode=mode, estimate_bones=True)),
+        ('true', lambda kp, truth: fit.fit_sequence(kp, mode=mode, bones=truth)),
+    ]
+    results = {}
+    for name, fn in variants:
+      block(fn(clips[0][1], clips[0][0]))  # compile
+      rmse, pa, secs, errs = [], [], 0.0, []
+      for truth, kp, clean, gt in clips:
+        res, s = timed(lambda kp=kp, truth=truth: fn(kp, truth))
+        m = metrics(res, kp, clean, gt, mode)
+        rmse.append(m['rmse_med'])
+        pa.append(m['pa_mpjpe'])
+        secs += s
+        if name == 'estimated':
+          # Relative to the trunk (the scale the fit fixes), over the segments the mode sees.
+          got = np.array([float(v[0]) for v in res.bones]) / float(res.bones.trunk[0])
+          want = np.array(truth) / truth.trunk
+          seen = [
+              body.Bones._fields.index(n)
+              for n in free
+              if mode == 'full' or (n in ('upper_arm', 'forearm', 'shoulder_half_width',
+                                          'head_height')) == (mode == 'upper')
+          ]
+          errs.append(np.abs(got[seen] / want[seen] - 1).mean())
+          again = fit.fit_pose_3d(kp, mode=mode, bones=res.bones)
+          results.setdefault('fed back', []).append(metrics(again, kp, clean, gt, mode))
+      results[name] = (np.mean(rmse), np.mean(pa), 1e3 * secs / (len(clips) * args.bones_len),
+                       np.mean(errs) if errs else np.nan)
+    base = results['fixed']
+    for name in ('fixed', 'estimated', 'true'):
+      r, p, ms, e = results[name]
+      err = f'{e:8.1%}' if np.isfinite(e) else f'{"-":>8s}'
+      print(f'  {mode:6s} {name:26s} {r:10.2f} {p:7.0f}mm {ms:9.2f} {err:>9s}   '
+            f'{r / base[0]:.2f}x, {p / base[1]:.2f}x, {ms / base[2]:.2f}x')
+    fed = results['fed back']
+    r, p = np.mean([m['rmse_med'] for m in fed]), np.mean([m['pa_mpjpe'] for m in fed])
+    print(f'  {mode:6s} {"fit_pose_3d, estimated bones":26s} {r:10.2f} {p:7.0f}mm {"":9s} '
+          f'{"":9s}   {r / base[0]:.2f}x, {p / base[1]:.2f}x')
+  print('  2D RMSE / PA-MPJPE: mean over clips of the per-clip medians. bone err: mean |relative '
+        'error| of the estimated segment / trunk ratios the mode sees (head depth excluded).')
 
 
 if __name__ == '__main__':

@@ -22,8 +22,10 @@ With several people in the files, one person is followed through the clip
 are missing, never someone else. Points at or below `--body-confidence` /
 `--hand-confidence` are missing (`gesture_jax.pose.confidence`).
 
-Frames without a person, without neck or hips, or from unreadable files get a
-status (NOT_FITTABLE) instead of stopping the run; the counts are printed at
+Frames without a person, without a neck, without hips in `lower` / `full`
+mode (`upper` takes its reference from the neck, shoulders and nose when the
+hips are missing or weak: sign-language framing), or from unreadable files
+get a status (NOT_FITTABLE) instead of stopping the run; the counts are printed at
 the end. A thin layer: `add_parser` for `gesture_jax.cli`, `run` does the work.
 """
 
@@ -40,8 +42,8 @@ DESCRIPTION = """\
 Fits the 19-angle kinematic body model (thesis ch. 5) to OpenPose BODY_25
 keypoints, frame by frame with a warm start from the previous frame, and
 writes pose3d.json, pose3d.npz and Fig. 5.3-style PNGs to --out. Frames that
-cannot be fitted (no person, neck or hips missing, unreadable file) get the
-status NOT_FITTABLE; the run goes on.
+cannot be fitted (no person, no neck, no hips in lower / full mode, unreadable
+file) get the status NOT_FITTABLE; the run goes on.
 """
 
 CHUNK_FRAMES = 32  # frames per jitted call (one compile; the progress bar's step)

@@ -137,11 +137,11 @@ def _one(x):
   return np.asarray(x)[None] if isinstance(x, inputs.ARRAY_TYPES) else x
 
 
-def make_frame_predictor(
-    classifier: static_lib.StaticClassifier, estimators: depth_lib.DepthEstimators | None,
-    focal_px: float, hand_extent_m: float = hands.HAND_EXTENT_M, *,
-    thresholds: confidence.Thresholds = confidence.Thresholds(),
-    arm_min_confidence: float = 0.0) -> FramePredictor:
+def make_frame_predictor(classifier: static_lib.StaticClassifier,
+                         estimators: depth_lib.DepthEstimators | None, focal_px: float,
+                         hand_extent_m: float = hands.HAND_EXTENT_M, *,
+                         thresholds: confidence.Thresholds = confidence.Thresholds(),
+                         arm_min_confidence: float = 0.0) -> FramePredictor:
   """The frame-level predictor of a static classifier (and optional depth estimators).
 
   Args:

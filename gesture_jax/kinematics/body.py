@@ -224,6 +224,17 @@ HEIGHT_FRACTIONS = Bones(
     # Winter has no nose landmark: the nose tip is taken midway between chin
     # (0.870 H) and eyes (0.936 H), i.e. 0.903 H - 0.818 H above the neck, and
     # 0.05 H (about 9 cm at 1.75 m) in front of it: our estimate, not Winter's.
+    # Against BODY_25 (issue 12.5): OpenPose's nose is the nose tip, ~4 cm
+    # below the eyes (0.936 H), i.e. ~0.913 H: this model's nose sits ~0.01 H
+    # (1.7 cm, ~5 px for a 1.75 m person 3.5 m from a 1080p Kinect V2 camera,
+    # whose trunk spans ~156 px) lower; the ears (BODY_25 17/18, not in the
+    # model) ~0.108 H above the neck and 0.043 H to each side, as the
+    # synthetic generator (data/synthetic/motion.py) puts them. Offsets of
+    # 35-75 px (0.22-0.48 trunk, 11-24 cm) seen on projected motion capture
+    # put the observed "nose" between eye level (0.118 H above the neck) and
+    # the top of the head (0.182 H): a keypoint-definition mismatch of that
+    # data's nose (a head marker?), not a body proportion; estimated bones
+    # (`bones`, head_height within +-25 %) absorb at most ~0.02 H (~11 px).
     head_height=0.903 - 0.818,
     head_depth=0.05,
 )

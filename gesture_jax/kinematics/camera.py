@@ -181,28 +181,36 @@ def default_camera(bones: body.Bones = body.DEFAULT_BONES, *, focal: float = KIN
   return Camera(jnp.asarray(K), jnp.asarray(R), jnp.asarray(t))
 
 
-def at_observed_distance(cam: Camera, trunk_px, bones: body.Bones = body.DEFAULT_BONES) -> Camera:
+def at_observed_distance(cam: Camera, size_px, bones: body.Bones = body.DEFAULT_BONES,
+                         size_m=None) -> Camera:
   """The virtual camera moved to where the model looks as large as the subject.
 
   Same intrinsics and orientation, at neck level, at the distance
-  D = f * trunk / trunk_px at which the model's (upright) trunk projects to
-  the observed `trunk_px` pixels. With the real camera's K this reproduces
-  the real perspective (how much nearer limbs grow), which a fixed distance
+  D = f * size_m / size_px at which a model length of `size_m` metres
+  (default: the upright trunk, `bones.trunk`) projects to the observed
+  `size_px` pixels. With the real camera's K this reproduces the real
+  perspective (how much nearer limbs grow), which a fixed distance
   (`default_camera`) gets wrong for subjects nearer or farther than it.
+  Frames framed by the upper body (no hips) pass their reference's scale and
+  `normalize.reference_size_m` (`objective.frame_cameras`).
 
   Args:
     cam: the virtual camera (its K and R are kept).
-    trunk_px: [...] observed hip-centre-to-neck length in pixels (> 0).
+    size_px: [...] observed length in pixels (> 0): by default the
+      hip-centre-to-neck length.
     bones: the model's bone lengths.
+    size_m: [...] (broadcasting with size_px) the model length that
+      `size_px` measures, metres; default `bones.trunk`.
 
   Returns:
     Camera with leading shape [...].
   """
-  trunk_px = jnp.asarray(trunk_px)
-  d = cam.focal * bones.trunk / jnp.maximum(trunk_px, 1e-6)
+  size_px = jnp.asarray(size_px)
+  size_m = bones.trunk if size_m is None else size_m
+  d = cam.focal * size_m / jnp.maximum(size_px, 1e-6)
   centre = jnp.stack([d, jnp.zeros_like(d), jnp.zeros_like(d) + bones.trunk], axis=-1)
-  R = jnp.broadcast_to(cam.R, trunk_px.shape + (3, 3))
-  K = jnp.broadcast_to(cam.K, trunk_px.shape + (3, 3))
+  R = jnp.broadcast_to(cam.R, d.shape + (3, 3))
+  K = jnp.broadcast_to(cam.K, d.shape + (3, 3))
   t = -jnp.einsum('...ij,...j->...i', R, centre)
   return Camera(K, R, t)
 

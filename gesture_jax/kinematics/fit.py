@@ -17,20 +17,45 @@ other way, the other limb depths) and fixed START_POSES; the lowest
 objective wins. `restart_above_px` fits the frames that came out badly
 again, from their fitted trunk with every limb re-solved on both depth
 branches (`limb_alternatives`), and those still bad from the trunk mirrored
-in depth (`mirrored_trunk`), its limbs re-solved too: with a short first
-budget and longer restarts (e.g. `max_iterations=3, restart_above_px=1.5 *
-noise, restart_iterations=8`) this is both the fastest and the most
-reliable setting measured (benchmarks/pose3d_fit.py).
+in depth (`mirrored_trunk`), its limbs re-solved too.
+
+Defaults. A short first budget with longer restarts is both the fastest
+and the most reliable setting measured (benchmarks/pose3d_fit.py, 1000
+frames, 2 px noise, full body: 0.075 against 0.34 ms/frame batched, 96.3 %
+against 91.4 % of the frames within 1.5x the noise), so it is what
+`fit_pose_3d` does unless told otherwise: `restart_above_px=
+DEFAULT_RESTART_ABOVE_PX` (3 px: 1.5x the ~2 px noise of OpenPose at
+1080p), LM budgets DEFAULT_FIRST_ITERATIONS (3) then
+DEFAULT_RESTART_ITERATIONS (8) per restart. `restart_above_px=None` is the
+single pass of DEFAULT_MAX_ITERATIONS (the behaviour before the adaptive
+default; also what a noiseless input that must fit to a fraction of a pixel
+wants).
+
+Bones. `fit_sequence(..., estimate_bones=True)` estimates the subject's
+`body.Bones` over the clip (`bones`: shared by every frame, each segment
+within +-25 % of the given bones, the trunk fixed as the scale reference)
+and fits the clip with them; every result carries the bones it used
+(`PoseFit.bones`), which `fit_pose_3d(..., bones=result.bones)` takes back.
 
 Joint limits hold exactly in every result (`objective`: LM in the Table 5.1
 box, BFGS through a sine transform); the result is clipped to Table 5.1 at
 the end against rounding.
 
-Status per frame (int32): OK (0); NOT_FITTABLE (1): neck or hip centre
-missing (see `normalize`): the angles are the start (`init`, or the last
-fitted pose in `fit_sequence`), `projected` is zeros; NOT_CONVERGED (2): the
-iteration budget ran out before the objective stopped improving (the angles
-are the best found). No output is ever NaN.
+Status per frame (int32): OK (0): the fit meets the tolerance: its
+reprojection RMSE (`reprojection_rmse`, input pixels) is at most
+`tolerance_px` (default: the restart threshold, DEFAULT_TOLERANCE_PX = 3 px
+without restarts), whether or not the solver used up its budget;
+NOT_FITTABLE (1): no neck, or no hip centre in 'lower' / 'full' ('upper'
+takes its reference from the neck, shoulders and nose when the hips are
+missing or weak; see `normalize`): the angles
+are the start (`init`, or the last fitted pose in `fit_sequence`),
+`projected` is zeros; NOT_CONVERGED (2): the fit does not meet the
+tolerance (a local minimum, a budget too short, or keypoints no pose within
+the limits explains); the angles are the best found. (The solver's own
+criterion, the objective stopped improving within the budget, said
+NOT_CONVERGED for 90 % of the frames of the short first pass that fit
+within the noise; `finish(..., tolerance_px=None)` still applies it.)
+No output is ever NaN.
 
 The host-side wrappers (`fit_pose_3d`, `evaluate_pose`, `fit_sequence`) pad
 each batch to a bucket size (`gesture_jax.batching`) and run it through
@@ -53,6 +78,7 @@ import numpy as np
 
 from gesture_jax import batching
 from gesture_jax.kinematics import body
+from gesture_jax.kinematics import bones as bones_lib
 from gesture_jax.kinematics import camera as camera_lib
 from gesture_jax.kinematics import fk
 from gesture_jax.kinematics import normalize as normalize_lib
@@ -73,6 +99,10 @@ __all__ = [
     'STATUS_NAMES',
     'SOLVERS',
     'DEFAULT_MAX_ITERATIONS',
+    'DEFAULT_RESTART_ABOVE_PX',
+    'DEFAULT_FIRST_ITERATIONS',
+    'DEFAULT_RESTART_ITERATIONS',
+    'DEFAULT_TOLERANCE_PX',
     'DISTANCES',
     'REFIT_ROUNDS',
     'MAX_RESTART_ROUNDS',
@@ -111,6 +141,13 @@ STATUS_NAMES = ('OK', 'NOT_FITTABLE', 'NOT_CONVERGED')
 SOLVERS = ('lm', 'bfgs')
 DEFAULT_MAX_ITERATIONS = {'lm': 20, 'bfgs': 200}
 DISTANCES = ('observed', 'fixed')
+# The default adaptive setting of `fit_pose_3d` (module docstring: Defaults).
+DEFAULT_RESTART_ABOVE_PX = 3.0
+DEFAULT_FIRST_ITERATIONS = {'lm': 3, 'bfgs': 200}
+DEFAULT_RESTART_ITERATIONS = {'lm': 8, 'bfgs': 200}
+# A fit is OK when its reprojection RMSE is at most this (input pixels),
+# where no restart threshold gives the tolerance.
+DEFAULT_TOLERANCE_PX = DEFAULT_RESTART_ABOVE_PX
 
 # In `fit_sequence`, an alternative start replaces the warm start's result
 # only when its objective is below this fraction of it: noise alone makes
@@ -138,6 +175,10 @@ class PoseFit(NamedTuple):
       pixels (thesis Fig. 5.3's yellow dots); missing keypoints sit on the
       model's hip centre.
     model2d: [..., 14, 2] the model projection in virtual-camera pixels.
+    bones: `body.Bones` of [...] float32 arrays: each frame's bone lengths
+      (metres; the same for every frame of a call or clip: the given bones,
+      or those `fit_sequence(estimate_bones=True)` estimated). Pass it back
+      as `fit_pose_3d(..., bones=result.bones)`.
   """
   angles: np.ndarray
   joints3d: np.ndarray
@@ -148,44 +189,49 @@ class PoseFit(NamedTuple):
   reprojection_rmse: np.ndarray
   normalized: np.ndarray
   model2d: np.ndarray
+  bones: body.Bones
 
 
-def finish(angles, cost, iterations, converged, obs, cam, bones, mode):
+def finish(angles, cost, iterations, converged, obs, cam, bones, mode, tolerance_px=None):
   """PoseFit of a batch of solved frames [B] (vectorized, jittable).
 
   Args:
     angles: [B, 19] solved angles (clipped to the limits here).
     cost: [B] objective values; iterations: [B] int; converged: [B] bool.
     obs: `normalize.Observation` of the frames [B].
-    cam: their virtual cameras [B]; bones: `body.Bones`.
+    cam: their virtual cameras [B]; bones: `body.Bones` of scalars.
     mode: a key of `MODES` (static).
+    tolerance_px: [] the status rule (module docstring): OK where the
+      reprojection RMSE is at most this; None: where `converged`.
   """
   angles = clip_to_limits(angles)
   joints = fk.forward_kinematics(angles, bones)
   p = camera_lib.project(joints, cam.K, cam.R, cam.t)
-  hip, trunk = normalize_lib.model_frame(p)
-  normalized = normalize_lib.normalize(obs, hip, trunk)
-  projected = normalize_lib.denormalize(p, obs, hip, trunk)
+  anchor, scale = normalize_lib.model_frame(p, obs)
+  normalized = normalize_lib.normalize(obs, anchor, scale)
+  projected = normalize_lib.denormalize(p, obs, anchor, scale)
   kp = jnp.asarray(MODES[mode].keypoints)
   seen = (obs.weight[..., kp] > 0).astype(p.dtype)
   err = jnp.sum((projected[..., kp, :] - obs.xy[..., kp, :])**2, axis=-1)
   count = jnp.sum(seen, axis=-1)
   rmse = jnp.sqrt(jnp.sum(err * seen, axis=-1) / jnp.maximum(2.0 * count, 1.0))
-  status = jnp.where(~obs.fittable, NOT_FITTABLE, jnp.where(converged, OK,
+  good = converged if tolerance_px is None else rmse <= tolerance_px
+  status = jnp.where(~obs.fittable, NOT_FITTABLE, jnp.where(good, OK,
                                                             NOT_CONVERGED)).astype(jnp.int32)
   fittable = obs.fittable
-  return PoseFit(angles=angles, joints3d=joints, projected=projected,
-                 loss=jnp.where(fittable, cost, 0.0), iterations=jnp.where(fittable, iterations,
-                                                                           0).astype(jnp.int32),
-                 status=status, reprojection_rmse=jnp.where(fittable, rmse,
-                                                            0.0), normalized=normalized, model2d=p)
+  return PoseFit(
+      angles=angles, joints3d=joints, projected=projected, loss=jnp.where(fittable, cost, 0.0),
+      iterations=jnp.where(fittable, iterations, 0).astype(jnp.int32), status=status,
+      reprojection_rmse=jnp.where(fittable, rmse, 0.0), normalized=normalized, model2d=p,
+      bones=body.Bones(
+          *(jnp.broadcast_to(jnp.asarray(v, angles.dtype), cost.shape) for v in bones)))
 
 
 # ---------------------------------------------------------- jitted cores --
 
 
-def _fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solver, num_starts,
-               distance, refit=0):
+def _fit_batch(keypoints, init, guess, cam, bones, max_iterations,
+               tolerance_px=DEFAULT_TOLERANCE_PX, *, mode, solver, num_starts, distance, refit=0):
   """The jitted core of `fit_pose_3d`: pure, for use inside other JAX code.
 
   Args:
@@ -196,6 +242,7 @@ def _fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solv
     cam: the virtual camera (`camera.Camera`).
     bones: `body.Bones` of arrays.
     max_iterations: [] int, per start (traced: no recompile per budget).
+    tolerance_px: [] float, the status rule (`finish`; traced).
     mode, solver, distance: as in `fit_pose_3d` (static).
     num_starts: 1 + multi_start (static).
     refit: (static) 0: a first fit (below). 1: fit again from the best
@@ -213,7 +260,7 @@ def _fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solv
   """
   if refit not in REFIT_ROUNDS:
     raise ValueError(f'refit must be one of {REFIT_ROUNDS}, got {refit!r}')
-  obs = normalize_lib.observe(keypoints)
+  obs = normalize_lib.observe(keypoints, hips_optional=MODES[mode].hips_optional)
   cams = objective.frame_cameras(cam, obs, bones, distance)
   fixed = jnp.asarray(START_POSES, init.dtype)
 
@@ -242,7 +289,7 @@ def _fit_batch(keypoints, init, guess, cam, bones, max_iterations, *, mode, solv
     angles, cost, its, conv = jax.vmap(lambda *a: one(a))(obs, init, cams)
   else:
     angles, cost, its, conv = jax.lax.map(one, (obs, init, cams))
-  return finish(angles, cost, its, conv, obs, cams, bones, mode)
+  return finish(angles, cost, its, conv, obs, cams, bones, mode, tolerance_px)
 
 
 # `_fit_batch(refit=...)`: a first fit, then the restart rounds of
@@ -258,7 +305,8 @@ _FIELD_SHAPES = dict(angles=(body.NUM_ANGLES,), joints3d=(body.NUM_KEYPOINTS, 3)
                      reprojection_rmse=(), normalized=(body.NUM_KEYPOINTS, 2),
                      model2d=(body.NUM_KEYPOINTS, 2))
 _INT_FIELDS = ('iterations', 'status')
-_FLOAT_FIELDS = tuple(f for f in PoseFit._fields if f not in _INT_FIELDS)
+# `bones` is not packed: the host knows the bones it passed.
+_FLOAT_FIELDS = tuple(f for f in _FIELD_SHAPES if f not in _INT_FIELDS)
 
 
 def _fit_batch_packed(*args, **kwargs):
@@ -271,7 +319,12 @@ def _fit_batch_packed(*args, **kwargs):
   return floats, jnp.stack([getattr(out, f) for f in _INT_FIELDS], axis=1)
 
 
-def _unpack(floats, ints) -> PoseFit:
+def _per_frame_bones(bones: body.Bones, lead) -> body.Bones:
+  """Host bones (floats) as the `PoseFit.bones` of frames [*lead]."""
+  return body.Bones(*(np.full(lead, v, np.float32) for v in bones))
+
+
+def _unpack(floats, ints, bones: body.Bones) -> PoseFit:
   fields, start = {}, 0
   for f in _FLOAT_FIELDS:
     size = int(np.prod(_FIELD_SHAPES[f], dtype=np.int64))
@@ -279,7 +332,7 @@ def _unpack(floats, ints) -> PoseFit:
     start += size
   for k, f in enumerate(_INT_FIELDS):
     fields[f] = ints[:, k]
-  return PoseFit(**fields)
+  return PoseFit(**fields, bones=_per_frame_bones(bones, ints.shape[:1]))
 
 
 # XLA:CPU hands small reductions to YNNPACK, which costs microseconds per
@@ -353,24 +406,40 @@ def _defaults(bones: body.Bones):
   return _bones_tree(bones), camera_lib.default_camera(bones)
 
 
+def _host_bones(bones) -> body.Bones:
+  """`bones` as Python floats (hashable: one device copy per value, no
+  recompile). Each field may be a number or an array of one repeated value
+  (a `PoseFit.bones`)."""
+  if bones is None:
+    return body.DEFAULT_BONES
+  if not isinstance(bones, body.Bones):
+    raise ValueError(f'bones must be a body.Bones, got {type(bones).__name__}')
+  out = []
+  for name, v in zip(body.Bones._fields, bones):
+    a = np.asarray(v, np.float32).ravel()
+    if a.size == 0 or not np.all(a == a[0]) or not np.isfinite(a[0]) or a[0] <= 0:
+      raise ValueError(f'bones.{name} must be one positive length (or an array repeating it, '
+                       f'as in a PoseFit of one clip), got {np.asarray(v)!r}')
+    out.append(float(a[0]))
+  return body.Bones(*out)
+
+
 def bones_and_camera(bones: body.Bones | None = None, camera: camera_lib.Camera | None = None):
   """(`body.Bones` of float32 device arrays, the virtual camera) that the fit uses.
 
-  Defaults: `body.DEFAULT_BONES`, `camera.default_camera(bones)`.
+  Defaults: `body.DEFAULT_BONES`, `camera.default_camera(bones)`. `bones`
+  may also be a `PoseFit.bones` (per-frame arrays of one value each).
   """
-  bones = body.DEFAULT_BONES if bones is None else bones
-  try:
-    bones_tree, cam = _defaults(bones)
-  except TypeError:  # unhashable (array-valued) bones
-    bones_tree, cam = _bones_tree(bones), camera_lib.default_camera(bones)
+  bones_tree, cam = _defaults(_host_bones(bones))
   return bones_tree, (cam if camera is None else camera)
 
 
 def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *,
                 camera: camera_lib.Camera | None = None, bones: body.Bones | None = None,
                 max_iterations: int | None = None, multi_start: int = 0,
-                restart_above_px: float | None = None, restart_iterations: int | None = None,
-                restart_rounds: int = MAX_RESTART_ROUNDS, distance: str = 'observed') -> PoseFit:
+                restart_above_px: float | None = DEFAULT_RESTART_ABOVE_PX,
+                restart_iterations: int | None = None, restart_rounds: int = MAX_RESTART_ROUNDS,
+                distance: str = 'observed', tolerance_px: float | None = None) -> PoseFit:
   """Fits the body model to every frame independently (thesis ch. 5.5).
 
   Args:
@@ -384,8 +453,12 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
     solver: 'lm' (Levenberg-Marquardt) or 'bfgs'.
     camera: the virtual camera; default `camera.default_camera(bones)`
       (Kinect V2 intrinsics: pass one with your camera's K, ch. 5.3).
-    bones: bone lengths; default `body.DEFAULT_BONES`.
-    max_iterations: per start; default DEFAULT_MAX_ITERATIONS[solver].
+    bones: bone lengths; default `body.DEFAULT_BONES`; a `PoseFit.bones`
+      (e.g. `fit_sequence(..., estimate_bones=True).bones`) works too. A
+      new value compiles nothing new.
+    max_iterations: per start of the first pass; default
+      DEFAULT_FIRST_ITERATIONS[solver] (3 for LM) with restarts,
+      DEFAULT_MAX_ITERATIONS[solver] (20) without.
     distance: 'observed' (default) places the virtual camera, per frame, at
       the distance where the model's trunk looks as long as the observed one
       (`camera.at_observed_distance`), so that the model sees the subject's
@@ -405,13 +478,20 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
       `mirrored_trunk` with the limbs re-solved; each plus `multi_start`
       more starts (the other alternatives, then as above). Most frames fit
       well at once, so this costs a fraction of multi-starting them all.
-      None: no restarts.
+      Default DEFAULT_RESTART_ABOVE_PX (3 px, module docstring: Defaults;
+      scale it with your keypoint noise); None: no restarts, one pass of
+      DEFAULT_MAX_ITERATIONS (the behaviour before the adaptive default).
     restart_iterations: each restart round's budget per start (default
-      `max_iterations`): the frames it refits are the hard ones, and a
-      short first pass (e.g. 3 iterations) with longer restarts (e.g. 8)
-      spends the iterations where they are needed.
+      `max_iterations` where given, else DEFAULT_RESTART_ITERATIONS[solver]:
+      8 for LM): the frames it refits are the hard ones, and a short first
+      pass (3 iterations) with longer restarts (8) spends the iterations
+      where they are needed.
     restart_rounds: 1 (limb alternatives only) or 2 (default: then the
       mirrored trunk).
+    tolerance_px: a frame is OK when its reprojection RMSE is at most this
+      (input pixels), else NOT_CONVERGED (module docstring: Status);
+      default `restart_above_px` (a frame good enough not to be refitted is
+      good enough), or DEFAULT_TOLERANCE_PX (3 px) without restarts.
 
   Returns:
     PoseFit of NumPy arrays with leading shape [...] (host-side wrapper:
@@ -423,18 +503,24 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
   """
   keypoints = _check(keypoints, mode, solver, multi_start)
   _check_distance(distance)
-  bones_tree, cam = bones_and_camera(bones, camera)
+  host_bones = _host_bones(bones)
+  bones_tree, cam = bones_and_camera(host_bones, camera)
   lead = keypoints.shape[:-2]
   n = int(np.prod(lead, dtype=np.int64))
   if n == 0:
-    return _empty(lead)
+    return _empty(lead, host_bones)
   if restart_above_px is not None and not float(restart_above_px) >= 0.0:  # NaN too
     raise ValueError(f'restart_above_px must be >= 0 pixels, got {restart_above_px}')
   if restart_iterations is not None and restart_above_px is None:
     raise ValueError('restart_iterations needs restart_above_px (the frames to refit)')
-  budget = _budget(max_iterations, solver)
-  restart_budget = (budget if restart_iterations is None else _budget(restart_iterations, solver,
-                                                                      'restart_iterations'))
+  tolerance = _tolerance(tolerance_px, restart_above_px)
+  if restart_above_px is None:
+    budget = _budget(max_iterations, solver)
+    restart_budget = budget
+  else:
+    budget = _budget(max_iterations, solver, default=DEFAULT_FIRST_ITERATIONS)
+    restart_budget = _budget(max_iterations if restart_iterations is None else restart_iterations,
+                             solver, 'restart_iterations', DEFAULT_RESTART_ITERATIONS)
   if not (isinstance(restart_rounds,
                      (int, np.integer)) and 1 <= restart_rounds <= MAX_RESTART_ROUNDS):
     raise ValueError(f'restart_rounds must be an int in [1, {MAX_RESTART_ROUNDS}], '
@@ -443,7 +529,8 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
   flat = keypoints.reshape((n, 25, 3))
   m0 = _init(init, lead).reshape((n, body.NUM_ANGLES))
   run = functools.partial(_fit_padded, guess=init is None, cam=cam, bones=bones_tree, mode=mode,
-                          solver=solver, distance=distance)
+                          solver=solver, distance=distance, tolerance=tolerance,
+                          host_bones=host_bones)
   if restart_above_px is None:
     out = run(flat, m0, num_starts=1 + int(multi_start), budget=budget)
   else:
@@ -456,13 +543,13 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
       again = run(flat[redo], out.angles[redo], num_starts=1 + int(multi_start), refit=refit,
                   budget=restart_budget)
       better = again.loss < out.loss[redo]
-      for field, a in zip(PoseFit._fields, again):
-        getattr(out, field)[redo[better]] = a[better]
+      for field in _FLOAT_FIELDS + _INT_FIELDS:  # (the bones are the same)
+        getattr(out, field)[redo[better]] = getattr(again, field)[better]
   return jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), out)
 
 
 def _fit_padded(keypoints, m0, *, num_starts, guess, cam, bones, budget, mode, solver, distance,
-                refit=0) -> PoseFit:
+                tolerance, host_bones, refit=0) -> PoseFit:
   """`fit_batch` on [n] frames padded to a bucket size; NumPy results [n]."""
   n = keypoints.shape[0]
   # Padded frames are empty (unfittable); their results are dropped.
@@ -470,21 +557,29 @@ def _fit_padded(keypoints, m0, *, num_starts, guess, cam, bones, budget, mode, s
   floats, ints = jax.device_get(
       PROGRAMS('fit', _fit_batch_packed, batching.pad_to(keypoints, size),
                batching.pad_to(m0, size, NEUTRAL_ANGLES), np.asarray(guess), cam, bones,
-               np.int32(budget), mode=mode, solver=solver, num_starts=num_starts, distance=distance,
-               refit=refit))
-  return _unpack(np.array(floats[:n]), np.array(ints[:n]))
+               np.int32(budget), np.float32(tolerance), mode=mode, solver=solver,
+               num_starts=num_starts, distance=distance, refit=refit))
+  return _unpack(np.array(floats[:n]), np.array(ints[:n]), host_bones)
 
 
-def _budget(max_iterations, solver, name='max_iterations') -> int:
+def _tolerance(tolerance_px, restart_above_px) -> float:
+  if tolerance_px is None:
+    return float(DEFAULT_TOLERANCE_PX if restart_above_px is None else restart_above_px)
+  if not float(tolerance_px) >= 0.0:  # NaN too
+    raise ValueError(f'tolerance_px must be >= 0 pixels, got {tolerance_px}')
+  return float(tolerance_px)
+
+
+def _budget(max_iterations, solver, name='max_iterations', default=DEFAULT_MAX_ITERATIONS) -> int:
   if max_iterations is None:
-    return DEFAULT_MAX_ITERATIONS[solver]
+    return default[solver]
   if int(max_iterations) < 0:
     raise ValueError(f'{name} must be >= 0, got {max_iterations}')
   return int(max_iterations)
 
 
 def _evaluate(keypoints, angles, cam, bones, *, mode, distance):
-  obs = normalize_lib.observe(keypoints)
+  obs = normalize_lib.observe(keypoints, hips_optional=MODES[mode].hips_optional)
   cams = objective.frame_cameras(cam, obs, bones, distance)
   angles = clip_to_limits(angles)
   cost = jax.vmap(
@@ -515,7 +610,7 @@ def evaluate_pose(keypoints, angles, mode: str = 'upper', *,
   n = int(np.prod(lead, dtype=np.int64))
   m = np.broadcast_to(np.asarray(angles, np.float32), lead + (body.NUM_ANGLES,))
   if n == 0:
-    return _empty(lead)
+    return _empty(lead, _host_bones(bones))
   size = batching.bucket_size(n)  # padded with empty frames: fewer programs
   out = jax.device_get(
       PROGRAMS('evaluate', _evaluate, batching.pad_to(keypoints.reshape((n, 25, 3)), size),
@@ -524,21 +619,21 @@ def evaluate_pose(keypoints, angles, mode: str = 'upper', *,
   return jax.tree.map(lambda a: np.asarray(a)[:n].reshape(lead + a.shape[1:]), out)
 
 
-def _empty(lead) -> PoseFit:
+def _empty(lead, bones: body.Bones) -> PoseFit:
   return PoseFit(
       **{
           f: np.zeros(lead + _FIELD_SHAPES[f], np.int32 if f in _INT_FIELDS else np.float32)
-          for f in PoseFit._fields
-      })
+          for f in _FIELD_SHAPES
+      }, bones=_per_frame_bones(bones, lead))
 
 
 # ------------------------------------------------------------- sequences --
 
 
-def _fit_track(keypoints, init, guess_first, smoothness, cam, bones, max_iterations, *, mode,
-               solver, multi_start, distance):
+def _fit_track(keypoints, init, guess_first, smoothness, cam, bones, max_iterations,
+               tolerance_px=DEFAULT_TOLERANCE_PX, *, mode, solver, multi_start, distance):
   """keypoints [T, 25, 3], init [19] -> PoseFit [T] (warm-started scan)."""
-  obs = normalize_lib.observe(keypoints)
+  obs = normalize_lib.observe(keypoints, hips_optional=MODES[mode].hips_optional)
   cams = objective.frame_cameras(cam, obs, bones, distance)
   neutral = jnp.asarray(NEUTRAL_ANGLES, keypoints.dtype)
 
@@ -563,18 +658,37 @@ def _fit_track(keypoints, init, guess_first, smoothness, cam, bones, max_iterati
     return (new, have_prev | fitted), (new, cost, its, conv)
 
   _, (angles, cost, its, conv) = jax.lax.scan(step, (init, jnp.asarray(False)), (obs, cams))
-  return finish(angles, cost, its, conv, obs, cams, bones, mode)
+  return finish(angles, cost, its, conv, obs, cams, bones, mode, tolerance_px)
+
+
+def _fit_track_bones(keypoints, init, guess_first, smoothness, cam, bones, max_iterations,
+                     tolerance_px=DEFAULT_TOLERANCE_PX, **static):
+  """`_fit_track` with the clip's bones estimated (`bones_lib.estimate`, from a
+  first track with `bones`), then the clip tracked again with them."""
+  args = (init, guess_first, smoothness, cam)
+  first = _fit_track(keypoints, *args, bones, max_iterations, tolerance_px, **static)
+  mode = static['mode']
+  obs = normalize_lib.observe(keypoints, hips_optional=MODES[mode].hips_optional)
+  factors, _, _ = bones_lib.estimate(obs, cam, first.angles, bones, mode=mode,
+                                     distance=static['distance'])
+  return _fit_track(keypoints, *args, bones_lib.scaled(bones, factors), max_iterations,
+                    tolerance_px, **static)
 
 
 def fit_sequence(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *,
                  smoothness: float = 0.0, multi_start: bool = True,
                  camera: camera_lib.Camera | None = None, bones: body.Bones | None = None,
-                 max_iterations: int | None = None, distance: str = 'observed') -> PoseFit:
+                 max_iterations: int | None = None, distance: str = 'observed',
+                 estimate_bones: bool = False,
+                 tolerance_px: float = DEFAULT_TOLERANCE_PX) -> PoseFit:
   """Fits a clip frame by frame, each frame warm-started from the last fit.
 
   Args:
     keypoints: [T, 25, 3] (or [..., T, 25, 3]) BODY_25 keypoints of a clip.
-    mode, solver, camera, bones, max_iterations, distance: as in `fit_pose_3d`.
+    mode, solver, camera, distance: as in `fit_pose_3d`.
+    bones: as in `fit_pose_3d`; with `estimate_bones`, the reference the
+      estimate scales.
+    max_iterations: per start and frame; default DEFAULT_MAX_ITERATIONS.
     init: [19] start of the first frame and the values of the angles the
       mode does not fit (default: the closed-form guess, NEUTRAL_ANGLES).
     smoothness: weight s of the temporal term sum_k (s / f)^2 (m_t,k -
@@ -583,6 +697,13 @@ def fit_sequence(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', 
     multi_start: besides the previous frame's angles, also start from its
       `sagittal_flips`, the frame's closed-form guess and the neutral pose,
       keeping the lowest objective (6 starts per frame).
+    estimate_bones: estimate the subject's bones, one set per clip (module
+      `bones`: each segment within +-BOUND (25 %) of `bones`, the trunk
+      fixed, as a monocular fit cannot see absolute size; a weak prior
+      towards `bones`): a first fit, `bones.ROUNDS` rounds of a bone step
+      and a refit of every frame (LM), then the clip fitted again with the
+      estimate (`PoseFit.bones`). Costs 3-6x a fit (benchmarks/pose3d_fit.py).
+    tolerance_px: the status rule (module docstring; 3 px).
 
   Returns:
     PoseFit of NumPy arrays with leading shape [..., T]. Unfittable frames
@@ -596,6 +717,7 @@ def fit_sequence(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', 
                      f'{tuple(keypoints.shape)}')
   if not np.isfinite(smoothness) or smoothness < 0:
     raise ValueError(f'smoothness must be >= 0, got {smoothness}')
+  tolerance = _tolerance(tolerance_px, None)
   bones_tree, cam = bones_and_camera(bones, camera)
   lead, t = keypoints.shape[:-3], keypoints.shape[-3]
   if any(d == 0 for d in lead):
@@ -607,9 +729,10 @@ def fit_sequence(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', 
   size = batching.bucket_size(t)  # padded with empty (unfittable) frames at the end
   flat = batching.pad_to(keypoints.reshape((n, t, 25, 3)), size, axis=1)
   dynamic = (m0, np.asarray(init is None), np.float32(smoothness), cam, bones_tree,
-             np.int32(_budget(max_iterations, solver)))
+             np.int32(_budget(max_iterations, solver)), np.float32(tolerance))
+  name, track = ('track_bones', _fit_track_bones) if estimate_bones else ('track', _fit_track)
   outs = jax.device_get([
-      PROGRAMS('track', _fit_track, flat[i], *dynamic, mode=mode, solver=solver,
+      PROGRAMS(name, track, flat[i], *dynamic, mode=mode, solver=solver,
                multi_start=bool(multi_start), distance=distance) for i in range(n)
   ])
   out = jax.tree.map(lambda *xs: np.stack(xs)[:, :t], *outs)

@@ -10,9 +10,14 @@ objective functions"). The thesis names the modes only; the split here:
 
   upper: keypoints Nose, Neck, shoulders, elbows, wrists and both hips (the
          hips anchor the trunk); angles Trunk XYZ, Neck XY, both arms (13).
+         The hips are optional (`Mode.hips_optional`): a frame whose hips
+         are missing or detected below `normalize.MIN_HIP_CONFIDENCE` is
+         framed by its neck, shoulders and nose instead (`normalize`), the
+         weak hips weighted 0: sign-language recordings and a person close
+         to the camera show no hips.
   lower: keypoints Neck, shoulders (the trunk's orientation), hips, knees,
-         ankles; angles Trunk XYZ and both legs (9).
-  full:  all 14 keypoints, all 19 angles.
+         ankles; angles Trunk XYZ and both legs (9). Needs the hips.
+  full:  all 14 keypoints, all 19 angles. Needs the hips.
 
 Angles a mode does not fit keep their start value (default: the neutral
 pose `NEUTRAL_ANGLES`). BFGS, which has no bounds, works on u with
@@ -32,9 +37,15 @@ from gesture_jax.kinematics import body
 
 
 class Mode(NamedTuple):
-  """Which model keypoints (`body.Keypoint`) enter the objective and which angles are free."""
+  """Which model keypoints (`body.Keypoint`) enter the objective and which angles are free.
+
+  `hips_optional`: frames without usable hips are fitted with the
+  upper-body reference (`normalize.observe(hips_optional=True)`); False:
+  they are not fittable.
+  """
   keypoints: tuple[int, ...]
   angles: tuple[int, ...]
+  hips_optional: bool = False
 
 
 _K = body.Keypoint
@@ -43,9 +54,13 @@ _UPPER_KEYPOINTS = (_K.NOSE, _K.NECK, _K.RSHOULDER, _K.RELBOW, _K.RWRIST, _K.LSH
 _LOWER_KEYPOINTS = (_K.NECK, _K.RSHOULDER, _K.LSHOULDER, _K.RHIP, _K.RKNEE, _K.RANKLE, _K.LHIP,
                     _K.LKNEE, _K.LANKLE)
 MODES = {
-    'upper': Mode(_UPPER_KEYPOINTS, body.TRUNK_ANGLES + body.NECK_ANGLES + body.ARM_ANGLES),
-    'lower': Mode(_LOWER_KEYPOINTS, body.TRUNK_ANGLES + body.LEG_ANGLES),
-    'full': Mode(tuple(body.Keypoint), tuple(range(body.NUM_ANGLES))),
+    'upper':
+        Mode(_UPPER_KEYPOINTS, body.TRUNK_ANGLES + body.NECK_ANGLES + body.ARM_ANGLES,
+             hips_optional=True),
+    'lower':
+        Mode(_LOWER_KEYPOINTS, body.TRUNK_ANGLES + body.LEG_ANGLES),
+    'full':
+        Mode(tuple(body.Keypoint), tuple(range(body.NUM_ANGLES))),
 }
 
 # A relaxed standing pose: the default start and the value of angles a mode

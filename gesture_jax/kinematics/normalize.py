@@ -3,18 +3,57 @@
 The fit compares the model's projection in the virtual camera with the
 OpenPose skeleton moved and scaled onto it:
 
-    p_n = (p - hip_obs) * trunk_model / trunk_obs + hip_model
+    p_n = (p - anchor_obs) * scale_model / scale_obs + anchor_model
 
-where `hip` is the hip centre (mid-point of the two hips) and `trunk` the
-2D distance hip centre -> neck, of the observation and of the model
-projection. The model terms change with the pose, so `fit` re-normalizes at
-every evaluation of the objective (as ch. 5.4 anchors the observation at the
-projection's hip centre).
+where (anchor, scale) is the frame's *reference*, measured the same way on
+the observation and on the model projection. The model terms change with
+the pose, so `fit` re-normalizes at every evaluation of the objective (as
+ch. 5.4 anchors the observation at the projection's hip centre).
 
     >>> from gesture_jax.kinematics import normalize
-    >>> obs = normalize.observe(body25)          # [..., 25, 3] -> Observation
-    >>> obs.fittable                             # [...] bool
-    >>> targets = normalize.normalize(obs, model_hip, model_trunk)   # [..., 14, 2]
+    >>> obs = normalize.observe(body25)                      # [..., 25, 3] -> Observation
+    >>> obs = normalize.observe(body25, hips_optional=True)  # 'upper' mode
+    >>> obs.fittable, obs.upper_reference                    # [...] bool
+    >>> anchor, scale = normalize.model_frame(model2d, obs)  # the same reference
+    >>> targets = normalize.normalize(obs, anchor, scale)    # [..., 14, 2]
+
+References. Each frame uses one of two, chosen per frame from the
+observation (`Observation.upper_reference`, no Python branching):
+
+  hip reference (ch. 5.4): anchor = hip centre (mid-point of the two hips),
+      scale = the 2D distance hip centre -> neck (the trunk).
+  upper-body reference, for frames without usable hips (sign language, a
+      person close to the camera): anchor = neck, scale = the RMS 2D distance
+      from the neck of the detected ones of RShoulder, LShoulder and Nose
+      (`UPPER_SCALE_KEYPOINTS`): sqrt(sum_k |p_k - neck|^2 / n). The model
+      has no eyes or ears, so they cannot enter a reference that its
+      projection must reproduce.
+
+The model side is always measured by `model_frame(points2d, obs)`, which
+reads the choice and the set of detected scale keypoints from `obs`: the
+observed and the model reference of a frame are always of the same kind and
+over the same keypoints. (`model_frame(points2d)` without `obs` is the hip
+reference, valid only for an observation made with `hips_optional=False`.)
+The virtual camera's 'observed' distance needs the metric size of the
+scale (`reference_size_m`): the trunk, or for the upper-body reference its
+size at the trunk turn the shoulders' width shows (`upper_turn_and_size`;
+the frontal size would put a turned subject up to twice too far).
+
+What the hips carry. Without them the trunk's forward bend is a null
+direction of the objective (the head's nod and the shoulders make up for it
+exactly) and its turn trades off against the nod and the arms: on the
+synthetic poses of tests/kinematics/test_upper_hipless.py (2 px noise) the
+upper-body PA-MPJPE is 1.5x (fit_pose_3d's defaults) to 2x (20 iterations
+from the start) that of the same frames with hips, at about the same
+reprojection error.
+
+Which reference. `observe(keypoints)` (modes 'lower' and 'full', which need
+the hips) uses the hip reference; any detected hip counts. With
+`hips_optional=True` ('upper' mode, `modes.Mode.hips_optional`) a hip
+keypoint (RHip, LHip, MidHip) whose confidence is below `min_hip_confidence`
+(default MIN_HIP_CONFIDENCE = 0.3: hips detected at 0.1-0.17 lie tens of
+pixels off and pull the arms wrong) counts as missing (weight 0); a frame
+whose hip centre is then missing uses the upper-body reference.
 
 Targets. SPEC 6 names "15 BODY_25 joints minus face/feet": BODY_25 0-14,
 i.e. the 14 model keypoints (`body.KEYPOINT_NAMES`) plus MidHip. The 14 are
@@ -26,8 +65,10 @@ Missing keypoints. A keypoint counts as detected when its confidence is
 finite and > 0, its coordinates are finite, not (0, 0) (OpenPose's
 "undetected"), and within +-MAX_COORD_PX. Everything else gets weight 0 and
 coordinates (0, 0), so NaN never reaches the objective. A frame is
-*fittable* when the neck and the hip centre (both hips, or MidHip) are
-detected and the observed trunk is at least MIN_TRUNK_PX long.
+*fittable* when the neck is detected and either the hip centre (both hips,
+or MidHip) is detected and the observed trunk is at least MIN_TRUNK_PX long,
+or (`hips_optional` only) at least two of the upper-body scale keypoints are
+detected and their scale is at least MIN_TRUNK_PX.
 """
 
 from __future__ import annotations
@@ -35,6 +76,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from gesture_jax.kinematics import body
 from gesture_jax.pose import skeleton
@@ -42,8 +84,17 @@ from gesture_jax.pose import skeleton
 # Coordinates beyond this (pixels) are not a real detection (no camera has
 # such images) and would overflow float32 when squared.
 MAX_COORD_PX = 1e6
-# A shorter observed trunk cannot be scaled reliably (the person is a dot).
+# A shorter observed reference scale (trunk, or the upper-body scale) cannot
+# be scaled reliably (the person is a dot).
 MIN_TRUNK_PX = 1.0
+# With `hips_optional`, hips detected below this confidence count as missing.
+MIN_HIP_CONFIDENCE = 0.3
+# The upper-body reference's scale: RMS distance of these from the neck.
+UPPER_SCALE_KEYPOINTS = (body.Keypoint.RSHOULDER, body.Keypoint.LSHOULDER, body.Keypoint.NOSE)
+# ... over at least this many of them (one distance alone is too fragile).
+MIN_UPPER_SCALE_KEYPOINTS = 2
+# [25] bool: the BODY_25 hip keypoints that `min_hip_confidence` applies to.
+_IS_HIP = np.isin(np.arange(skeleton.NUM_BODY_25), [skeleton.RHIP, skeleton.LHIP, skeleton.MIDHIP])
 
 
 class Observation(NamedTuple):
@@ -51,17 +102,27 @@ class Observation(NamedTuple):
 
   Attributes:
     xy: [..., 14, 2] pixel coordinates of the model keypoints (0 if missing).
-    weight: [..., 14] confidence weights (0 if missing).
-    hip: [..., 2] observed hip centre (0 if missing).
-    trunk: [..., ] observed trunk length in pixels (1 if not fittable, so
-      dividing by it is safe).
+    weight: [..., 14] confidence weights (0 if missing or not fittable).
+    hip: [..., 2] observed hip centre (0 unless the frame uses the hip
+      reference).
+    trunk: [...] observed trunk length in pixels (1 unless the frame uses
+      the hip reference).
     fittable: [...] bool, see the module docstring.
+    anchor: [..., 2] the reference's anchor: `hip`, or the neck where
+      `upper_reference` (0 if not fittable).
+    scale: [...] the reference's scale in pixels: `trunk`, or the upper-body
+      scale where `upper_reference` (1 if not fittable, so dividing by it
+      is safe).
+    upper_reference: [...] bool: the frame uses the upper-body reference.
   """
   xy: jnp.ndarray
   weight: jnp.ndarray
   hip: jnp.ndarray
   trunk: jnp.ndarray
   fittable: jnp.ndarray
+  anchor: jnp.ndarray
+  scale: jnp.ndarray
+  upper_reference: jnp.ndarray
 
 
 def detected(keypoints):
@@ -73,11 +134,39 @@ def detected(keypoints):
   return finite & in_range & nonzero & (jnp.where(jnp.isfinite(conf), conf, 0.0) > 0)
 
 
-def observe(keypoints) -> Observation:
-  """Cleans BODY_25 keypoints and measures the observed hip centre and trunk.
+def upper_scale(points2d, seen):
+  """[...] RMS 2D distance from the neck of the seen `UPPER_SCALE_KEYPOINTS`.
+
+  Args:
+    points2d: [..., 14, 2] model keypoints in pixels.
+    seen: [..., 3] bool, which of `UPPER_SCALE_KEYPOINTS` enter (0 where none).
+  """
+  # Written out per keypoint (no gather: this runs inside the solver loop).
+  neck = points2d[..., body.Keypoint.NECK, :]
+  total, n = 0.0, 0.0
+  for i, k in enumerate(UPPER_SCALE_KEYPOINTS):
+    e = points2d[..., k, :] - neck
+    c = seen[..., i].astype(points2d.dtype)
+    total = total + c * (e[..., 0] * e[..., 0] + e[..., 1] * e[..., 1])
+    n = n + c
+  return jnp.sqrt(total / jnp.maximum(n, 1.0) + 1e-12)
+
+
+def upper_scale_seen(obs: Observation):
+  """[..., 3] bool: which `UPPER_SCALE_KEYPOINTS` enter the upper-body scale of `obs`."""
+  return jnp.stack([obs.weight[..., k] > 0 for k in UPPER_SCALE_KEYPOINTS], axis=-1)
+
+
+def observe(keypoints, hips_optional: bool = False,
+            min_hip_confidence: float = MIN_HIP_CONFIDENCE) -> Observation:
+  """Cleans BODY_25 keypoints and measures the frame's reference.
 
   Args:
     keypoints: [..., 25, 3] (x, y, confidence) in pixels, BODY_25 order.
+    hips_optional: (static) frames without a usable hip centre may use the
+      upper-body reference, and hips below `min_hip_confidence` count as
+      missing (module docstring). False: the hip reference only.
+    min_hip_confidence: see `hips_optional` (unused without it).
 
   Returns:
     Observation (see its attributes).
@@ -88,6 +177,8 @@ def observe(keypoints) -> Observation:
   if not jnp.issubdtype(keypoints.dtype, jnp.floating):
     keypoints = keypoints.astype(jnp.float32)
   ok = detected(keypoints)
+  if hips_optional:
+    ok = ok & ~(_IS_HIP & (keypoints[..., 2] < min_hip_confidence))
   xy_all = jnp.where(ok[..., None], keypoints[..., :2], 0.0)
   conf_all = jnp.where(ok, keypoints[..., 2], 0.0)
   index = jnp.asarray(body.BODY25_INDEX)
@@ -101,32 +192,100 @@ def observe(keypoints) -> Observation:
   has_hip = both_hips | ok[..., skeleton.MIDHIP]
   neck = xy_all[..., skeleton.NECK, :]
   trunk = jnp.hypot(neck[..., 0] - hip[..., 0], neck[..., 1] - hip[..., 1])
-  fittable = has_hip & ok[..., skeleton.NECK] & (trunk >= MIN_TRUNK_PX)
-  hip = jnp.where(fittable[..., None], hip, 0.0)
-  trunk = jnp.where(fittable, trunk, 1.0)
+  by_hips = has_hip & ok[..., skeleton.NECK] & (trunk >= MIN_TRUNK_PX)
+  hip = jnp.where(by_hips[..., None], hip, 0.0)
+  trunk = jnp.where(by_hips, trunk, 1.0)
+  if hips_optional:
+    seen = jnp.stack([weight[..., k] > 0 for k in UPPER_SCALE_KEYPOINTS], axis=-1)
+    scale_up = upper_scale(xy, seen)
+    upper = (~by_hips & ok[..., skeleton.NECK] &
+             (jnp.sum(seen, axis=-1) >= MIN_UPPER_SCALE_KEYPOINTS) & (scale_up >= MIN_TRUNK_PX))
+  else:
+    scale_up, upper = trunk, jnp.zeros_like(by_hips)
+  fittable = by_hips | upper
+  anchor = jnp.where(upper[..., None], neck, hip)
+  scale = jnp.where(upper, scale_up, trunk)
   weight = jnp.where(fittable[..., None], weight, 0.0)
-  return Observation(xy=xy, weight=weight, hip=hip, trunk=trunk, fittable=fittable)
+  return Observation(xy=xy, weight=weight, hip=hip, trunk=trunk, fittable=fittable, anchor=anchor,
+                     scale=scale, upper_reference=upper)
 
 
-def model_frame(points2d):
-  """Hip centre [..., 2] and trunk length [...] of a projected model skeleton.
+def model_frame(points2d, obs: Observation | None = None):
+  """The reference (anchor [..., 2], scale [...]) of a projected model skeleton.
 
   Args:
     points2d: [..., 14, 2] model keypoints in pixels (`body.KEYPOINT_NAMES`).
+    obs: the observation it is compared with (leading shapes broadcast):
+      per frame the same reference as `obs`, over the same scale keypoints.
+      None: the hip reference (hip centre, trunk length), which matches
+      only observations made without `hips_optional`.
   """
   hip = 0.5 * (points2d[..., body.Keypoint.RHIP, :] + points2d[..., body.Keypoint.LHIP, :])
   d = points2d[..., body.Keypoint.NECK, :] - hip
-  return hip, jnp.sqrt(jnp.sum(d * d, axis=-1) + 1e-12)
+  trunk = jnp.sqrt(jnp.sum(d * d, axis=-1) + 1e-12)
+  if obs is None:
+    return hip, trunk
+  upper = obs.upper_reference
+  anchor = jnp.where(upper[..., None], points2d[..., body.Keypoint.NECK, :], hip)
+  return anchor, jnp.where(upper, upper_scale(points2d, upper_scale_seen(obs)), trunk)
+
+
+def upper_turn_and_size(obs: Observation, bones: body.Bones):
+  """(cos^2 of the trunk's turn [...], metric size [...] of the upper-body scale).
+
+  Estimated from the observation alone, for an upright trunk with the head
+  at rest seen from the front (orthographic). Turned by psi, the trunk shows
+  each shoulder shw cos psi from the neck and the nose sqrt(hh^2 + hd^2
+  sin^2 psi) (`bones`: shoulder half width, head height and depth), so with
+  c = cos^2 psi, n_s seen shoulders and n_n noses among the n scale
+  keypoints, the scale is s = sqrt((n_s shw^2 c + n_n (hh^2 + hd^2 (1 - c)))
+  / n) metres (the size returned). The shoulders' width w = 2 shw cos psi
+  gives rho = w^2 / s^2 (pixels), solved for c:
+  c = rho n_n (hh^2 + hd^2) / (4 shw^2 n - rho n_s shw^2 + rho n_n hd^2).
+  Without the nose or a shoulder the turn is not determined: c = 1.
+
+  Args:
+    obs: Observation (only its upper-body scale keypoints matter).
+    bones: `body.Bones`.
+  """
+  b = bones
+  dt = obs.xy.dtype
+  seen = upper_scale_seen(obs).astype(dt)  # [..., 3]: RShoulder, LShoulder, Nose
+  n_s, n_n = seen[..., 0] + seen[..., 1], seen[..., 2]
+  n = jnp.maximum(n_s + n_n, 1.0)
+  shw2, hh2, hd2 = b.shoulder_half_width**2, b.head_height**2, b.head_depth**2
+  w = obs.xy[..., body.Keypoint.LSHOULDER, :] - obs.xy[..., body.Keypoint.RSHOULDER, :]
+  rho = (w[..., 0] * w[..., 0] + w[..., 1] * w[..., 1]) / obs.scale**2
+  den = 4 * shw2 * n - rho * n_s * shw2 + rho * n_n * hd2
+  ok = (seen[..., 0] > 0) & (seen[..., 1] > 0) & (n_n > 0) & (den > 0)
+  c = jnp.clip(jnp.where(ok, rho * n_n * (hh2 + hd2) / jnp.where(ok, den, 1.0), 1.0), 0.0, 1.0)
+  return c, jnp.sqrt((n_s * shw2 * c + n_n * (hh2 + hd2 * (1.0 - c))) / n)
+
+
+def reference_size_m(obs: Observation, bones: body.Bones):
+  """[...] the metric size that `obs.scale` measures (for the observed distance).
+
+  The hip reference: `bones.trunk` (the upright trunk). The upper-body
+  reference: the size of its scale for the trunk turn that the shoulders'
+  width shows (`upper_turn_and_size`).
+  """
+  _, upper = upper_turn_and_size(obs, bones)
+  return jnp.where(obs.upper_reference, upper, jnp.asarray(bones.trunk, obs.scale.dtype))
 
 
 def normalize(obs: Observation, model_hip, model_trunk):
   """The ch. 5.4 normalized observation p_n, [..., 14, 2] (model pixels).
 
-  Missing keypoints and unfittable frames map onto `model_hip` (their weight
-  is 0 anyway).
+  Args:
+    obs: Observation.
+    model_hip: [..., 2] the model reference's anchor (`model_frame(p, obs)`).
+    model_trunk: [...] the model reference's scale.
+
+  Missing keypoints and unfittable frames map onto the model anchor (their
+  weight is 0 anyway).
   """
-  scale = model_trunk / obs.trunk
-  p = (obs.xy - obs.hip[..., None, :]) * scale[..., None, None] + model_hip[..., None, :]
+  scale = model_trunk / obs.scale
+  p = (obs.xy - obs.anchor[..., None, :]) * scale[..., None, None] + model_hip[..., None, :]
   return jnp.where(obs.weight[..., None] > 0, p, model_hip[..., None, :])
 
 
@@ -135,6 +294,6 @@ def denormalize(points2d, obs: Observation, model_hip, model_trunk):
 
   Unfittable frames give zeros (their observed frame is unknown).
   """
-  scale = obs.trunk / model_trunk
-  p = (points2d - model_hip[..., None, :]) * scale[..., None, None] + obs.hip[..., None, :]
+  scale = obs.scale / model_trunk
+  p = (points2d - model_hip[..., None, :]) * scale[..., None, None] + obs.anchor[..., None, :]
   return jnp.where(obs.fittable[..., None, None], p, 0.0)

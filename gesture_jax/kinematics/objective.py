@@ -68,8 +68,8 @@ def residuals(angles, obs, cam, bones, keypoints):
     keypoints: the K model keypoints (`body.Keypoint`, static) that enter E.
   """
   p = model2d(angles, cam, bones)
-  hip, trunk = normalize_lib.model_frame(p)
-  target = normalize_lib.normalize(obs, hip, trunk)
+  anchor, scale = normalize_lib.model_frame(p, obs)
+  target = normalize_lib.normalize(obs, anchor, scale)
   w = jnp.sqrt(fastmath.take(obs.weight, keypoints))
   return ((fastmath.take(p, keypoints) - fastmath.take(target, keypoints)) *
           (w / cam.focal)[:, None]).reshape(-1)
@@ -79,8 +79,10 @@ def residuals_and_jacobian(angles, obs, cam, bones, keypoints, free):
   """`residuals` and their analytic Jacobian [2K, P] w.r.t. the `free` angles [P] (static).
 
   The chain: geometric FK Jacobian -> pinhole projection -> the ch. 5.4
-  normalization, whose model hip centre and trunk length move with m:
-  target_j = q_j * trunk(m) + hip(m), q_j = (o_j - o_hip) / trunk_obs.
+  normalization, whose model anchor and scale move with m:
+  target_j = q_j * scale(m) + anchor(m), q_j = (o_j - anchor_obs) / scale_obs,
+  with the frame's reference (`normalize`: hip centre and trunk, or neck and
+  the upper-body scale).
   """
   joints, j3 = fk.forward_kinematics_and_jacobian(angles, bones, columns=free)
   p, jp = camera_lib.project_and_jacobian(joints, j3, cam.K, cam.R, cam.t)
@@ -90,11 +92,25 @@ def residuals_and_jacobian(angles, obs, cam, bones, keypoints, free):
   d = p[kp.NECK] - hip
   trunk = jnp.sqrt(jnp.sum(d * d) + 1e-12)
   jtrunk = (d @ (jp[kp.NECK] - jhip)) / trunk  # [P]
+  # The upper-body reference: the neck, and the RMS distance s of the seen
+  # scale keypoints from it: ds = sum_k c_k e_k . (de_k) / (n s).
+  scale_kp = normalize_lib.UPPER_SCALE_KEYPOINTS
+  c = normalize_lib.upper_scale_seen(obs).astype(p.dtype)  # [3]
+  e = fastmath.take(p, scale_kp) - p[kp.NECK]  # [3, 2]
+  de = fastmath.take(jp, scale_kp) - jp[kp.NECK]  # [3, 2, P]
+  n = jnp.maximum(jnp.sum(c), 1.0)
+  s_up = normalize_lib.upper_scale(p, c > 0)
+  js_up = jnp.sum(c[:, None] * jnp.sum(e[:, :, None] * de, axis=1), axis=0) / (n * s_up)
+  upper = obs.upper_reference
+  anchor = jnp.where(upper, p[kp.NECK], hip)
+  janchor = jnp.where(upper, jp[kp.NECK], jhip)
+  scale = jnp.where(upper, s_up, trunk)
+  jscale = jnp.where(upper, js_up, jtrunk)
   weight = fastmath.take(obs.weight, keypoints)
   seen = weight > 0
-  q = (fastmath.take(obs.xy, keypoints) - obs.hip) / obs.trunk  # [K, 2]
-  target = jnp.where(seen[:, None], q * trunk + hip, hip)
-  jtarget = jnp.where(seen[:, None, None], q[:, :, None] * jtrunk + jhip, jhip)
+  q = (fastmath.take(obs.xy, keypoints) - obs.anchor) / obs.scale  # [K, 2]
+  target = jnp.where(seen[:, None], q * scale + anchor, anchor)
+  jtarget = jnp.where(seen[:, None, None], q[:, :, None] * jscale + janchor, janchor)
   w = (jnp.sqrt(weight) / cam.focal)[:, None]
   r = ((fastmath.take(p, keypoints) - target) * w).reshape(-1)
   jac = ((fastmath.take(jp, keypoints) - jtarget) * w[..., None]).reshape(-1, len(free))
@@ -188,10 +204,12 @@ def solve(obs, init, starts, prior, smooth, cam, bones, *, mode, solver, max_ite
 
 def frame_cameras(cam, obs, bones, distance):
   """[B] cameras for observations [B]: `cam` itself ('fixed'), or one per frame
-  at the observed distance ('observed', `camera.at_observed_distance`)."""
+  at the observed distance ('observed', `camera.at_observed_distance`) of the
+  frame's reference scale (the trunk, or the upper-body scale)."""
   if distance == 'observed':
-    return camera_lib.at_observed_distance(cam, obs.trunk, bones)
-  lead = obs.trunk.shape
+    return camera_lib.at_observed_distance(cam, obs.scale, bones,
+                                           normalize_lib.reference_size_m(obs, bones))
+  lead = obs.scale.shape
   return camera_lib.Camera(jnp.broadcast_to(cam.K, lead + (3, 3)),
                            jnp.broadcast_to(cam.R, lead + (3, 3)),
                            jnp.broadcast_to(cam.t, lead + (3,)))

@@ -121,7 +121,9 @@ def initial_guesses(obs: normalize_lib.Observation, bones: body.Bones, fallback,
 
   Trunk (orthographic, upright): Trunk X from the neck's lean, |Trunk Z|
   from the shoulders' (else the hips') apparent width, its sign from the
-  nose. Limbs (perspective): the observation is normalized onto the model
+  nose; for a frame framed by the upper body (`normalize`: no hips), Trunk X
+  from `fallback` and |Trunk Z| from the shoulders' width against the
+  upper-body scale (`normalize.upper_turn_and_size`). Limbs (perspective): the observation is normalized onto the model
   projection of that trunk; each elbow / knee lies where its camera ray meets
   the sphere of the upper segment's length around the model's shoulder /
   hip, each wrist / ankle where its ray meets the sphere around that point:
@@ -145,17 +147,25 @@ def initial_guesses(obs: normalize_lib.Observation, bones: body.Bones, fallback,
   b = bones
   dt = fallback.dtype
   seen = obs.weight > 0
-  # Observed offsets from the hip centre in metres, body axes (y left, z up).
-  q = (obs.xy - obs.hip) / obs.trunk * b.trunk
-  yz = jnp.stack([q[:, 0], -q[:, 1]], axis=-1)  # [14, 2]
-  lo, hi = modes.LOWER_LIMITS, modes.UPPER_LIMITS
-  neck = yz[_K.NECK]
-  tx = jnp.clip(jnp.arctan2(-neck[0], neck[1]), lo[body.TRUNK_X], hi[body.TRUNK_X])
+  upper = obs.upper_reference
   sh = seen[_K.LSHOULDER] & seen[_K.RSHOULDER]
   hp = seen[_K.LHIP] & seen[_K.RHIP]
+  yaw_cos2, upper_size = normalize_lib.upper_turn_and_size(obs, bones)
+  # Observed offsets from the hip centre in metres, body axes (y left, z up).
+  # The upper-body reference has no hip centre: offsets from the neck, put
+  # where an upright trunk has its neck.
+  size = jnp.where(upper, upper_size, b.trunk)
+  q = (obs.xy - obs.anchor) / obs.scale * size
+  yz = jnp.stack([q[:, 0], -q[:, 1]], axis=-1)  # [14, 2]
+  yz = yz + jnp.where(upper, jnp.stack([0.0, b.trunk]).astype(dt), 0.0)
+  lo, hi = modes.LOWER_LIMITS, modes.UPPER_LIMITS
+  neck = yz[_K.NECK]
+  tx = jnp.clip(jnp.where(upper, fallback[body.TRUNK_X], jnp.arctan2(-neck[0], neck[1])),
+                lo[body.TRUNK_X], hi[body.TRUNK_X])
   ratio = jnp.where(sh, (yz[_K.LSHOULDER, 0] - yz[_K.RSHOULDER, 0]) /
                     (2 * b.shoulder_half_width * jnp.cos(tx)),
                     jnp.where(hp, (yz[_K.LHIP, 0] - yz[_K.RHIP, 0]) / (2 * b.hip_half_width), 1.0))
+  ratio = jnp.where(upper, jnp.sqrt(yaw_cos2), ratio)
   yaw = jnp.arccos(jnp.clip(ratio, 0.0, 1.0))
   sign = jnp.where(seen[_K.NOSE] & (yz[_K.NOSE, 0] < neck[0]), -1.0, 1.0)
   tz = jnp.clip(jnp.stack([sign * yaw, -sign * yaw]), lo[body.TRUNK_Z], hi[body.TRUNK_Z])
@@ -205,8 +215,9 @@ def _limb_solutions(obs, bones, trunk_pose, cam):
   # The trunk's model projection, and the observation normalized onto it.
   joints = fk.forward_kinematics(trunk_pose, bones)  # [T, 14, 3]
   model2d = camera_lib.project(joints, cam.K, cam.R, cam.t)
-  hip_m, trunk_m = normalize_lib.model_frame(model2d)
-  target = normalize_lib.normalize(jax.tree.map(lambda x: x[None], obs), hip_m, trunk_m)
+  obs1 = jax.tree.map(lambda x: x[None], obs)
+  anchor_m, scale_m = normalize_lib.model_frame(model2d, obs1)
+  target = normalize_lib.normalize(obs1, anchor_m, scale_m)
   # Camera rays (body frame) through the normalized keypoints.
   pix = jnp.concatenate([target, jnp.ones(target.shape[:-1] + (1,), dt)], axis=-1)
   rays = fastmath.matvec(fastmath.transpose(cam.R), _pixel_rays(cam.K, pix))  # [T, 14, 3]

@@ -65,7 +65,7 @@ def assert_finite(result):
 def test_lm_recovers_noiseless_poses():
   truth = random_poses(6, seed=1)
   kp = observe(truth)
-  r = fit.fit_pose_3d(kp, mode='full', multi_start=0)
+  r = fit.fit_pose_3d(kp, mode='full', multi_start=0, restart_above_px=None)  # 20 iterations
   assert r.angles.shape == (6, 19) and r.joints3d.shape == (6, 14, 3)
   assert r.projected.shape == (6, 14, 2) and r.status.dtype == jnp.int32
   np.testing.assert_array_equal(r.status, fit.OK)
@@ -162,7 +162,7 @@ def test_bad_input_gets_a_status_not_nan():
       _with(good, lwrist=(good[skeleton.LWRIST, 0], good[skeleton.LWRIST, 1], np.nan)),
       _with(good, neck=(np.nan, np.nan, 0.9)),  # 7 NaN coordinates
   ])
-  r = fit.fit_pose_3d(frames, mode='full')
+  r = fit.fit_pose_3d(frames, mode='full', restart_above_px=None)
   assert_finite(r)
   np.testing.assert_array_equal(r.status, [
       fit.OK, fit.NOT_FITTABLE, fit.NOT_FITTABLE, fit.NOT_FITTABLE, fit.OK, fit.NOT_FITTABLE,
@@ -176,7 +176,7 @@ def test_bad_input_gets_a_status_not_nan():
       np.asarray(r.angles)[bad], np.broadcast_to(fit.NEUTRAL_ANGLES, (int(bad.sum()), 19)))
   # The NaN-confidence wrist counts as missing: the same fit as without it.
   without = fit.fit_pose_3d(np.stack([frames[0], _with(good, lwrist=(0, 0, 0))] + [frames[0]] * 6),
-                            mode='full')
+                            mode='full', restart_above_px=None)
   np.testing.assert_array_equal(r.angles[6], without.angles[1])
   assert np.isfinite(r.reprojection_rmse[6])
   # The rest still fits (noiseless input: to a fraction of a pixel).
@@ -208,7 +208,7 @@ def test_closed_form_start_is_near_the_truth():
   truth = random_poses(8, seed=7)
   kp = observe(truth)
   # With no iterations the fit returns its start: the best-ranked guess.
-  start = fit.fit_pose_3d(kp, mode='full', max_iterations=0)
+  start = fit.fit_pose_3d(kp, mode='full', max_iterations=0, restart_above_px=None)
   assert np.all(start.iterations == 0)
   assert_within_limits(start.angles)
   # Perspective inverse kinematics from the trunk: near the truth already
@@ -216,7 +216,7 @@ def test_closed_form_start_is_near_the_truth():
   err = np.abs(np.asarray(start.angles) - truth).mean(-1)
   assert np.median(err) < 0.1
   assert np.median(start.reprojection_rmse) < 5.0
-  solved = fit.fit_pose_3d(kp, mode='full')
+  solved = fit.fit_pose_3d(kp, mode='full', restart_above_px=None)
   assert np.median(solved.reprojection_rmse) < 0.1 < np.median(start.reprojection_rmse)
 
 
@@ -314,14 +314,16 @@ def test_adaptive_restarts_refit_only_the_bad_frames():
   rng = np.random.default_rng(3)
   kp = observe(random_poses(24, seed=9))
   kp[..., :2] += rng.normal(0, 2.0, kp[..., :2].shape).astype(np.float32)
-  single = fit.fit_pose_3d(kp, mode='upper')
-  never = fit.fit_pose_3d(kp, mode='upper', multi_start=3, restart_above_px=np.inf)
+  # The single 20-iteration pass (restart_above_px=None; the default restarts).
+  single = fit.fit_pose_3d(kp, mode='upper', restart_above_px=None)
+  never = fit.fit_pose_3d(kp, mode='upper', multi_start=3, restart_above_px=np.inf,
+                          max_iterations=20, tolerance_px=fit.DEFAULT_TOLERANCE_PX)
   for a, b in zip(never, single):
     np.testing.assert_array_equal(a, b)
   threshold = float(np.median(single.reprojection_rmse))
   # multi_start=3 with the restart: all four limb alternatives (round 1).
   some = fit.fit_pose_3d(kp, mode='upper', multi_start=3, restart_above_px=threshold,
-                         restart_rounds=1)
+                         restart_rounds=1, max_iterations=20)
   good = single.reprojection_rmse <= threshold
   assert 0 < good.sum() < len(kp)
   np.testing.assert_array_equal(some.angles[good], single.angles[good])  # untouched
@@ -342,7 +344,7 @@ def test_adaptive_restarts_refit_only_the_bad_frames():
   assert_within_limits(alternatives)
   losses = [single.loss]
   losses += [
-      fit.fit_pose_3d(kp, mode='upper', init=alternatives[:, k]).loss
+      fit.fit_pose_3d(kp, mode='upper', init=alternatives[:, k], restart_above_px=None).loss
       for k in range(fit.NUM_ALTERNATIVES)
   ]
   best = np.min(losses, axis=0)
@@ -351,13 +353,15 @@ def test_adaptive_restarts_refit_only_the_bad_frames():
   # The second pass's own budget: with 0 iterations the restart can only
   # take an alternative as it is (and reports 0 iterations where it did).
   start_only = fit.fit_pose_3d(kp, mode='upper', multi_start=3, restart_above_px=threshold,
-                               restart_iterations=0, restart_rounds=1)
+                               max_iterations=20, restart_iterations=0, restart_rounds=1)
   taken = start_only.loss < single.loss
   np.testing.assert_array_equal(start_only.iterations[taken], 0)
   np.testing.assert_array_equal(start_only.iterations[~taken], single.iterations[~taken])
   assert np.all(start_only.loss[bad] >= some.loss[bad] * (1 - 1e-4) - 1e-12)
   with pytest.raises(ValueError, match='restart_iterations needs'):
-    fit.fit_pose_3d(kp, restart_iterations=5)
+    fit.fit_pose_3d(kp, restart_above_px=None, restart_iterations=5)
+  with pytest.raises(ValueError, match='tolerance_px'):
+    fit.fit_pose_3d(kp, tolerance_px=-1.0)
   with pytest.raises(ValueError, match='restart_iterations must be >= 0'):
     fit.fit_pose_3d(kp, restart_above_px=3.0, restart_iterations=-1)
   with pytest.raises(ValueError, match='restart_above_px'):
@@ -469,3 +473,62 @@ def test_compiled_programs_are_bounded_and_freed(monkeypatch):
   assert len(fit.PROGRAMS) == 1
   assert mappings() - before < 2 * one_program
   np.testing.assert_allclose(first.loss, out.loss[:1], rtol=1e-5, atol=1e-12)
+
+
+# ------------------------------------------------- defaults and status --
+
+
+def test_default_is_the_adaptive_setting_and_none_the_single_pass():
+  kp = observe(random_poses(8, seed=31, upright=False, spread=0.8), noise_px=2.0, seed=32)
+  default = fit.fit_pose_3d(kp, mode='full')
+  adaptive = fit.fit_pose_3d(kp, mode='full', max_iterations=3, restart_above_px=3.0,
+                             restart_iterations=8, tolerance_px=3.0)
+  for name, a, b in zip(fit.PoseFit._fields, default, adaptive):
+    np.testing.assert_array_equal(a, b, err_msg=name)
+  # The first pass stops at 3 iterations; only frames worse than 3 px go on.
+  restarted = default.iterations > 3
+  assert np.all(default.iterations <= 8)
+  single = fit.fit_pose_3d(kp, mode='full', restart_above_px=None)
+  first = fit.fit_pose_3d(kp, mode='full', max_iterations=3, restart_above_px=None)
+  np.testing.assert_array_equal(default.angles[~restarted], first.angles[~restarted])
+  assert np.all(first.reprojection_rmse[restarted] > 3.0)
+  assert single.iterations.max() > 8  # 20 iterations, no restarts
+
+
+def test_status_means_the_fit_meets_the_tolerance():
+  truth = random_poses(8, seed=33)
+  kp = observe(truth)
+  # Noiseless frames with a single iteration each: the budget runs out
+  # before the solver converges, but the fit explains the keypoints.
+  short = fit.fit_pose_3d(kp, mode='full', max_iterations=1, restart_above_px=None)
+  np.testing.assert_array_equal(short.iterations, 1)
+  close = short.reprojection_rmse <= fit.DEFAULT_TOLERANCE_PX
+  assert close.sum() >= 4
+  np.testing.assert_array_equal(short.status[close], fit.OK)
+  np.testing.assert_array_equal(short.status[~close], fit.NOT_CONVERGED)
+  # An impossible pose: both wrists 3 arm lengths out from the shoulders.
+  bad = kp.copy()
+  for shoulder, wrist in ((skeleton.LSHOULDER, skeleton.LWRIST), (skeleton.RSHOULDER,
+                                                                  skeleton.RWRIST)):
+    bad[:, wrist, :2] = bad[:, shoulder, :2] + 3.0 * (bad[:, wrist, :2] - bad[:, shoulder, :2])
+  r = fit.fit_pose_3d(bad, mode='full')
+  assert np.all(r.reprojection_rmse > fit.DEFAULT_TOLERANCE_PX)
+  np.testing.assert_array_equal(r.status, fit.NOT_CONVERGED)
+  # The tolerance is the rule: generous enough, the same fits are OK.
+  lenient = fit.fit_pose_3d(bad, mode='full', tolerance_px=1e6)
+  np.testing.assert_array_equal(lenient.status, fit.OK)
+  np.testing.assert_array_equal(lenient.angles, r.angles)
+  # The rule in the jitted core: tolerance_px=None is the solver's own criterion.
+  import jax
+  from gesture_jax.kinematics import normalize
+  obs = normalize.observe(kp)
+  bones, cam = fit.bones_and_camera()
+  cams = objective.frame_cameras(cam, obs, bones, 'observed')
+  m = jax.numpy.asarray(short.angles)
+  n = len(kp)
+  kw = dict(cost=np.zeros(n, np.float32), iterations=np.ones(n, np.int32),
+            converged=np.zeros(n, bool), obs=obs, cam=cams, bones=bones, mode='full')
+  np.testing.assert_array_equal(fit.finish(m, **kw).status, fit.NOT_CONVERGED)
+  np.testing.assert_array_equal(
+      fit.finish(m, **kw, tolerance_px=3.0).status,
+      np.where(short.reprojection_rmse <= 3.0, fit.OK, fit.NOT_CONVERGED))

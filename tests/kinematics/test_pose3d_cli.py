@@ -171,3 +171,44 @@ def test_pose3d_on_a_crowd_follows_one_person(tmp_path):
   assert other['person_frames'] == t and other['track_id'] != summary['track_id']
   with pytest.raises(SystemExit):
     _parse(['pose3d', '--keypoints', str(clip), '--out', str(out), '--person', 'left'])
+
+
+def test_pose3d_on_a_hipless_upper_body_folder_fits_upper_frames(tmp_path):
+  # A sign-language framing: the hips (and everything below) are out of the picture.
+  clip = tmp_path / 'json'
+  clip.mkdir()
+  _write_clip(clip)
+  for path in sorted(clip.iterdir()):
+    try:
+      pose, _, _ = openpose.read_frame(path)
+    except ValueError:
+      continue  # the corrupt file stays corrupt
+    pose[[
+        skeleton.MIDHIP, skeleton.RHIP, skeleton.LHIP, skeleton.RKNEE, skeleton.LKNEE,
+        skeleton.RANKLE, skeleton.LANKLE
+    ] + list(range(19, 25))] = 0.0
+    openpose.write_frame(path, pose)
+  out = tmp_path / 'upper'
+  summary = pose3d_cli.run(
+      _parse([
+          'pose3d', '--keypoints',
+          str(clip), '--out',
+          str(out), '--mode', 'upper', '--max-plots', '0'
+      ]))
+  assert summary['status_counts']['NOT_FITTABLE'] == 2  # the empty and the corrupt frame only
+  doc = json.loads((out / 'pose3d.json').read_text())
+  fitted = [f for f in doc['frames'] if f['status'] != 'NOT_FITTABLE']
+  assert len(fitted) == 5
+  for f in fitted:
+    assert f['reprojection_rmse_px'] < 3.0 and np.array(f['joints3d']).shape == (14, 3)
+  npz = np.load(out / 'pose3d.npz')
+  ok = npz['status'] != 1
+  # The raised left arm is recovered without hips: its wrist climbs (body z up).
+  assert np.all(np.diff(npz['joints3d'][ok, body.Keypoint.LWRIST, 2]) > 0)
+  full = pose3d_cli.run(
+      _parse([
+          'pose3d', '--keypoints',
+          str(clip), '--out',
+          str(tmp_path / 'full'), '--mode', 'full', '--max-plots', '0'
+      ]))
+  assert full['status_counts']['NOT_FITTABLE'] == 7  # lower / full need the hips
