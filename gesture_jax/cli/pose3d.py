@@ -47,6 +47,9 @@ file) get the status NOT_FITTABLE; the run goes on.
 """
 
 CHUNK_FRAMES = 32  # frames per jitted call (one compile; the progress bar's step)
+# --estimate-bones fits the subject's bones on at most this many frames (evenly
+# spread over the frames with the person), then the whole clip with them.
+BONE_FRAMES = 96
 
 
 def _person(text: str):
@@ -96,6 +99,10 @@ def add_parser(sub) -> None:
   p.add_argument('--distance', choices=('observed', 'fixed'), default='observed',
                  help="virtual camera distance: from the observed trunk size, or ch. 5.3's fixed")
   p.add_argument('--height-m', type=float, default=1.75, help='subject height for bone lengths')
+  p.add_argument(
+      '--estimate-bones', action='store_true',
+      help='estimate the subject\'s proportions (each segment within +-25 %% of '
+      '--height-m\'s, fitted jointly over up to 96 frames) before fitting the clip')
   p.add_argument('--focal-px', type=float, default=None,
                  help='focal length of the real camera (default: Kinect V2 colour, 1081.37)')
   p.add_argument('--max-plots', type=int, default=20,
@@ -137,6 +144,26 @@ def fit_clip(keypoints, *, mode, solver='lm', smoothness=0.0, multi_start=True, 
   return jax.tree.map(lambda *xs: np.concatenate(xs), *pieces)
 
 
+def estimate_bones(keypoints, *, mode, camera=None, bones=None, distance='observed'):
+  """(`body.Bones` of floats, frames used): the subject's bones from up to BONE_FRAMES
+  fittable frames of the clip (`fit_sequence(estimate_bones=True)`); the given bones
+  and 0 when no frame is fittable."""
+  import numpy as np
+
+  from gesture_jax.kinematics import body, fit, normalize
+
+  hips_optional = fit.MODES[mode].hips_optional
+  fittable = np.flatnonzero(
+      np.asarray(normalize.observe(keypoints, hips_optional=hips_optional).fittable))
+  bones = body.DEFAULT_BONES if bones is None else bones
+  if not fittable.size:
+    return bones, 0
+  pick = fittable[np.unique(np.linspace(0, fittable.size - 1, BONE_FRAMES).round().astype(int))]
+  res = fit.fit_sequence(keypoints[pick], mode=mode, camera=camera, bones=bones, distance=distance,
+                         estimate_bones=True)
+  return body.Bones(*(float(np.ravel(v)[0]) for v in res.bones)), int(pick.size)
+
+
 def run(args, overrides=()) -> dict:
   """Runs `gesture-jax pose3d` (see the module docstring); returns the summary."""
   del overrides
@@ -164,6 +191,11 @@ def run(args, overrides=()) -> dict:
     if not np.isfinite(args.focal_px) or args.focal_px <= 0:
       raise ValueError(f'--focal-px must be positive, got {args.focal_px}')
     cam = camera.default_camera(bones, focal=args.focal_px)
+  bones_source = 'height'
+  if args.estimate_bones:
+    bones, used = estimate_bones(seq.pose, mode=args.mode, camera=cam, bones=bones,
+                                 distance=args.distance)
+    bones_source = f'estimated on {used} frames' if used else 'height (no fittable frame)'
   res = fit_clip(seq.pose, mode=args.mode, solver=args.solver, smoothness=args.smoothness,
                  multi_start=args.multi_start, distance=args.distance, camera=cam, bones=bones)
 
@@ -201,6 +233,8 @@ def run(args, overrides=()) -> dict:
           'handed_over_to': list(seq.handed_over_to), 'frames_present': int(seq.present.sum()),
           'max_people_in_view': int(seq.num_people.max(initial=0))
       },
+      'bones_m': {name: round(float(v), 5) for name, v in zip(body.Bones._fields, bones)},
+      'bones_source': bones_source,
       'confidence_thresholds': {'body': args.body_confidence, 'hand': args.hand_confidence},
       'bad_files': list(seq.bad_files),
       'nonfinite_files': list(seq.nonfinite_files),

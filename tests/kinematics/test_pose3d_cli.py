@@ -212,3 +212,25 @@ def test_pose3d_on_a_hipless_upper_body_folder_fits_upper_frames(tmp_path):
           str(tmp_path / 'full'), '--mode', 'full', '--max-plots', '0'
       ]))
   assert full['status_counts']['NOT_FITTABLE'] == 7  # lower / full need the hips
+
+
+def test_pose3d_estimate_bones_reports_bounded_bones(tmp_path):
+  clip = tmp_path / 'json'
+  clip.mkdir()
+  _write_clip(clip)
+  out = tmp_path / 'out'
+  pose3d_cli.run(
+      _parse([
+          'pose3d', '--keypoints',
+          str(clip), '--out',
+          str(out), '--mode', 'upper', '--estimate-bones', '--max-plots', '0'
+      ]))
+  doc = json.loads((out / 'pose3d.json').read_text())
+  assert doc['bones_source'] == 'estimated on 5 frames'  # the 5 fittable of 7
+  reference = body.bone_lengths(1.75)
+  for name, value in doc['bones_m'].items():
+    assert 0.75 * getattr(reference, name) - 1e-5 <= value <= 1.25 * getattr(reference, name) + 1e-5
+  assert doc['bones_m']['trunk'] == pytest.approx(reference.trunk, abs=1e-5)  # the scale reference
+  for f in doc['frames']:
+    if f['status'] != 'NOT_FITTABLE':
+      assert f['reprojection_rmse_px'] < 3.0
