@@ -72,27 +72,32 @@ def valid_depth(d) -> np.ndarray:
   return np.isfinite(d) & (d > 0)
 
 
-def _filter_videos(videos: list[dict], window: int) -> None:
+def _filter_videos(videos: list[dict], window: int, chunk: int = 256) -> None:
   """Filters pose and hands of each video in place (eqs. 4.1-4.2).
 
-  Joints are filtered independently, so the body and both hands of all
-  videos of one length go through one ``filter_sequence`` call, the video
-  axis zero-padded to a batch bucket (all-missing videos: few compiles).
+  Joints are filtered independently, so the body and both hands of up to
+  `chunk` videos go through one ``filtering.filter_padded`` call: the
+  videos padded to a length bucket and the video axis to a batch bucket,
+  so that a few programs serve every length (a program per length,
+  compiled in ~0.4 s each, was most of the time of a split).
   """
   if window <= 1:
     return
   keys = ('pose', 'hand_left', 'hand_right')
-  by_len = collections.defaultdict(list)
-  for v in videos:
-    by_len[len(v['pose'])].append(v)
-  for group in by_len.values():
-    stacked = np.stack([np.concatenate([v[k] for k in keys], axis=-2) for v in group])
-    stacked = batching.pad_to(stacked, batching.bucket_size(len(group)), dtype=stacked.dtype)
-    out = np.asarray(filtering.filter_sequence(stacked, window))
+  for start in range(0, len(videos), chunk):
+    group = videos[start:start + chunk]
+    lengths = np.array([len(v['pose']) for v in group])
+    t_pad = batching.bucket_size(max(int(lengths.max()), 1))
+    stacked = np.stack(
+        [batching.pad_to(np.concatenate([v[k] for k in keys], axis=-2), t_pad) for v in group])
+    size = batching.bucket_size(len(group))
+    out = np.asarray(
+        filtering.filter_padded(batching.pad_to(stacked, size),
+                                batching.pad_to(lengths, size, dtype=np.int32), window))
     bounds = np.cumsum([0] + [group[0][k].shape[-2] for k in keys])
-    for v, o in zip(group, out):
+    for v, o, t in zip(group, out, lengths):
       for k, a, b in zip(keys, bounds[:-1], bounds[1:]):
-        v[k] = o[..., a:b, :]
+        v[k] = o[:t, a:b, :]
 
 
 def read_synthetic(

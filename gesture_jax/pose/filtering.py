@@ -234,3 +234,69 @@ def _filter_sequence(x, sigma, window):
   out = jnp.concatenate([emitted, flush_filter(state, sigma)])[half:]
   out = jnp.moveaxis(out.reshape(t_len, -1, joints, channels), 0, 1)
   return out.reshape(lead + (t_len, joints, channels))
+
+
+def filter_padded(x, lengths, window: int = DEFAULT_WINDOW, sigma: float = DEFAULT_SIGMA):
+  """``filter_sequence`` of videos padded past their lengths, in one program per shape.
+
+  For a batch of videos of different lengths, ``filter_sequence`` needs one
+  call, and one compiled program, per length. Here every video is padded to
+  a common T_pad (e.g. a ``batching.bucket_size``) and its true length is
+  data: from step ``lengths[v]`` on, video v's streaming state takes the
+  flush step (its last window entry replicated, no counter change) instead
+  of the next frame, which is exactly ``flush_filter``'s end-of-sequence rule.
+
+  Args:
+    x: [..., T_pad, J, C] raw keypoints; frames at or past a video's length
+      are ignored (any values).
+    lengths: int, or int [...] (one per video): the true lengths, each in
+      0..T_pad.
+    window: K, odd (static).
+    sigma: Gaussian sigma in frames.
+
+  Returns:
+    [..., T_pad, J, C] float: rows t < lengths equal
+    ``filter_sequence(x[..., :length, :, :])``; rows past a length are 0.
+    jit-able (window static).
+  """
+  window = _check_window(window)
+  _check_sigma(sigma)
+  x = jnp.asarray(x)
+  if not jnp.issubdtype(x.dtype, jnp.floating):
+    x = x.astype(jnp.float32)
+  if x.ndim < 3 or x.shape[-1] < 2:
+    raise ValueError(f'filter_padded: x must be [..., T, J, C>=2], got {x.shape}')
+  lengths = jnp.broadcast_to(jnp.asarray(lengths, jnp.int32), x.shape[:-3])
+  if x.size == 0:
+    return jnp.zeros(x.shape, x.dtype)
+  return _filter_padded(x, lengths, sigma, window)
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _filter_padded(x, lengths, sigma, window):
+  # As _filter_sequence: every joint of every video is one stream, with its
+  # video's length. The scan runs `half` steps past T_pad so that a video as
+  # long as T_pad flushes inside it too.
+  lead, (t_pad, joints, channels) = x.shape[:-3], x.shape[-3:]
+  half = (window - 1) // 2
+  stream = jnp.moveaxis(x.reshape((-1, t_pad, joints, channels)), 1, 0)
+  stream = stream.reshape(t_pad, -1, channels)
+  stream = jnp.concatenate([stream, jnp.zeros((half,) + stream.shape[1:], stream.dtype)])
+  live_until = jnp.repeat(lengths.reshape(-1), joints)  # [videos x joints]
+
+  def step(state, inputs):
+    frame, k = inputs
+    pushed, out = filter_step(state, frame, sigma)
+    flushed = jnp.concatenate([state.window[1:], state.window[-1:]], axis=0)
+    live = k < live_until
+    window_ = jnp.where(live[None, :, None], pushed.window, flushed)
+    counter = jnp.where(live, pushed.counter, state.counter)
+    out = jnp.where(live[:, None], out, _smooth_centre(flushed, sigma))
+    return FilterState(window_, counter), out
+
+  state = init_filter(stream.shape[1], window, channels, x.dtype)
+  _, emitted = jax.lax.scan(step, state, (stream, jnp.arange(t_pad + half)))
+  out = emitted[half:]  # Step s emits frame s - half.
+  out = jnp.where((jnp.arange(t_pad)[:, None] < live_until[None])[..., None], out, 0)
+  out = jnp.moveaxis(out.reshape(t_pad, -1, joints, channels), 0, 1)
+  return out.reshape(lead + (t_pad, joints, channels))

@@ -211,6 +211,30 @@ def test_offline_matches_numpy_reference_batched():
   np.testing.assert_allclose(jax.vmap(filtering.filter_sequence)(videos), out, rtol=1e-6, atol=1e-4)
 
 
+@pytest.mark.parametrize('window', [1, 3, 7])
+def test_padded_videos_equal_each_video_filtered_alone(window):
+  # Lengths 0, 1, shorter than the window, up to T_pad; a gap longer than K
+  # (rule b) and a missing joint in a video's last frame (the flush rule).
+  rng = np.random.default_rng(window)
+  t_pad = 24
+  lengths = np.array([24, 0, 1, 5, 13, 23])
+  videos = np.stack([_random_video(rng, t_pad, 6) for _ in lengths])
+  videos[4, 2:12, 1] = 0
+  videos[5, 22, 3] = 0
+  videos[3, 5:] = np.nan  # Past its length: ignored.
+  out = np.asarray(filtering.filter_padded(videos, lengths, window=window))
+  for v, t in enumerate(lengths):
+    alone = np.asarray(filtering.filter_sequence(videos[v, :t], window=window))
+    np.testing.assert_array_equal(out[v, :t], alone)
+    np.testing.assert_array_equal(out[v, t:], 0)
+  # One program for every mix of lengths of this shape.
+  before = filtering._filter_padded._cache_size()
+  filtering.filter_padded(videos, lengths[::-1], window=window)
+  assert filtering._filter_padded._cache_size() == before
+  with pytest.raises(ValueError, match=r'\[..., T, J, C>=2\]'):
+    filtering.filter_padded(np.zeros((25, 3)), 3)
+
+
 def test_bad_arguments():
   with pytest.raises(ValueError, match='odd'):
     filtering.init_filter(25, window=6)
