@@ -386,30 +386,15 @@ def video_depths(job: VideoJob, config: PrepareConfig, models: Models, pose: np.
 
 @functools.partial(jax.jit, static_argnums=2)
 def filter_padded(x, length, window: int):
-  """``filtering.filter_sequence`` of x[:length] for x [T_pad, J, C] padded past ``length``.
+  """``filtering.filter_padded`` of one video [T_pad, J, C]; missing joints come out all-zero.
 
-  The streaming step runs over all T_pad steps but leaves the state alone
-  from step ``length`` on, and the flushed tail is written at ``length``, so
-  rows < length equal ``filter_sequence(x[:length])`` while one program
-  serves every length of a bucket. Missing joints come out all-zero.
+  Rows < length equal ``filter_sequence(x[:length])`` while one program
+  serves every length of a bucket.
   """
   from gesture_jax.pose import filtering, skeleton
-  t_pad, joints, channels = x.shape
   if window == 1:
     return skeleton.clean_keypoints(x)
-  half = (window - 1) // 2
-  state = filtering.init_filter(joints, window, channels, x.dtype)
-
-  def step(st, inputs):
-    frame, k = inputs
-    new, out = filtering.filter_step(st, frame)
-    keep = k < length
-    return jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, st), out
-
-  state, emitted = jax.lax.scan(step, state, (x, jnp.arange(t_pad)))
-  buffer = jnp.concatenate([emitted, jnp.zeros((half, joints, channels), x.dtype)])
-  buffer = jax.lax.dynamic_update_slice(buffer, filtering.flush_filter(state), (length, 0, 0))
-  return skeleton.clean_keypoints(buffer[half:half + t_pad])
+  return skeleton.clean_keypoints(filtering.filter_padded(x, length, window))
 
 
 @jax.jit
@@ -490,14 +475,18 @@ def prepare_video(job: VideoJob, config: PrepareConfig, models: Models) -> tuple
   x = np.asarray(x)[:t]
   if not np.all(np.isfinite(x)):
     raise SkippedVideo('nonfinite_features', f'{job.video_id}: NaN/inf in the pose features')
-  if models.embedder is None:
-    emb = np.zeros((t, 2, 0), np.float32)
-    hand_label = np.full((t, 2), -1, np.int16)
-  else:
-    center, side, angle, valid = (np.asarray(b)[:t] for b in boxes)
-    emb, labels = models.embedder(rgb[index], center, np.where(valid, side, 0.0), angle)
-    emb = np.where(valid[..., None], emb, 0.0)
-    hand_label = np.where(valid, labels, -1).astype(np.int16)
+  emb_dim = 0 if models.embedder is None else models.embedder.embedding_dim
+  emb = np.zeros((t, 2, emb_dim), np.float32)
+  hand_label = np.full((t, 2), -1, np.int16)
+  if models.embedder is not None:
+    # Only the frames that the fixed-length record keeps go through the CNN
+    # (a 60-frame video trimmed to 40: a third less of the costliest step).
+    src, _, n = sequences.symmetric_window(t, config.length)
+    kept = slice(src, src + n)
+    center, side, angle, valid = (np.asarray(b)[:t][kept] for b in boxes)
+    out, labels = models.embedder(rgb[index[kept]], center, np.where(valid, side, 0.0), angle)
+    emb[kept] = np.where(valid[..., None], out, 0.0)
+    hand_label[kept] = np.where(valid, labels, -1)
   pose40, mask = sequences.pad_or_trim(x, config.length)
   emb40, _ = sequences.pad_or_trim(emb, config.length)
   label40, _ = sequences.pad_or_trim(hand_label + 1, config.length)  # padding -> -1 below
