@@ -64,7 +64,7 @@ def small_cnn_task(args):
 
   from gesture_jax.configs import static_synthetic
   from gesture_jax.data import pipeline
-  from gesture_jax.models import small_cnn
+  from gesture_jax.models import classifier
   from gesture_jax.train import loop
   demo = static_synthetic.get_config('quick')
   batch = demo.train.batch_size
@@ -74,10 +74,7 @@ def small_cnn_task(args):
   labels = rng.integers(0, 10, n).astype(np.int32)
   train = pipeline.ArraySource({'image': images, 'label': labels})
   validation = pipeline.ArraySource({'image': images[:128], 'label': labels[:128]})
-  model = small_cnn.SmallCNN(10, dropout_rate=demo.model.dropout_rate,
-                             widths=tuple(demo.model.widths),
-                             convs_per_block=demo.model.convs_per_block,
-                             batch_norm=demo.model.batch_norm, dtype=jnp.dtype(demo.model.dtype))
+  model = classifier.build_classifier(demo.model, 10)  # dtype 'auto': this machine's choice.
 
   def preprocess(key, batch, consts, train):
     return batch['image'].astype(jnp.float32) / 127.5 - 1.0, batch['label']
