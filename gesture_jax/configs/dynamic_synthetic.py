@@ -11,8 +11,10 @@ the ~12 synthetic classes), the FC + classifier swap, the 4 unfreezing
 phases, Adam with Keras-style decay 1e-3. Unlike the thesis set-up
 (`experiments/dynamic_chalearn.py`) the pretraining runs at the main
 learning rate (1e-3: 1e-5 would need thousands of steps), dropout is
-light (none after the first layers, 0.1 elsewhere) and masking is on (the
-synthetic videos vary in length).
+light (none after the first layers, 0.1 elsewhere), masking is on (the
+synthetic videos vary in length) and half the training videos are
+mirrored left-right (``augment.mirror_*``: swipe_left and swipe_right
+swap labels).
 
 Args (after ``:``): ``quick`` (default; the demo: ~12 classes x ~20
 subjects train in well under 2 minutes on 2 CPU cores), ``flat`` (the
@@ -42,6 +44,11 @@ def get_config(arg=None):
   # val 0.917.
   c.model.first_dropout = 0.0
   c.model.dropout_rate = 0.1
+  # Mirrored training videos (swipe_left <-> swipe_right): on the demo's
+  # prepared set, seeds 0-2, test 0.844 +- 0.021 -> 0.857 +- 0.040,
+  # validation 0.906 -> 0.924 (a small gain within the seed spread).
+  c.augment.mirror_prob = 0.5
+  c.augment.mirror_swap = (('swipe_left', 'swipe_right'),)
   c.model.use_mask = True
   c.train.batch_size = 32
   c.train.eval_batch_size = 128
@@ -57,6 +64,7 @@ def get_config(arg=None):
     c.phase_order = ('all',)
     c.phases = {'all': dict(epochs=20, rules=(('.*', True),))}
   elif arg == 'tiny':
+    c.augment.mirror_swap = ()  # Any class names (the unit tests' are class_0, ...).
     c.model.pose_widths = (16,)
     c.model.hand_widths = (8,)
     c.model.lstm_widths = (16, 16)

@@ -141,6 +141,52 @@ MIRROR_SIGN_54 = np.array([-1.0 if n.endswith(':x') else 1.0 for n in HAND_54_NA
 assert len(UPPER_BODY_97_NAMES) == 97 and len(DYNAMIC_129_NAMES) == 129
 assert len(HAND_54_NAMES['right']) == 54
 
+
+def _mirror_table(names, joint_names=UPPER_8_NAMES, mirror=skeleton.UPPER_8_MIRROR):
+  """(index, sign): ``f(mirror(p)) == f(p)[..., index] * sign`` for the features `names`.
+
+  Derived from the names alone: a mirror image swaps the R and L joints and
+  negates x. Feature ``vec:A->B:c`` of the mirrored pose is ``vec:m(A)->m(B):c``
+  of the pose (or minus ``vec:m(B)->m(A):c`` where only that pair is in the
+  layout), times -1 for c = x; lengths and (unsigned) angles only move;
+  velocities and accelerations move and negate x.
+  """
+  swap = {joint_names[i]: joint_names[j] for i, j in enumerate(mirror)}
+  position = {n: i for i, n in enumerate(names)}
+  index, sign = [], []
+  for name in names:
+    kind, body, *comp = name.split(':')
+    s = -1.0 if comp == ['x'] else 1.0
+    sep = '->' if '->' in body else '-'  # 'A->B' pairs and links, 'A-B-C' triplets, 'J'.
+    joints = [swap[j] for j in body.split(sep)]
+    target = ':'.join([kind, sep.join(joints), *comp])
+    if target not in position:  # The layout holds the reverse pair (or triplet).
+      target = ':'.join([kind, sep.join(joints[::-1]), *comp])
+      if kind == 'vec':
+        s = -s
+    index.append(position[target])
+    sign.append(s)
+  return np.asarray(index, np.int32), np.asarray(sign, np.float32)
+
+
+# ``dynamic_129`` of a mirrored video: x[..., DYNAMIC_129_MIRROR] * DYNAMIC_129_MIRROR_SIGN.
+DYNAMIC_129_MIRROR, DYNAMIC_129_MIRROR_SIGN = _mirror_table(DYNAMIC_129_NAMES)
+
+
+def mirror_dynamic_129(x):
+  """The 129-d pose vectors of the horizontally mirrored video, from those of the video.
+
+  ``mirror_dynamic_129(dynamic_129(seq, fps)) == dynamic_129(mirror(seq), fps)``,
+  where ``mirror`` swaps the left and right joints and negates x (any image
+  width: the features are translation invariant). Mirroring twice is the
+  identity. Pure; [..., 129] -> [..., 129].
+  """
+  x = jnp.asarray(x)
+  if x.shape[-1] != len(DYNAMIC_129_NAMES):
+    raise ValueError(f'mirror_dynamic_129: expected [..., 129] pose vectors, got {x.shape}')
+  return x[..., DYNAMIC_129_MIRROR] * DYNAMIC_129_MIRROR_SIGN
+
+
 # ---------------------------------------------------------------------------
 # Guarded primitives (finite values and gradients everywhere)
 # ---------------------------------------------------------------------------

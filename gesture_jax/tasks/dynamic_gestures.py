@@ -73,6 +73,7 @@ from gesture_jax import files, plots
 from gesture_jax.data import dynamic_records as records_lib
 from gesture_jax.data import sequences
 from gesture_jax.models import cnn_lstm, common
+from gesture_jax.pose import features
 from gesture_jax.train import early_stopping, freeze, loop, steps
 from gesture_jax.train import metrics as metrics_lib
 
@@ -115,8 +116,18 @@ PRETRAIN_KEYS = dict(
     decay=0.0,
     early_stopping_patience=0,  # Validations without improvement; 0 = off.
 )
-TOP_LEVEL_KEYS = ('seed', 'data', 'model', 'curriculum', 'train', 'optim', 'phase_order', 'phases',
-                  'checkpoint')
+AUGMENT_KEYS = dict(
+    # Training videos mirrored left-right with this probability (thesis: Praxis
+    # mirroring): the pose vectors by `features.mirror_dynamic_129`, the hand
+    # embeddings swapped (the static CNN trains with horizontal flips, so a
+    # mirrored hand embeds about as the other hand does).
+    mirror_prob=0.0,
+    # Pairs of class names whose meaning swaps in a mirror image (e.g.
+    # ('swipe_left', 'swipe_right')); every other class keeps its label.
+    mirror_swap=(),
+)
+TOP_LEVEL_KEYS = ('seed', 'data', 'model', 'curriculum', 'augment', 'train', 'optim', 'phase_order',
+                  'phases', 'checkpoint')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,6 +181,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
   _check_keys(config.model, MODEL_KEYS, 'config.model')
   _check_keys(config.curriculum, ('top_k', 'pretrain'), 'config.curriculum')
   _check_keys(config.curriculum.get('pretrain', {}), PRETRAIN_KEYS, 'config.curriculum.pretrain')
+  _check_augment(config.get('augment', {}))
   if config.data.get('normalize', 'standardize') not in sequences.KINDS:
     raise config_lib.ConfigError(f'config.data.normalize must be one of {sequences.KINDS}, got '
                                  f'{config.data.normalize!r}')
@@ -202,6 +214,53 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
                                    'positive number')
     loop.validate_config(pretrain_config(config))
   loop.validate_config(config)
+
+
+def _check_augment(augment) -> None:
+  _check_keys(augment, AUGMENT_KEYS, 'config.augment')
+  p = augment.get('mirror_prob', 0.0)
+  if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 <= p <= 1:
+    raise config_lib.ConfigError(f'config.augment.mirror_prob={p!r} must be a number in [0, 1]')
+  pairs = augment.get('mirror_swap', ())
+  if isinstance(pairs, str) or not all(
+      isinstance(pair, (list, tuple)) and len(pair) == 2 and all(isinstance(n, str)
+                                                                 for n in pair)
+      for pair in pairs):
+    raise config_lib.ConfigError(f'config.augment.mirror_swap={pairs!r} must be pairs of class '
+                                 "names, e.g. (('swipe_left', 'swipe_right'),)")
+  names = [n for pair in pairs for n in pair]
+  if len(set(names)) != len(names):
+    raise config_lib.ConfigError(f'config.augment.mirror_swap={pairs!r} names a class twice')
+
+
+def mirror_labels(class_names: Sequence[str], swap: Sequence[Sequence[str]],
+                  classes: Sequence[int] | None = None) -> np.ndarray:
+  """int32 [K]: the label of each label's mirror image, or -1 where it has none.
+
+  Args:
+    class_names: the names of all classes, by class id.
+    swap: pairs of names whose meaning swaps in a mirror image; every other
+      class is its own mirror image.
+    classes: the class ids of a top-K subset (labels 0..K-1 in this order),
+      or None for all classes. A class whose partner is outside the subset
+      gets -1 (its videos are never mirrored).
+
+  Raises:
+    ValueError: a name in `swap` that is not a class.
+  """
+  index = {n: i for i, n in enumerate(class_names)}
+  partner = np.arange(len(class_names))
+  for pair in swap:
+    unknown = [n for n in pair if n not in index]
+    if unknown:
+      raise config_lib.ConfigError(f'config.augment.mirror_swap: {unknown} not among the classes '
+                                   f'{list(class_names)}')
+    a, b = index[pair[0]], index[pair[1]]
+    partner[a], partner[b] = b, a
+  if classes is None:
+    return partner.astype(np.int32)
+  new = label_map(classes, len(class_names))
+  return new[partner[np.asarray(classes, np.int64)]].astype(np.int32)
 
 
 def _class_names(folder: str, manifest: Mapping, data) -> tuple[str, ...] | None:
@@ -293,6 +352,7 @@ def read_prepared(config: ml_collections.ConfigDict) -> Prepared:
     raise config_lib.ConfigError(f'config.curriculum.top_k={top_k} must be smaller than the '
                                  f'{num_classes} classes')
   names = names or tuple(f'class_{i}' for i in range(num_classes))
+  mirror_labels(names, config.get('augment', {}).get('mirror_swap', ()))  # Names are classes.
   return Prepared(folder, manifest, stats, names, pose_dim, emb_dim, length)
 
 
@@ -483,17 +543,43 @@ def normalization_consts(prepared: Prepared, config: ml_collections.ConfigDict) 
   return {'shift': shift, 'scale': scale}
 
 
-def make_preprocess(streams: Sequence[str]):
+def mirror_batch(batch: Mapping, flip, mirror_label) -> dict:
+  """The videos of `batch` where `flip` (bool [N]) mirrored left-right; pure, jit-able.
+
+  The pose vectors go through `features.mirror_dynamic_129`, ``emb_left`` and
+  ``emb_right`` swap (when present), labels become ``mirror_label[label]``.
+  Rows whose label has no mirror image (``mirror_label`` -1) stay as they are.
+  """
+  labels = jnp.asarray(batch['label'], jnp.int32)
+  target = jnp.asarray(mirror_label)[labels]
+  flip = flip & (target >= 0)
+  out = dict(batch, label=jnp.where(flip, target, labels))
+
+  def pick(a, b):  # a where flipped, else b, rows broadcast over the trailing axes.
+    return jnp.where(flip.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+
+  pose = jnp.asarray(batch['pose'], jnp.float32)
+  out['pose'] = pick(features.mirror_dynamic_129(pose), pose)
+  if 'emb_left' in batch and 'emb_right' in batch:
+    left, right = jnp.asarray(batch['emb_left']), jnp.asarray(batch['emb_right'])
+    out['emb_left'], out['emb_right'] = pick(right, left), pick(left, right)
+  return out
+
+
+def make_preprocess(streams: Sequence[str], mirror_prob: float = 0.0):
   """(key, batch, consts, train) -> (model inputs, labels); pure, jit-able.
 
-  The streams' record fields become the model's inputs (``emb_left`` ->
-  ``left``); fields in ``consts['shift']`` are normalized, and their padded
-  (masked) steps set to 0.
+  In training, each video is mirrored (`mirror_batch`, ``consts['mirror_label']``)
+  with probability `mirror_prob`. Then the streams' record fields become the
+  model's inputs (``emb_left`` -> ``left``); fields in ``consts['shift']`` are
+  normalized, and their padded (masked) steps set to 0.
   """
   streams = tuple(streams)
 
   def preprocess(key, batch, consts, train):
-    del key, train  # No augmentation: the same inputs in training and evaluation.
+    if train and mirror_prob > 0:
+      flip = jax.random.bernoulli(key, mirror_prob, (len(batch['label']),))
+      batch = mirror_batch(batch, flip, consts['mirror_label'])
     mask = jnp.asarray(batch['mask']).astype(bool)
     inputs = {cnn_lstm.MASK_KEY: mask}
     for stream in streams:
@@ -600,11 +686,17 @@ def build_task(config: ml_collections.ConfigDict, prepared: Prepared, sources: M
     splits[split] = SubsetSource(source, np.flatnonzero(keep), mapping)
   model = build_model(config, len(names), prepared)
   consts = normalization_consts(prepared, config)
+  augment = config.get('augment', {})
+  mirror_prob = float(augment.get('mirror_prob', 0.0))
+  if mirror_prob:
+    consts['mirror_label'] = mirror_labels(prepared.class_names, augment.get('mirror_swap', ()),
+                                           classes)
   if init_variables is None:
     init_variables = lambda rng, x: cnn_lstm.host_init(model, rng, x)
-  return loop.Task(model=model, splits=splits, preprocess=make_preprocess(model.streams),
-                   class_names=names, consts=consts, init_variables=init_variables,
-                   meta=_meta(config, prepared, consts),
+  return loop.Task(model=model, splits=splits,
+                   preprocess=make_preprocess(model.streams,
+                                              mirror_prob), class_names=names, consts=consts,
+                   init_variables=init_variables, meta=_meta(config, prepared, consts),
                    summary={'bad_records': {s: len(v.bad) for s, v in indexes.items()}})
 
 
@@ -845,9 +937,11 @@ def base_config() -> ml_collections.ConfigDict:
   c.model = ml_collections.ConfigDict(MODEL_KEYS)
   c.curriculum = ml_collections.ConfigDict(
       dict(top_k=47, pretrain=ml_collections.ConfigDict(PRETRAIN_KEYS)))
+  c.augment = ml_collections.ConfigDict(AUGMENT_KEYS)
   c.train = ml_collections.ConfigDict(
       dict(batch_size=100, eval_batch_size=200, log_every_steps=50, checkpoint_every_steps=0,
-           label_smoothing=0.0, early_stopping=ml_collections.ConfigDict(early_stopping.DEFAULTS)))
+           eval_every_epochs=1, label_smoothing=0.0,
+           early_stopping=ml_collections.ConfigDict(early_stopping.DEFAULTS)))
   c.optim = ml_collections.ConfigDict(
       dict(name='adam', learning_rate=1e-3, schedule='inverse_time', decay=1e-3, warmup_steps=0,
            final_lr_fraction=0.0, momentum=0.9, grad_clip_norm=0.0))

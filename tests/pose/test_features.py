@@ -181,6 +181,27 @@ def test_mirroring_maps_right_hand_to_left():
   assert (F.MIRROR_SIGN_54 == -1).sum() == 15  # exactly the dx components
 
 
+def test_mirror_dynamic_129_equals_features_of_the_mirrored_video():
+  # Independent reference: mirror the keypoints, recompute the features.
+  rng = np.random.default_rng(7)
+  seq = _random_poses(rng, 30, dropout=0.1) + np.float32(0)
+  seq[..., :2] += np.cumsum(rng.normal(0, 8, (30, 8, 2)), axis=0).astype(np.float32)
+  seq[rng.random((30, 8)) < 0.1] = 0
+  mirrored = skeleton.mirror_keypoints(seq, 640, skeleton.UPPER_8_MIRROR)
+  want = np.asarray(F.dynamic_129(mirrored, 10.0))
+  got = np.asarray(F.mirror_dynamic_129(F.dynamic_129(seq, 10.0)))
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+  assert sorted(F.DYNAMIC_129_MIRROR) == list(range(129))  # a permutation
+  np.testing.assert_array_equal(F.DYNAMIC_129_MIRROR[F.DYNAMIC_129_MIRROR], np.arange(129))
+  # Outside the pair vectors (whose pairs may reverse), exactly the x components negate.
+  names = F.DYNAMIC_129_NAMES
+  other = np.array([not n.startswith('vec:') for n in names])
+  x = np.array([n.endswith(':x') for n in names])
+  np.testing.assert_array_equal(F.DYNAMIC_129_MIRROR_SIGN[other], np.where(x, -1, 1)[other])
+  with pytest.raises(ValueError, match='129'):
+    F.mirror_dynamic_129(np.zeros((4, 97)))
+
+
 def _all_features(q):
   # dynamic_129 holds upper_body_97 (the same guarded code as hand_54); the
   # frames scale differently so that the motion terms are non-trivial.

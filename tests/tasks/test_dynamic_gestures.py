@@ -306,12 +306,67 @@ def test_train_dynamic_curriculum_end_to_end_and_pretraining_not_redone(
   assert set(again['variables']) == {'params', 'batch_stats'}
 
 
+def test_mirror_labels_swap_pairs_and_respect_the_top_k_subset():
+  names = ('wave', 'swipe_left', 'swipe_right', 'clap', 'point')
+  swap = (('swipe_left', 'swipe_right'),)
+  np.testing.assert_array_equal(dg.mirror_labels(names, swap), [0, 2, 1, 3, 4])
+  # Top-K subset [1, 2, 4] (labels 0, 1, 2): the swipes swap inside the subset.
+  np.testing.assert_array_equal(dg.mirror_labels(names, swap, [1, 2, 4]), [1, 0, 2])
+  # Partner outside the subset: -1, never mirrored.
+  np.testing.assert_array_equal(dg.mirror_labels(names, swap, [0, 1, 3]), [0, -1, 2])
+  with pytest.raises(config_lib.ConfigError, match=r"\['swipe_up'\] not among the classes"):
+    dg.mirror_labels(names, (('swipe_left', 'swipe_up'),))
+
+
+def test_mirror_batch_mirrors_pose_swaps_hands_and_labels():
+  from gesture_jax.pose import features
+  rng = np.random.default_rng(3)
+  batch = {
+      'pose': rng.normal(size=(4, 40, dr.POSE_DIM)).astype(np.float32),
+      'emb_left': rng.normal(size=(4, 40, EMB)).astype(np.float32),
+      'emb_right': rng.normal(size=(4, 40, EMB)).astype(np.float32), 'mask': np.ones(
+          (4, 40), bool), 'label': np.array([0, 1, 2, 1], np.int32)
+  }
+  mirror_label = np.array([0, 2, 1], np.int32)
+  flip = np.array([True, True, False, True])
+  out = jax.jit(dg.mirror_batch)(batch, flip, mirror_label)
+  np.testing.assert_array_equal(out['label'], [0, 2, 2, 2])
+  for i in (0, 1, 3):  # Mirrored rows: pose by the feature map, hands swapped.
+    np.testing.assert_allclose(out['pose'][i], features.mirror_dynamic_129(batch['pose'][i]))
+    np.testing.assert_array_equal(out['emb_left'][i], batch['emb_right'][i])
+    np.testing.assert_array_equal(out['emb_right'][i], batch['emb_left'][i])
+  for k in ('pose', 'emb_left', 'emb_right'):  # The row not flipped is untouched.
+    np.testing.assert_array_equal(out[k][2], batch[k][2])
+  # A label without a mirror image (-1) is never flipped.
+  kept = jax.jit(dg.mirror_batch)(batch, np.ones(4, bool), np.array([0, -1, 1], np.int32))
+  np.testing.assert_array_equal(kept['label'], [0, 1, 1, 1])
+  np.testing.assert_array_equal(kept['pose'][1], batch['pose'][1])
+  # In training the preprocess flips about mirror_prob of the videos; never in evaluation.
+  consts = {'shift': {}, 'scale': {}, 'mirror_label': mirror_label}
+  pre = jax.jit(dg.make_preprocess(('pose', 'left', 'right'), mirror_prob=0.5), static_argnums=3)
+  big = {k: np.repeat(v, 64, axis=0) for k, v in batch.items()}
+  inputs, labels = pre(jax.random.key(0), big, consts, True)
+  flipped = np.any(np.asarray(inputs['left']) != big['emb_left'], axis=(1, 2))
+  assert 0.35 < flipped.mean() < 0.65
+  np.testing.assert_array_equal(np.asarray(labels)[flipped], mirror_label[big['label'][flipped]])
+  inputs, labels = pre(None, big, consts, False)
+  np.testing.assert_array_equal(inputs['left'], big['emb_left'])
+
+
 def test_config_and_folder_errors_name_the_key_or_file(tmp_path, folder):
   config = tiny_config(folder)
   config.curriculum.topk = 3  # A typo in an experiment file.
   with pytest.raises(config_lib.ConfigError,
                      match=r"config.curriculum has unknown keys \['topk'\]"):
     dg.validate_config(config)
+  for key, value, message in (('augment.mirror_prob', 1.5, 'mirror_prob=1.5 must be a number'),
+                              ('augment.mirror_swap', ('a', 'b'), 'must be pairs of class names'),
+                              ('augment.mirror_swap', (('a', 'b'), ('b', 'c')),
+                               'names a class twice')):
+    with pytest.raises(config_lib.ConfigError, match=message):
+      dg.validate_config(tiny_config(folder, **{key: value}))
+  with pytest.raises(config_lib.ConfigError, match=r"\['swipe'\] not among the classes"):
+    dg.read_prepared(tiny_config(folder, **{'augment.mirror_swap': (('class_0', 'swipe'),)}))
   pose_only = write_prepared(tmp_path / 'pose_only', COUNTS, emb_dim=0, shards=1)
   with pytest.raises(config_lib.ConfigError,
                      match=r'config.model.streams=.*manifest.json has embedding_dim 0'):
