@@ -27,6 +27,10 @@ def get_config(arg=None):
   c.train.batch_size = 64
   c.train.eval_batch_size = 128
   c.train.log_every_steps = 10
+  # A validation of the 960 crops costs ~1.5 s (30 of them: ~45 s of the
+  # demo); every 3rd epoch (and the last) still finds the best checkpoint
+  # of the cosine schedule, which ends at the top.
+  c.train.eval_every_epochs = 3
   # bfloat16 on CPUs with AMX-BF16 / AVX512-BF16 (Xeon: ~35% faster steps, same
   # accuracy) and accelerators, float32 elsewhere (AVX2 EPYC: bf16 is slower).
   c.model.dtype = 'auto'
@@ -50,6 +54,7 @@ def get_config(arg=None):
     c.train.log_every_steps = 2
     c.train.checkpoint_every_steps = 4
     c.phases.all.epochs = 2
+    c.train.eval_every_epochs = 1
     c.data.num_backgrounds = 8
   elif arg == 'inception':
     c.data.builder_config = 'crop224'

@@ -256,6 +256,7 @@ def base_config() -> ml_collections.ConfigDict:
           eval_batch_size=100,
           log_every_steps=20,
           checkpoint_every_steps=200,
+          eval_every_epochs=1,  # Validation (and the best checkpoint) every N epochs.
           label_smoothing=0.0,
           # Off (patience 0); see gesture_jax.train.early_stopping.
           early_stopping=ml_collections.ConfigDict(early_stopping.DEFAULTS)))

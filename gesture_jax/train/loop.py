@@ -6,7 +6,7 @@
 
 Config keys read here (see `gesture_jax/configs/static_synthetic.py`): ``seed``,
 ``train.{batch_size, eval_batch_size, log_every_steps, checkpoint_every_steps,
-label_smoothing}``, ``optim.{name, learning_rate, decay, momentum,
+eval_every_epochs, label_smoothing}``, ``optim.{name, learning_rate, decay, momentum,
 grad_clip_norm}``, ``phase_order`` and ``phases.<name>.{epochs, rules}``,
 ``checkpoint.{keep, best_metric, best_mode}`` (best_mode 'max' by default;
 'min' for a loss), optionally ``train.early_stopping``
@@ -21,8 +21,10 @@ The loop, in the order things happen:
   2. init or resume: variables from the model (or pretrained), or the newest
      intact checkpoint (exact resume: the step fixes phase, epoch and batch);
   3. phases: each builds its masked optimizer once and compiles its step;
-     epochs of steps, validation at each epoch end (best-by-metric
-     checkpoint; early stopping ends training there), periodic logging and
+     epochs of steps, validation at the end of every
+     ``train.eval_every_epochs``-th epoch (default 1) and of each phase
+     (best-by-metric checkpoint; early stopping ends training there), a
+     checkpoint at every epoch end, periodic logging and
      checkpoints. The steps' measurements stay on the device and are read
      back only on logging, checkpoint and epoch-end steps, so the host never
      makes the device wait in between;
@@ -214,6 +216,7 @@ def validate_config(config: ml_collections.ConfigDict, num_train_examples: int |
                                  f'training split ({num_train_examples} examples)')
   _int_at_least(config, 'train.log_every_steps', 1)
   _int_at_least(config, 'train.checkpoint_every_steps', 0, default=0)
+  _int_at_least(config, 'train.eval_every_epochs', 1, default=1)
   smoothing = _value(config, 'train.label_smoothing', default=0.0)
   if not isinstance(smoothing, (int, float)) or not 0.0 <= smoothing < 1.0:
     raise config_lib.ConfigError(f'config.train.label_smoothing={smoothing!r} must be in [0, 1)')
@@ -384,6 +387,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
   eval_batch_size = config.train.get('eval_batch_size', batch_size)
   log_every = config.train.log_every_steps
   checkpoint_every = config.train.get('checkpoint_every_steps', 0)
+  eval_every = config.train.get('eval_every_epochs', 1)
   steps_per_epoch = pipeline.num_batches(len(train_src), batch_size)
   phase_names = tuple(config.phase_order)
   schedule = Schedule(phase_names, tuple(int(config.phases[n].epochs) for n in phase_names),
@@ -493,6 +497,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
           step += 1
           bar.update(1)
           epoch_end = step % steps_per_epoch == 0
+          validate_now = epoch_end and (step // steps_per_epoch % eval_every == 0 or
+                                        step >= phase_end)
           log_now = step % log_every == 0 or epoch_end
           save_now = epoch_end or (checkpoint_every and step % checkpoint_every == 0)
           stop_now = interrupt_at_step is not None and step >= interrupt_at_step
@@ -513,7 +519,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
             # The logged step's own measurements (as big_vision), so a resumed
             # run writes exactly the records an uninterrupted one writes.
             writer.write(step, {**{f'train/{k}': v for k, v in last.items()}, 'train/phase': p})
-          if epoch_end:
+          if validate_now:
             res = evaluate(eval_fn, state['params'], state['batch_stats'], val_src, eval_batch_size,
                            consts, data_sharding, desc='validation')
             val = {'val/loss': float(res['loss'].mean())}

@@ -112,6 +112,24 @@ def test_reading_back_every_step_changes_no_record(tmp_path, full_run):
   assert 'bad_samples' not in full
 
 
+def test_validation_every_n_epochs_and_at_each_phase_end(tmp_path):
+  # 4 steps per epoch; phases of 3 and 2 epochs end at steps 12 and 20.
+  overrides = {'train.eval_every_epochs': 2, 'phases.head.epochs': 3}
+  workdir = str(tmp_path / 'every2')
+  summary = loop.train_and_evaluate(toy.config(**overrides), workdir, toy.task())
+  validated = [r['step'] for r in toy.records(workdir) if 'val/accuracy' in r]
+  assert validated == [8, 12, 16, 20]
+  assert summary['best_step'] in validated
+  # Killed between validations (step 6, checkpoint of epoch 1) and resumed: the same records.
+  killed = str(tmp_path / 'killed')
+  with pytest.raises(KeyboardInterrupt):
+    loop.train_and_evaluate(toy.config(**overrides), killed, toy.task(), interrupt_at_step=6)
+  loop.train_and_evaluate(toy.config(**overrides), killed, toy.task())
+  assert toy.records(killed) == toy.records(workdir)
+  with pytest.raises(Exception, match='eval_every_epochs'):
+    loop.validate_config(toy.config(**{'train.eval_every_epochs': 0}))
+
+
 def test_task_summary_may_not_replace_the_loops_keys(tmp_path):
   with pytest.raises(ValueError, match=r"Task.summary keys \['test'\] are written by the loop"):
     loop.train_and_evaluate(toy.config(), str(tmp_path / 'x'), toy.task(summary={'test': 1}))
