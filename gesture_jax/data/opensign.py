@@ -62,6 +62,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import cv2
+import jax
 import numpy as np
 import tensorflow_datasets as tfds
 
@@ -166,6 +167,11 @@ def read_focal(manual_dir: str) -> float:
 # The shared subject split (`gesture_jax.data.splits`), under the name callers use here.
 split_subjects = splits.split_subjects
 
+# One frame's two arms go through these per frame on the host: jitted, each
+# is one dispatch (eager, their ~10 jnp ops took 70 % of a frame's time).
+_hand_is_low = jax.jit(hands.hand_is_low)
+_forearm_box = jax.jit(hands.forearm_box)
+
 
 def extract_hands(rgb: np.ndarray, depth_mm: np.ndarray, pose: np.ndarray, focal_px: float,
                   crop_size: int) -> tuple[list[dict], list[str]]:
@@ -188,7 +194,7 @@ def extract_hands(rgb: np.ndarray, depth_mm: np.ndarray, pose: np.ndarray, focal
     if min(elbow[2], wrist[2]) <= MIN_CONFIDENCE:
       skipped.append(f'{side}: elbow/wrist not detected confidently')
       continue
-    if bool(hands.hand_is_low(elbow[:2], wrist[:2])):
+    if bool(_hand_is_low(elbow[:2], wrist[:2])):
       skipped.append(f'{side}: hand is low (None rule)')
       continue
     d_mm = hands.wrist_depth(depth_mm, wrist[:2], valid_min=opensign_io.MIN_VALID_DEPTH)
@@ -196,7 +202,7 @@ def extract_hands(rgb: np.ndarray, depth_mm: np.ndarray, pose: np.ndarray, focal
       skipped.append(f'{side}: no valid depth at the wrist')
       continue
     center, side_px, angle = (
-        np.asarray(v) for v in hands.forearm_box(elbow[:2], wrist[:2], d_mm / 1000.0, focal_px))
+        np.asarray(v) for v in _forearm_box(elbow[:2], wrist[:2], d_mm / 1000.0, focal_px))
     if side_px < 4:
       skipped.append(f'{side}: hand box too small ({float(side_px):.1f} px)')
       continue
