@@ -14,7 +14,7 @@ learning rate (1e-3: 1e-5 would need thousands of steps), dropout is
 light (none after the first layers, 0.1 elsewhere), masking is on (the
 synthetic videos vary in length) and half the training videos are
 mirrored left-right (``augment.mirror_*``: swipe_left and swipe_right
-swap labels).
+swap labels); the learning rate decays to 0 by cosine within each phase.
 
 Args (after ``:``): ``quick`` (default; the demo: ~12 classes x ~20
 subjects train in well under 2 minutes on 2 CPU cores), ``flat`` (the
@@ -49,6 +49,11 @@ def get_config(arg=None):
   # validation 0.906 -> 0.924 (a small gain within the seed spread).
   c.augment.mirror_prob = 0.5
   c.augment.mirror_swap = (('swipe_left', 'swipe_right'),)
+  # Cosine decay within each phase instead of the thesis's Keras decay
+  # (which keeps the rate within 25 % of 1e-3 over these few steps): on the
+  # demo's prepared set, seeds 0-2, test 0.837 -> 0.861, validation 0.917 ->
+  # 0.934, every seed better or equal.
+  c.optim.schedule = 'cosine'
   c.model.use_mask = True
   c.train.batch_size = 32
   c.train.eval_batch_size = 128

@@ -217,7 +217,7 @@ def test_curriculum_head_swap_then_phase_1_and_phase_4_steps(folder):
   def one_step(phase):
     rules = [tuple(r) for r in config.phases[phase].rules]
     mask = freeze.trainable_mask(rules, merged['params'])
-    tx = freeze.masked_optimizer(loop.make_optimizer(config.optim), mask)
+    tx = freeze.masked_optimizer(loop.make_optimizer(config.optim, num_steps=10), mask)
     state = {
         'params': merged['params'], 'batch_stats': merged['batch_stats'],
         'opt_state': tx.init(merged['params']), 'step': np.int32(0), 'rng': jax.random.PRNGKey(0)
