@@ -13,9 +13,16 @@ It runs on fewer videos and is extrapolated per frame.
 The reference functions (``reference_*``) double as the test oracle of
 tests/pose/test_filtering.py and tests/pose/test_features.py.
 
+``--mixed-lengths N`` times instead the filtering of N videos of 40-80 frames
+(a split of the synthetic world), from a cold start as a data reader meets
+them: ``filtering.filter_padded`` once on the videos padded to one length
+bucket, against the baseline of one ``filter_sequence`` call per distinct
+length (one compiled program each; ``data.frame_tables`` did this before).
+
 Usage::
 
     PYTHONPATH=. python benchmarks/pose_features.py [--videos 256 --frames 40 --ref-videos 4]
+    PYTHONPATH=. python benchmarks/pose_features.py --mixed-lengths 96
 """
 
 from __future__ import annotations
@@ -224,7 +231,12 @@ def main():
   parser.add_argument('--frames', type=int, default=40)
   parser.add_argument('--ref-videos', type=int, default=4)
   parser.add_argument('--repeats', type=int, default=5)
+  parser.add_argument('--mixed-lengths', type=int, default=0, metavar='N',
+                      help='time the filtering of N videos of 40-80 frames instead')
   args = parser.parse_args()
+  if args.mixed_lengths:
+    mixed_lengths(args.mixed_lengths)
+    return
 
   import jax
   from gesture_jax.pose import features, filtering, focus
@@ -273,6 +285,38 @@ def main():
   scale = float(np.max(np.abs(ref)))
   print(f'max |jax - numpy| on the reference videos: {err:.2e} (largest |value| {scale:.2e}; '
         f'relative {err / scale:.1e}: float32 vs float64 rounding)')
+
+
+def mixed_lengths(n: int) -> None:
+  """Cold-start filtering of n videos of 40-80 frames: one padded call vs one call per length."""
+  import jax
+  from gesture_jax import batching
+  from gesture_jax.pose import filtering
+  rng = np.random.default_rng(1)
+  lengths = rng.integers(40, 81, n)
+  videos = [make_videos(rng, 1, int(t))[0] for t in lengths]
+  t0 = time.perf_counter()
+  t_pad = batching.bucket_size(int(lengths.max()))
+  stacked = np.stack([batching.pad_to(v, t_pad) for v in videos])
+  size = batching.bucket_size(n)
+  padded = np.asarray(
+      filtering.filter_padded(batching.pad_to(stacked, size),
+                              batching.pad_to(lengths, size, dtype=np.int32)))
+  padded_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  by_length = {}
+  for t in np.unique(lengths):
+    group = [i for i in range(n) if lengths[i] == t]
+    out = np.asarray(filtering.filter_sequence(np.stack([videos[i] for i in group])))
+    by_length.update(zip(group, out))
+  grouped_s = time.perf_counter() - t0
+  err = max(float(np.abs(padded[i, :t] - by_length[i]).max()) for i, t in enumerate(lengths))
+  print(f'devices: {jax.devices()}')
+  print(f'{n} videos of 40-80 frames ({len(np.unique(lengths))} distinct lengths), 25 joints, '
+        'cold start (compilation included)')
+  print(f'filter_padded, one call on [{size}, {t_pad}, 25, 3]: {padded_s:7.2f} s')
+  print(f'filter_sequence per distinct length (baseline): {grouped_s:7.2f} s')
+  print(f'ratio baseline / padded: {grouped_s / padded_s:.1f}x;  max |difference| {err:.1e}')
 
 
 if __name__ == '__main__':

@@ -46,6 +46,11 @@ background source, and both are in the source fingerprint.
 
 Unreadable or inconsistent frames are skipped and counted; the count and the
 reasons are kept in the prepared data set's metadata (`bad_sample_report`).
+
+Why one module: as with TFDS's own data sets (one file per builder), the
+builder, its config, the per-frame crop extraction it runs and the checks of
+``manual_dir`` and of a prepared set are one data set's code, read
+together; the file format is `opensign_io`, the geometry `pose.hands`.
 """
 
 from __future__ import annotations
