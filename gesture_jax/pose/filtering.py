@@ -70,6 +70,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gesture_jax.pose import skeleton
 
@@ -266,6 +267,12 @@ def filter_padded(x, lengths, window: int = DEFAULT_WINDOW, sigma: float = DEFAU
     x = x.astype(jnp.float32)
   if x.ndim < 3 or x.shape[-1] < 2:
     raise ValueError(f'filter_padded: x must be [..., T, J, C>=2], got {x.shape}')
+  if not isinstance(lengths, jax.core.Tracer):
+    t_pad = x.shape[-3]
+    bad = np.asarray(lengths)
+    if np.any((bad < 0) | (bad > t_pad)):
+      raise ValueError(f'filter_padded: lengths must lie in 0..{t_pad} (the padded length), '
+                       f'got {bad.min()}..{bad.max()}')
   lengths = jnp.broadcast_to(jnp.asarray(lengths, jnp.int32), x.shape[:-3])
   if x.size == 0:
     return jnp.zeros(x.shape, x.dtype)

@@ -233,6 +233,8 @@ def test_padded_videos_equal_each_video_filtered_alone(window):
   assert filtering._filter_padded._cache_size() == before
   with pytest.raises(ValueError, match=r'\[..., T, J, C>=2\]'):
     filtering.filter_padded(np.zeros((25, 3)), 3)
+  with pytest.raises(ValueError, match=r'lengths must lie in 0..24'):
+    filtering.filter_padded(videos, lengths + 1, window=window)
 
 
 def test_bad_arguments():
