@@ -12,8 +12,10 @@
 the two hands' embeddings, ``manifest.json``, ``stats.json`` of the
 training split) through random-access sources (nothing is loaded whole),
 normalizes the pose with the TRAINING statistics inside the jitted step
-(padded steps stay 0) and trains `gesture_jax.models.cnn_lstm.CNNLSTM`
-with the shared engine (`gesture_jax.train.loop`).
+(padded steps stay 0), optionally mirrors training videos left-right
+(``config.augment``: `mirror_batch`, with the direction-dependent classes
+relabelled) and trains `gesture_jax.models.cnn_lstm.CNNLSTM` with the
+shared engine (`gesture_jax.train.loop`).
 
 The curriculum of ch. 4.6.2 / 4.7, all of it in the config:
 
@@ -246,7 +248,7 @@ def mirror_labels(class_names: Sequence[str], swap: Sequence[Sequence[str]],
       gets -1 (its videos are never mirrored).
 
   Raises:
-    ValueError: a name in `swap` that is not a class.
+    ConfigError: a name in `swap` that is not a class.
   """
   index = {n: i for i, n in enumerate(class_names)}
   partner = np.arange(len(class_names))
