@@ -8,13 +8,14 @@
 The thesis's pipeline at small widths (pose 64, hands 128, 2 x 128 LSTMs,
 FC 128) with the whole curriculum: a top-K pretraining sub-run (K = 6 of
 the ~12 synthetic classes), the FC + classifier swap, the 4 unfreezing
-phases, Adam with Keras-style decay 1e-3. Unlike the thesis set-up
+phases, Adam at 1e-3. Unlike the thesis set-up
 (`experiments/dynamic_chalearn.py`) the pretraining runs at the main
 learning rate (1e-3: 1e-5 would need thousands of steps), dropout is
 light (none after the first layers, 0.1 elsewhere), masking is on (the
 synthetic videos vary in length) and half the training videos are
 mirrored left-right (``augment.mirror_*``: swipe_left and swipe_right
-swap labels); the learning rate decays to 0 by cosine within each phase.
+swap labels), and the learning rate decays to 0 by cosine within each
+phase instead of the thesis's Keras-style decay 1e-3.
 
 Args (after ``:``): ``quick`` (default; the demo: ~12 classes x ~20
 subjects train in well under 2 minutes on 2 CPU cores), ``flat`` (the
