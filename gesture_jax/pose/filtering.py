@@ -208,16 +208,34 @@ def filter_sequence(x, window: int = DEFAULT_WINDOW, sigma: float = DEFAULT_SIGM
     see the module docstring). T = 0 gives an empty [..., 0, J, C] array.
     jit-able (window static) and vmap-able.
   """
+  x, window = _checked_input(x, window, sigma, 'filter_sequence')
+  if x.size == 0:  # no frames (or no videos): nothing to filter
+    return jnp.zeros(x.shape, x.dtype)
+  return _filter_sequence(x, sigma, window)
+
+
+def _checked_input(x, window, sigma, who: str):
+  """(x as a float array [..., T, J, C >= 2], the checked window) or ValueError."""
   window = _check_window(window)
   _check_sigma(sigma)
   x = jnp.asarray(x)
   if not jnp.issubdtype(x.dtype, jnp.floating):
     x = x.astype(jnp.float32)
   if x.ndim < 3 or x.shape[-1] < 2:
-    raise ValueError(f'filter_sequence: x must be [..., T, J, C>=2], got {x.shape}')
-  if x.size == 0:  # no frames (or no videos): nothing to filter
-    return jnp.zeros(x.shape, x.dtype)
-  return _filter_sequence(x, sigma, window)
+    raise ValueError(f'{who}: x must be [..., T, J, C>=2], got {x.shape}')
+  return x, window
+
+
+def _to_stream(x):
+  """[..., T, J, C] -> [T, videos x joints, C]: every joint of every video is one stream."""
+  t_len, channels = x.shape[-3], x.shape[-1]
+  return jnp.moveaxis(x.reshape((-1,) + x.shape[-3:]), 1, 0).reshape(t_len, -1, channels)
+
+
+def _from_stream(out, shape):
+  """`_to_stream`'s inverse: [T, videos x joints, C] -> `shape` [..., T, J, C]."""
+  t_len, joints, channels = shape[-3:]
+  return jnp.moveaxis(out.reshape(t_len, -1, joints, channels), 0, 1).reshape(shape)
 
 
 @functools.partial(jax.jit, static_argnums=2)
@@ -225,16 +243,13 @@ def _filter_sequence(x, sigma, window):
   # Joints are independent, so all videos' joints form one [T, M, C] stream
   # (time-major: each scan step reads one contiguous slab) and one lax.scan
   # of filter_step runs them together.
-  lead, (t_len, joints, channels) = x.shape[:-3], x.shape[-3:]
-  stream = jnp.moveaxis(x.reshape((-1, t_len, joints, channels)), 1, 0)
-  stream = stream.reshape(t_len, -1, channels)
-  state = init_filter(stream.shape[1], window, channels, x.dtype)
+  stream = _to_stream(x)
+  state = init_filter(stream.shape[1], window, x.shape[-1], x.dtype)
   state, emitted = jax.lax.scan(lambda st, frame: filter_step(st, frame, sigma), state, stream)
   # Step s emits frame s - half: drop the pre-roll, append the flushed tail.
   half = (window - 1) // 2
   out = jnp.concatenate([emitted, flush_filter(state, sigma)])[half:]
-  out = jnp.moveaxis(out.reshape(t_len, -1, joints, channels), 0, 1)
-  return out.reshape(lead + (t_len, joints, channels))
+  return _from_stream(out, x.shape)
 
 
 def filter_padded(x, lengths, window: int = DEFAULT_WINDOW, sigma: float = DEFAULT_SIGMA):
@@ -260,13 +275,7 @@ def filter_padded(x, lengths, window: int = DEFAULT_WINDOW, sigma: float = DEFAU
     ``filter_sequence(x[..., :length, :, :])``; rows past a length are 0.
     jit-able (window static).
   """
-  window = _check_window(window)
-  _check_sigma(sigma)
-  x = jnp.asarray(x)
-  if not jnp.issubdtype(x.dtype, jnp.floating):
-    x = x.astype(jnp.float32)
-  if x.ndim < 3 or x.shape[-1] < 2:
-    raise ValueError(f'filter_padded: x must be [..., T, J, C>=2], got {x.shape}')
+  x, window = _checked_input(x, window, sigma, 'filter_padded')
   if not isinstance(lengths, jax.core.Tracer):
     t_pad = x.shape[-3]
     bad = np.asarray(lengths)
@@ -284,10 +293,9 @@ def _filter_padded(x, lengths, sigma, window):
   # As _filter_sequence: every joint of every video is one stream, with its
   # video's length. The scan runs `half` steps past T_pad so that a video as
   # long as T_pad flushes inside it too.
-  lead, (t_pad, joints, channels) = x.shape[:-3], x.shape[-3:]
+  t_pad, joints = x.shape[-3], x.shape[-2]
   half = (window - 1) // 2
-  stream = jnp.moveaxis(x.reshape((-1, t_pad, joints, channels)), 1, 0)
-  stream = stream.reshape(t_pad, -1, channels)
+  stream = _to_stream(x)
   stream = jnp.concatenate([stream, jnp.zeros((half,) + stream.shape[1:], stream.dtype)])
   live_until = jnp.repeat(lengths.reshape(-1), joints)  # [videos x joints]
 
@@ -301,9 +309,8 @@ def _filter_padded(x, lengths, sigma, window):
     out = jnp.where(live[:, None], out, _smooth_centre(flushed, sigma))
     return FilterState(window_, counter), out
 
-  state = init_filter(stream.shape[1], window, channels, x.dtype)
+  state = init_filter(stream.shape[1], window, x.shape[-1], x.dtype)
   _, emitted = jax.lax.scan(step, state, (stream, jnp.arange(t_pad + half)))
   out = emitted[half:]  # Step s emits frame s - half.
   out = jnp.where((jnp.arange(t_pad)[:, None] < live_until[None])[..., None], out, 0)
-  out = jnp.moveaxis(out.reshape(t_pad, -1, joints, channels), 0, 1)
-  return out.reshape(lead + (t_pad, joints, channels))
+  return _from_stream(out, x.shape)
