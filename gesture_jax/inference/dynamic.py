@@ -229,7 +229,7 @@ def make_dynamic_classifier(model, variables, consts: Mapping, class_names, leng
                            embedding_dim=int(embedding_dim), variables=jax.device_put(variables),
                            jitted=jax.jit(functools.partial(classify, model, consts)),
                            step_jitted=jax.jit(functools.partial(step, model, consts)),
-                           state_widths=tuple(int(w) for w in model.lstm_widths))
+                           state_widths=model.state_widths())
 
 
 def load_dynamic_classifier(run_dir: str, which: str = 'best') -> DynamicClassifier:

@@ -41,6 +41,17 @@ and the many-to-one output is the state after the last valid frame; the
 BatchNorm statistics skip padded frames too. Without masking the padded
 zeros are processed as frames, as the thesis did.
 
+Mirror averaging (``mirror_labels``, a permutation of the classes): in
+inference mode the model also classifies each sequence's left-right mirror
+image (the 129-d pose vectors by `features.mirror_dynamic_129`, the hands
+swapped) and averages the two log-probabilities, the mirror's read through
+the permutation (e.g. swipe_left <-> swipe_right). The prediction is then
+exactly mirror-equivariant, whatever the training left of a bias towards one
+side. The pose must be standardized with mirror-symmetric statistics
+(``tasks.dynamic_gestures`` symmetrizes them), so that mirroring commutes
+with the normalization. Training is unchanged (the mirror augmentation
+covers it); the streaming state holds both copies (`state_widths`).
+
 `CNNLSTMEndToEnd` puts the hand CNN in the graph (rematerialized): hand crops
 in, the same sequence model on the CNN's embeddings.
 
@@ -62,6 +73,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from gesture_jax.pose import features as pose_features
 
 STREAMS = ('pose', 'left', 'right')
 POSE_DIM = 129  # ch. 4.4: the augmented pose vector.
@@ -262,6 +275,10 @@ class CNNLSTM(nn.Module):
     use_mask: masked steps leave the LSTM state unchanged (off = the thesis).
     dtype: compute dtype of the matmuls (params, states and BatchNorm stay float32).
     unroll: LSTM time steps per scan iteration.
+    mirror_labels: () (off), or for each class the class of its mirror image
+      (a permutation that is its own inverse): inference averages the
+      sequence's and its mirror image's log-probabilities (see the module
+      docstring). Needs the 129-d pose and both hands or neither.
   """
   num_classes: int
   streams: tuple[str, ...] = STREAMS
@@ -279,6 +296,7 @@ class CNNLSTM(nn.Module):
   use_mask: bool = False
   dtype: Any = jnp.float32
   unroll: int = 1
+  mirror_labels: tuple[int, ...] = ()
 
   def setup(self):
     self._check_config()
@@ -315,6 +333,18 @@ class CNNLSTM(nn.Module):
               tuple(self.lstm_widths) + (self.head_width, self.num_classes))
     if any(int(w) < 1 for w in widths):
       raise ValueError(f'CNNLSTM: every width and num_classes must be >= 1, got {widths}')
+    if self.mirror_labels:
+      perm = np.asarray(self.mirror_labels)
+      if (perm.shape != (self.num_classes,) or perm.min() < 0 or perm.max() >= self.num_classes or
+          np.any(perm[perm] != np.arange(self.num_classes))):
+        raise ValueError(f'CNNLSTM: mirror_labels must map each of the {self.num_classes} '
+                         f'classes to its mirror class (its own inverse), got {self.mirror_labels}')
+      if self.pose_dim != len(pose_features.DYNAMIC_129_NAMES) and 'pose' in streams:
+        raise ValueError(f'CNNLSTM: mirror_labels needs the 129-d pose vectors, got pose_dim '
+                         f'{self.pose_dim}')
+      if ('left' in streams) != ('right' in streams):
+        raise ValueError(
+            f'CNNLSTM: mirror_labels needs both hand streams or neither, got {streams}')
 
   def _stream_layer(self, features: int, index: int) -> StreamLayer:
     rate = self.first_dropout if index == 0 else self.dropout_rate
@@ -389,6 +419,28 @@ class CNNLSTM(nn.Module):
       raise ValueError(f'CNNLSTM: unknown block names in frozen: {sorted(unknown)}; blocks are '
                        f'{sorted(self.block_names())}')
 
+  def state_widths(self) -> tuple[int, ...]:
+    """Widths of the streaming (c, h) state per LSTM: doubled with mirror averaging."""
+    copies = 2 if self.mirror_labels else 1
+    return tuple(copies * int(w) for w in self.lstm_widths)
+
+  def _with_mirror(self, arrays: Mapping, mask):
+    """The streams (and mask) of N sequences followed by their N mirror images."""
+    out = {}
+    for stream, x in arrays.items():
+      if stream == 'pose':
+        m = pose_features.mirror_dynamic_129(x)
+      else:
+        m = arrays['right' if stream == 'left' else 'left']
+      out[stream] = jnp.concatenate([x, m.astype(x.dtype)], axis=0)
+    return out, None if mask is None else jnp.concatenate([mask, mask], axis=0)
+
+  def _mirror_average(self, logits: jax.Array) -> jax.Array:
+    """[2N, C] logits of sequences and mirrors -> [N, C] averaged log-probabilities."""
+    n = logits.shape[0] // 2
+    logp = jax.nn.log_softmax(logits, axis=-1)
+    return 0.5 * (logp[:n] + logp[n:][:, jnp.asarray(self.mirror_labels)])
+
   # --------------------------------------------------------------------------
   # The forward pass, shared by the sequence and the one-frame forms.
   # --------------------------------------------------------------------------
@@ -430,10 +482,16 @@ class CNNLSTM(nn.Module):
 
     Returns:
       (logits [N, num_classes] float32, {'features': [N, H] last LSTM state,
-      'embedding': [N, head_width] fc output after ReLU}).
+      'embedding': [N, head_width] fc output after ReLU}). With
+      ``mirror_labels`` and not `train`, the logits are the averaged
+      log-probabilities of the sequences and their mirror images (the aux
+      outputs are the sequences').
     """
     self._check_frozen(frozen)
     arrays, mask = self.check_inputs(inputs)
+    mirrored = bool(self.mirror_labels) and not train
+    if mirrored:
+      arrays, mask = self._with_mirror(arrays, mask)
     valid = mask if self.use_mask else None
     h = self.frame_features(arrays, train, frozen, valid)
     for i in range(len(self.lstm_widths)):
@@ -441,13 +499,18 @@ class CNNLSTM(nn.Module):
         h = self.dropout(h, deterministic=not train)
       (_, last), h = getattr(self, f'lstm{i}')(h, valid)
     logits, embedding = self.head(last, train)
+    if mirrored:
+      n = logits.shape[0] // 2
+      return self._mirror_average(logits), {'features': last[:n], 'embedding': embedding[:n]}
     return logits, {'features': last, 'embedding': embedding}
 
   def step(self, state: Sequence[Carry], frame: Mapping) -> tuple[tuple[Carry, ...], jax.Array]:
     """One frame of every sequence in inference mode (the online form of ``__call__``).
 
     Args:
-      state: one (c, h) [N, H_l] pair per LSTM (`init_state`).
+      state: one (c, h) [N, W_l] pair per LSTM (`init_state`; W_l =
+        `state_widths`: with mirror averaging the sequence's and its mirror
+        image's states side by side).
       frame: ``{'pose': [N, pose_dim], 'left' / 'right': [N, embedding_dim],
         'mask': [N] bool (optional)}``; with use_mask, a False entry leaves
         that sequence's state unchanged.
@@ -458,7 +521,19 @@ class CNNLSTM(nn.Module):
     if len(state) != len(self.lstm_widths):
       raise ValueError(f'CNNLSTM.step: state has {len(state)} (c, h) pairs, the model '
                        f'{len(self.lstm_widths)} LSTMs; start from init_state(model, batch)')
+    widths = self.state_widths()
+    for i, (c, h) in enumerate(state):
+      if c.shape[-1] != widths[i] or h.shape[-1] != widths[i]:
+        raise ValueError(f'CNNLSTM.step: state {i} has width {c.shape[-1]}, the model '
+                         f'{widths[i]}; start from init_state(model, batch)')
     arrays, mask = self.check_inputs(frame, time_axis=False)
+    mirrored = bool(self.mirror_labels)
+    if mirrored:  # [N, 2H] side by side <-> [2N, H] stacked.
+      arrays, mask = self._with_mirror(arrays, mask)
+      state = tuple(
+          tuple(jnp.concatenate(jnp.split(x, 2, axis=-1), axis=0)
+                for x in carry)
+          for carry in state)
     valid = mask if self.use_mask else None
     h = self.frame_features(arrays)
     new_state = []
@@ -466,7 +541,15 @@ class CNNLSTM(nn.Module):
       carry = getattr(self, f'lstm{i}').step(state[i], h, valid)
       new_state.append(carry)
       h = carry[1]
-    return tuple(new_state), self.head(h)[0]
+    logits = self.head(h)[0]
+    if mirrored:
+      new_state = [
+          tuple(jnp.concatenate(jnp.split(x, 2, axis=0), axis=-1)
+                for x in carry)
+          for carry in new_state
+      ]
+      logits = self._mirror_average(logits)
+    return tuple(new_state), logits
 
 
 # ----------------------------------------------------------------------------
@@ -477,8 +560,8 @@ class CNNLSTM(nn.Module):
 # come from the data: classes, feature widths).
 CONFIG_KEYS = ('streams', 'pose_widths', 'hand_widths', 'fusion_widths', 'lstm_widths',
                'head_width', 'first_dropout', 'dropout_rate', 'batch_norm', 'bn_momentum',
-               'use_mask', 'dtype', 'unroll')
-_TUPLE_KEYS = ('pose_widths', 'hand_widths', 'fusion_widths', 'lstm_widths')
+               'use_mask', 'dtype', 'unroll', 'mirror_labels')
+_TUPLE_KEYS = ('pose_widths', 'hand_widths', 'fusion_widths', 'lstm_widths', 'mirror_labels')
 
 
 def from_config(model_config: Mapping, num_classes: int, pose_dim: int = POSE_DIM,
@@ -545,9 +628,9 @@ def predict(model: CNNLSTM, variables, pose=None, left=None, right=None, mask=No
 
 
 def init_state(model: CNNLSTM, batch: int = 1) -> tuple[Carry, ...]:
-  """The streaming state before the first frame: zero (c, h) [batch, H] per LSTM."""
+  """The streaming state before the first frame: zero (c, h) [batch, W] per LSTM (`state_widths`)."""
   return tuple((jnp.zeros((batch, w), jnp.float32), jnp.zeros((batch, w), jnp.float32))
-               for w in model.lstm_widths)
+               for w in model.state_widths())
 
 
 def step(model: CNNLSTM, variables, state, pose_t=None, left_t=None, right_t=None, valid_t=None):

@@ -150,3 +150,61 @@ def test_exported_dynamic_equals_in_process(tmp_path):
     state_a, pa = loaded.step(state_a, pose[:, t], left[:, t], right[:, t])
     state_b, pb = clf.step(state_b, pose[:, t], left[:, t], right[:, t])
   np.testing.assert_allclose(pa, pb, rtol=1e-5, atol=1e-6)
+
+
+def test_mirror_averaged_classifier_is_equivariant_streams_and_exports(tmp_path):
+  """A model with mirror_labels on mirror-symmetric statistics (`mirrored_stats`):
+  the mirrored video gets the permuted probabilities; streaming and the
+  exported functions agree with the whole-sequence form (state widths doubled)."""
+  from gesture_jax.data import sequences
+  from gesture_jax.inference import export
+  from gesture_jax.pose import features
+  from gesture_jax.tasks import dynamic_gestures as dg
+  from tests.inference import fakes
+  perm = (0, 1, 3, 2)  # swipe <-> stop
+  model = cnn_lstm.from_config(
+      dict(pose_widths=(6,), hand_widths=(4,), lstm_widths=(5, 3), head_width=4, use_mask=True,
+           mirror_labels=perm), CLASSES, POSE, EMB)
+  assert model.state_widths() == (10, 6)
+  example = {'mask': np.ones((1, T), bool)}
+  for s in model.streams:
+    example[s] = np.zeros((1, T, model.input_dim(s)), np.float32)
+  variables = cnn_lstm.host_init(model, jax.random.key(2), example)
+  rng = np.random.default_rng(4)
+
+  def stats(d):
+    lo = rng.normal(size=d).astype(np.float32)
+    return sequences.FeatureStats(mean=rng.normal(size=d).astype(np.float32),
+                                  std=rng.uniform(0.5, 2, d).astype(np.float32), min=lo, max=lo + 3,
+                                  count=10)
+
+  sym = dg.mirrored_stats({'pose': stats(POSE), 'emb_left': stats(EMB), 'emb_right': stats(EMB)})
+  consts = {
+      'shift': {k: v.mean for k, v in sym.items()}, 'scale': {k: v.std for k, v in sym.items()}
+  }
+  clf = dynamic.make_dynamic_classifier(model, variables, consts, NAMES, T, EMB)
+  pose, left, right, mask = data(3, seed=6)
+  _, probs = clf(pose, left, right, mask)
+  _, mirrored = clf(np.asarray(features.mirror_dynamic_129(pose)), right, left, mask)
+  np.testing.assert_allclose(mirrored, probs[:, list(perm)], rtol=1e-5, atol=1e-6)
+  # Not the plain model's probabilities (the averaging is on).
+  plain = cnn_lstm.from_config(
+      dict(pose_widths=(6,), hand_widths=(4,), lstm_widths=(5, 3), head_width=4, use_mask=True),
+      CLASSES, POSE, EMB)
+  _, plain_probs = dynamic.make_dynamic_classifier(plain, variables, consts, NAMES, T,
+                                                   EMB)(pose, left, right, mask)
+  assert np.abs(plain_probs - probs).max() > 1e-3
+  state = clf.init_state(3)
+  assert [c.shape for c, _ in state] == [(3, 10), (3, 6)]
+  for t in range(T):
+    state, probs_t = clf.step(state, pose[:, t], left[:, t], right[:, t], mask[:, t])
+  np.testing.assert_allclose(probs_t, probs, rtol=1e-5, atol=1e-6)
+  path = str(tmp_path / 'm.gjx')
+  export.write_export(path, fakes.constant_classifier(), None, focal_px=500.0, platforms=('cpu',),
+                      dynamic=clf)
+  loaded = export.load_exported(path).dynamic
+  np.testing.assert_allclose(loaded(pose, left, right, mask)[1], probs, rtol=1e-5, atol=1e-6)
+  state = loaded.init_state(3)
+  for t in range(T):
+    state, pt = loaded.step(state, pose[:, t], left[:, t], right[:, t], mask[:, t])
+  np.testing.assert_allclose(pt, probs, rtol=1e-5, atol=1e-6)

@@ -251,6 +251,45 @@ def test_streaming_steps_equal_the_full_forward(use_mask):
                              np.asarray(jax.jit(model.apply)(variables, pad)[0]), atol=1e-6)
 
 
+def test_mirror_averaging_is_the_mean_log_probability_of_video_and_mirror():
+  from gesture_jax.pose import features
+  perm = (0, 2, 1, 3, 4)
+  model = tiny(pose_dim=129, use_mask=True, mirror_labels=perm)
+  x = make_inputs(t=5, seed=12)
+  x['pose'] = np.random.default_rng(13).normal(size=(N, 5, 129)).astype(np.float32)
+  x['mask'] = np.ones((N, 5), bool)
+  x['mask'][0, -1] = False
+  variables = random_variables(model, x, seed=14)
+  mirror = {
+      'pose': np.asarray(features.mirror_dynamic_129(x['pose'])), 'left': x['right'],
+      'right': x['left'], 'mask': x['mask']
+  }
+  a = np_forward(model, variables, x, x['mask'])  # The plain model on both (float64).
+  b = np_forward(model, variables, mirror, x['mask'])
+
+  def log_softmax(z):
+    z = z - z.max(-1, keepdims=True)
+    return z - np.log(np.exp(z).sum(-1, keepdims=True))
+
+  want = 0.5 * (log_softmax(a) + log_softmax(b)[:, list(perm)])
+  got, aux = model.apply(variables, x)
+  np.testing.assert_allclose(np.asarray(got), want, atol=1e-5)
+  assert aux['features'].shape == (N, 9)
+  # Equivariant: the mirror image gets the permuted output.
+  np.testing.assert_allclose(np.asarray(model.apply(variables, mirror)[0]),
+                             np.asarray(got)[:, list(perm)], atol=1e-5)
+  # Training is the plain model (the mirror augmentation covers it).
+  train_logits, _ = model.apply(variables, x, train=True, rngs={'dropout': jax.random.key(0)},
+                                mutable=['batch_stats'])[0]
+  assert train_logits.shape == (N, CLASSES)
+  with pytest.raises(ValueError, match='its own inverse'):
+    tiny(pose_dim=129, mirror_labels=(1, 2, 0, 3, 4)).init(jax.random.key(0), x)
+  with pytest.raises(ValueError, match='needs the 129-d pose'):
+    tiny(mirror_labels=perm).init(jax.random.key(0), make_inputs())
+  with pytest.raises(ValueError, match='both hand streams or neither'):
+    tiny(pose_dim=129, streams=('pose', 'left'), mirror_labels=perm).init(jax.random.key(0), x)
+
+
 def test_jitted_predict_equals_apply():
   model = tiny(use_mask=True)
   x = padded(make_inputs(seed=10), 1, 1)
