@@ -14,7 +14,8 @@ learning rate (1e-3: 1e-5 would need thousands of steps), dropout is
 light (none after the first layers, 0.1 elsewhere), masking is on (the
 synthetic videos vary in length) and half the training videos are
 mirrored left-right (``augment.mirror_*``: swipe_left and swipe_right
-swap labels), and the learning rate decays to 0 by cosine within each
+swap labels) and inference averages each video with its mirror image
+(``model.mirror_average``), and the learning rate decays to 0 by cosine within each
 phase instead of the thesis's Keras-style decay 1e-3.
 
 Args (after ``:``): ``quick`` (default; the demo: ~12 classes x ~20
@@ -55,6 +56,12 @@ def get_config(arg=None):
   # demo's prepared set, seeds 0-2, test 0.837 -> 0.861, validation 0.917 ->
   # 0.934, every seed better or equal.
   c.optim.schedule = 'cosine'
+  # Mirror-averaged inference (video and mirror image, log-probabilities
+  # averaged; the pose statistics symmetrized): on the demo's prepared set,
+  # seeds 0-2, test 0.861 -> 0.896, validation 0.934 -> 0.976. The plain
+  # model called 20 of 56 swipe_right test videos swipe_left (7 runs pooled).
+  # Random replay speeds (augment.time_warp=0.25) gave 0.861 as well: off.
+  c.model.mirror_average = True
   c.model.use_mask = True
   c.train.batch_size = 32
   c.train.eval_batch_size = 128

@@ -111,6 +111,10 @@ MODEL_KEYS = dict(
     use_mask=False,  # Off reproduces the thesis (padded steps are frames).
     dtype='float32',
     unroll=1,
+    # Inference averages each video's and its mirror image's class
+    # log-probabilities (``cnn_lstm.CNNLSTM.mirror_labels``, the pairs of
+    # ``augment.mirror_swap``); the pose statistics are then symmetrized.
+    mirror_average=False,
 )
 PRETRAIN_KEYS = dict(
     epochs=10,
@@ -127,6 +131,10 @@ AUGMENT_KEYS = dict(
     # Pairs of class names whose meaning swaps in a mirror image (e.g.
     # ('swipe_left', 'swipe_right')); every other class keeps its label.
     mirror_swap=(),
+    # Training videos replayed at a random speed (`time_warp_batch`): rates
+    # log-uniform in [1 / (1 + w), 1 + w] for this w; 0 = off. People perform
+    # a gesture at different speeds; the records hold one speed per video.
+    time_warp=0.0,
 )
 TOP_LEVEL_KEYS = ('seed', 'data', 'model', 'curriculum', 'augment', 'train', 'optim', 'phase_order',
                   'phases', 'checkpoint')
@@ -233,6 +241,10 @@ def _check_augment(augment) -> None:
   names = [n for pair in pairs for n in pair]
   if len(set(names)) != len(names):
     raise config_lib.ConfigError(f'config.augment.mirror_swap={pairs!r} names a class twice')
+  w = augment.get('time_warp', 0.0)
+  if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 <= w <= 1:
+    raise config_lib.ConfigError(f'config.augment.time_warp={w!r} must be a number in [0, 1] '
+                                 '(0.25: speeds 0.8x-1.25x)')
 
 
 def mirror_labels(class_names: Sequence[str], swap: Sequence[Sequence[str]],
@@ -530,19 +542,60 @@ def normalization_consts(prepared: Prepared, config: ml_collections.ConfigDict) 
   (scale < ``sequences.MIN_SCALE``) are only shifted, as in
   ``sequences.normalize``. The pose is always normalized, the embeddings
   only with ``config.data.normalize_embeddings``.
+
+  With mirroring (``augment.mirror_prob`` > 0 or ``model.mirror_average``)
+  the statistics are those of the training split together with its mirror
+  image (`mirrored_stats`): the distribution the model trains on, and
+  symmetric, so that mirroring commutes with the normalization.
   """
   kind = config.data.get('normalize', 'standardize')
   streams = tuple(config.model.streams)
   fields = ['pose'] if 'pose' in streams else []
   if config.data.get('normalize_embeddings', False):
     fields += [STREAM_FIELDS[s] for s in streams if s != 'pose']
+  stats = dict(prepared.stats)
+  if config.get('augment', {}).get('mirror_prob', 0.0) > 0 or config.model.get(
+      'mirror_average', False):
+    stats = mirrored_stats(stats)
   shift, scale = {}, {}
   for field in fields:
-    st = prepared.stats[field]
+    st = stats[field]
     lo, width = (st.mean, st.std) if kind == 'standardize' else (st.min, st.max - st.min)
     shift[field] = np.asarray(lo, np.float32)
     scale[field] = np.where(width < sequences.MIN_SCALE, 1.0, width).astype(np.float32)
   return {'shift': shift, 'scale': scale}
+
+
+def mirrored_stats(stats: Mapping) -> dict:
+  """{field: FeatureStats} of the data pooled with its mirror image (an equal mix).
+
+  The pose's mirror is `features.mirror_dynamic_129` (a signed permutation),
+  the hands' is left <-> right. Mean and variance are the mixture's:
+  ((m + m') / 2, (v + v') / 2 + ((m - m') / 2)**2); min and max its range.
+  Fields without a mirror partner are returned as they are.
+  """
+  out = dict(stats)
+
+  def pooled(a, b):
+    mean = (np.asarray(a.mean) + b.mean) / 2.0
+    var = (np.square(a.std) + np.square(b.std)) / 2.0 + np.square(
+        (np.asarray(a.mean) - b.mean) / 2.0)
+    return dataclasses.replace(a, mean=mean.astype(np.float32), std=np.sqrt(var).astype(np.float32),
+                               min=np.minimum(a.min, b.min).astype(np.float32),
+                               max=np.maximum(a.max, b.max).astype(np.float32))
+
+  if 'pose' in stats and len(stats['pose'].mean) == len(features.DYNAMIC_129_NAMES):
+    st = stats['pose']
+    st = dataclasses.replace(
+        st, **{k: np.asarray(getattr(st, k), np.float32) for k in ('mean', 'std', 'min', 'max')})
+    idx, sign = features.DYNAMIC_129_MIRROR, features.DYNAMIC_129_MIRROR_SIGN
+    lo, hi = st.min[idx] * sign, st.max[idx] * sign
+    image = dataclasses.replace(st, mean=st.mean[idx] * sign, std=st.std[idx],
+                                min=np.minimum(lo, hi), max=np.maximum(lo, hi))
+    out['pose'] = pooled(st, image)
+  if 'emb_left' in stats and 'emb_right' in stats:
+    out['emb_left'] = out['emb_right'] = pooled(stats['emb_left'], stats['emb_right'])
+  return out
 
 
 def mirror_batch(batch: Mapping, flip, mirror_label) -> dict:
@@ -568,13 +621,70 @@ def mirror_batch(batch: Mapping, flip, mirror_label) -> dict:
   return out
 
 
-def make_preprocess(streams: Sequence[str], mirror_prob: float = 0.0):
+# Per 129-d component, its power of the playback rate: velocities scale with
+# it, accelerations with its square, positions, lengths and angles not at all.
+_RATE_POWER = np.array(
+    [{'vel': 1, 'acc': 2}.get(n.split(':')[0], 0) for n in features.DYNAMIC_129_NAMES], np.float32)
+WARP_FIELDS = ('pose', 'emb_left', 'emb_right')
+
+
+def time_warp_batch(batch: Mapping, rates) -> dict:
+  """The videos of `batch` replayed at `rates` (float [N] > 0); pure, jit-able.
+
+  Each record's valid steps (``mask``; the first to the last of them) are
+  resampled about their centre by linear interpolation: output step j reads
+  the source at ``centre_in + (j - centre_out) * rate``. A rate r > 1 (faster)
+  leaves floor(n / r) valid steps, centred and zero-padded as
+  `sequences.symmetric_window` pads; r < 1 (slower) plays the middle n * r
+  steps over min(T, n / r) steps. The ``pose`` velocities are multiplied by r
+  and its accelerations by r**2 (`features.DYNAMIC_129_NAMES`); the hand
+  embeddings are interpolated. Rate 1 returns the record unchanged; a record
+  without valid steps stays empty.
+  """
+  mask = jnp.asarray(batch['mask']).astype(bool)
+  steps = mask.shape[1]
+  rates = jnp.asarray(rates, jnp.float32)
+  fields = [f for f in WARP_FIELDS if f in batch]
+  if 'pose' in batch and batch['pose'].shape[-1] != len(_RATE_POWER):
+    raise ValueError(f'time_warp_batch: expected 129-d pose vectors, got {batch["pose"].shape}')
+
+  def one(m, rate, *xs):
+    n = jnp.sum(m).astype(jnp.float32)
+    first = jnp.argmax(m).astype(jnp.float32)
+    last = first + jnp.maximum(n - 1.0, 0.0)
+    n_out = jnp.clip(jnp.floor(n / rate + 1e-4), jnp.minimum(n, 1.0), steps)
+    start = jnp.floor((steps - n_out) / 2.0)
+    j = jnp.arange(steps, dtype=jnp.float32)
+    valid = (j >= start) & (j < start + n_out)
+    t = jnp.clip(first + (n - 1.0) / 2.0 + (j - start - (n_out - 1.0) / 2.0) * rate, first, last)
+    lo = jnp.floor(t).astype(jnp.int32)
+    hi = jnp.minimum(lo + 1, last.astype(jnp.int32))
+    w = (t - lo)[:, None]
+    out = []
+    for x in xs:
+      x = jnp.asarray(x, jnp.float32)
+      y = x[lo] * (1.0 - w) + x[hi] * w
+      out.append(jnp.where(valid[:, None], y, 0.0))
+    return valid, out
+
+  valid, warped = jax.vmap(one)(mask, rates, *[batch[f] for f in fields])
+  out = dict(batch, mask=valid.astype(jnp.asarray(batch['mask']).dtype))
+  for f, x in zip(fields, warped):
+    if f == 'pose':
+      x = x * rates[:, None, None]**jnp.asarray(_RATE_POWER)
+    out[f] = x.astype(jnp.asarray(batch[f]).dtype)
+  return out
+
+
+def make_preprocess(streams: Sequence[str], mirror_prob: float = 0.0, time_warp: float = 0.0):
   """(key, batch, consts, train) -> (model inputs, labels); pure, jit-able.
 
   In training, each video is mirrored (`mirror_batch`, ``consts['mirror_label']``)
-  with probability `mirror_prob`. Then the streams' record fields become the
-  model's inputs (``emb_left`` -> ``left``); fields in ``consts['shift']`` are
-  normalized, and their padded (masked) steps set to 0.
+  with probability `mirror_prob`, and replayed at a random speed
+  (`time_warp_batch`, rates log-uniform in [1 / (1 + time_warp), 1 +
+  time_warp]) when `time_warp` > 0. Then the streams' record fields become
+  the model's inputs (``emb_left`` -> ``left``); fields in ``consts['shift']``
+  are normalized, and their padded (masked) steps set to 0.
   """
   streams = tuple(streams)
 
@@ -582,6 +692,12 @@ def make_preprocess(streams: Sequence[str], mirror_prob: float = 0.0):
     if train and mirror_prob > 0:
       flip = jax.random.bernoulli(key, mirror_prob, (len(batch['label']),))
       batch = mirror_batch(batch, flip, consts['mirror_label'])
+    if train and time_warp > 0:
+      span = np.log1p(time_warp)
+      rates = jnp.exp(
+          jax.random.uniform(jax.random.fold_in(key, 1), (len(batch['label']),), minval=-span,
+                             maxval=span))
+      batch = time_warp_batch(batch, rates)
     mask = jnp.asarray(batch['mask']).astype(bool)
     inputs = {cnn_lstm.MASK_KEY: mask}
     for stream in streams:
@@ -601,14 +717,31 @@ def make_preprocess(streams: Sequence[str], mirror_prob: float = 0.0):
 # ------------------------------------------------------------------------------------------------
 
 
-def build_model(config: ml_collections.ConfigDict, num_classes: int,
-                prepared: Prepared) -> cnn_lstm.CNNLSTM:
+def build_model(config: ml_collections.ConfigDict, num_classes: int, prepared: Prepared,
+                classes: Sequence[int] | None = None) -> cnn_lstm.CNNLSTM:
   """The CNN-LSTM of ``config.model`` for `num_classes` on the prepared feature widths.
 
   ``cnn_lstm.from_config`` with `MODEL_KEYS`' defaults for absent keys; the
-  inference loader builds the same model from the saved copy of the config.
+  inference loader builds the same model from the saved copy of the config
+  (`_meta`). With ``model.mirror_average`` the model's ``mirror_labels`` come
+  from ``augment.mirror_swap`` over the class names (of the top-K subset
+  `classes`, if given); a subset holding a class but not its mirror class
+  gets no mirror averaging (logged).
   """
   model_config = {**MODEL_KEYS, **config.model.to_dict()}
+  if model_config.pop('mirror_average', False):
+    swap = config.get('augment', {}).get('mirror_swap', ())
+    names = prepared.class_names
+    if classes is None and len(names) != num_classes:
+      raise config_lib.ConfigError(
+          f'config.model.mirror_average needs a name for each of the {num_classes} classes; '
+          f'{prepared.folder} names {len(names)}')
+    perm = mirror_labels(names, swap, classes)
+    if np.all(perm >= 0):
+      model_config['mirror_labels'] = tuple(int(p) for p in perm)
+    else:
+      log.info('mirror averaging off for classes %s: %s lack their mirror class', list(classes),
+               [names[int(classes[i])] for i in np.flatnonzero(perm < 0)])
   return cnn_lstm.from_config(model_config, num_classes, prepared.pose_dim, prepared.emb_dim)
 
 
@@ -647,11 +780,11 @@ def load_pretrained(pretrained: Mapping, initialized: Mapping,
   return dict(merged), not_loaded_keys(initialized, dont_load)
 
 
-def _meta(config, prepared: Prepared, consts) -> dict:
+def _meta(config, prepared: Prepared, consts, model: cnn_lstm.CNNLSTM) -> dict:
   return {
       'dynamic': {
-          'model': config.model.to_dict(), 'normalize': config.data.get('normalize', 'standardize'),
-          'normalization': {
+          'model': {**config.model.to_dict(), 'mirror_labels': list(model.mirror_labels)},
+          'normalize': config.data.get('normalize', 'standardize'), 'normalization': {
               'shift': {k: v.tolist() for k, v in consts['shift'].items()},
               'scale': {k: v.tolist() for k, v in consts['scale'].items()}
           }, 'pose_dim': prepared.pose_dim, 'embedding_dim': prepared.emb_dim,
@@ -686,7 +819,7 @@ def build_task(config: ml_collections.ConfigDict, prepared: Prepared, sources: M
       raise ValueError(f'{prepared.folder}: no usable {split} records'
                        f'{"" if classes is None else f" of classes {list(classes)}"}')
     splits[split] = SubsetSource(source, np.flatnonzero(keep), mapping)
-  model = build_model(config, len(names), prepared)
+  model = build_model(config, len(names), prepared, classes)
   consts = normalization_consts(prepared, config)
   augment = config.get('augment', {})
   mirror_prob = float(augment.get('mirror_prob', 0.0))
@@ -695,11 +828,12 @@ def build_task(config: ml_collections.ConfigDict, prepared: Prepared, sources: M
                                            classes)
   if init_variables is None:
     init_variables = lambda rng, x: cnn_lstm.host_init(model, rng, x)
-  return loop.Task(model=model, splits=splits,
-                   preprocess=make_preprocess(model.streams,
-                                              mirror_prob), class_names=names, consts=consts,
-                   init_variables=init_variables, meta=_meta(config, prepared, consts),
-                   summary={'bad_records': {s: len(v.bad) for s, v in indexes.items()}})
+  return loop.Task(
+      model=model, splits=splits, preprocess=make_preprocess(model.streams, mirror_prob,
+                                                             float(augment.get('time_warp', 0.0))),
+      class_names=names, consts=consts, init_variables=init_variables,
+      meta=_meta(config, prepared, consts,
+                 model), summary={'bad_records': {s: len(v.bad) for s, v in indexes.items()}})
 
 
 def pretrain_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:

@@ -147,8 +147,9 @@ def test_record_source_random_access_and_bad_records(tmp_path, folder):
 
 @pytest.mark.parametrize('kind', ['standardize', 'minmax'])
 def test_normalization_uses_training_statistics(tmp_path, kind):
+  from gesture_jax.pose import features
   root = write_prepared(tmp_path / 'p', COUNTS, shards=1)
-  config = tiny_config(root, **{'data.normalize': kind})
+  config = tiny_config(root, **{'data.normalize': kind, 'augment.mirror_prob': 0.0})
   train = dr.read_split(root, 'train')
   valid = train['mask']
   rows = train['pose'][valid].astype(np.float64)  # Valid training steps only, by numpy.
@@ -160,6 +161,16 @@ def test_normalization_uses_training_statistics(tmp_path, kind):
   assert sorted(consts['shift']) == ['pose']  # Embeddings as stored by default.
   np.testing.assert_allclose(consts['shift']['pose'], shift, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(consts['scale']['pose'], scale, rtol=1e-5, atol=1e-5)
+  # Mirrored training videos: the statistics of the valid steps and their mirror images.
+  both = np.concatenate([rows, np.asarray(features.mirror_dynamic_129(rows))])
+  mirrored = dg.normalization_consts(dg.read_prepared(config),
+                                     tiny_config(root, **{'data.normalize': kind}))
+  np.testing.assert_allclose(mirrored['shift']['pose'],
+                             both.mean(0) if kind == 'standardize' else both.min(0), rtol=1e-4,
+                             atol=1e-4)
+  np.testing.assert_allclose(mirrored['scale']['pose'],
+                             both.std(0) if kind == 'standardize' else both.max(0) - both.min(0),
+                             rtol=1e-4, atol=1e-4)
   # A validation batch is normalized with the TRAINING statistics; padded steps stay 0.
   val = dr.read_split(root, 'validation')
   batch = {k: val[k] for k in dr.TRAIN_FIELDS}
@@ -283,10 +294,16 @@ def test_train_dynamic_curriculum_end_to_end_and_pretraining_not_redone(
   assert clf.class_names == tuple(summary['classes'])
   assert np.mean(labels == records['label']) == pytest.approx(test['accuracy'])
   with open(os.path.join(folder, dr.STATS)) as f:
-    pose_stats = json.load(f)['features']['pose']
-  std = np.asarray(pose_stats['std'], np.float32)
-  pose = (records['pose'] - np.asarray(pose_stats['mean'], np.float32)) / np.where(
-      std < sequences.MIN_SCALE, 1.0, std)
+    pose_stats = sequences.FeatureStats(
+        **{
+            k: np.asarray(v, np.float32)
+            for k, v in json.load(f)['features']['pose'].items()
+            if k != 'count'
+        }, count=0)
+  # The tiny config mirrors training videos: the statistics with the mirror images.
+  pose_stats = dg.mirrored_stats({'pose': pose_stats})['pose']
+  std = pose_stats.std
+  pose = (records['pose'] - pose_stats.mean) / np.where(std < sequences.MIN_SCALE, 1.0, std)
   pose = np.where(records['mask'][..., None], pose, 0.0)
   variables, _ = runs.read_run(workdir)
   model = dg.build_model(config, 5, dg.read_prepared(config))
@@ -353,6 +370,140 @@ def test_mirror_batch_mirrors_pose_swaps_hands_and_labels():
   np.testing.assert_array_equal(inputs['left'], big['emb_left'])
 
 
+def _warp_reference(x, mask, rate):
+  """`time_warp_batch` of one [T, D] record, by a slow loop over the steps."""
+  steps = len(mask)
+  idx = np.flatnonzero(mask)
+  out, valid = np.zeros_like(x), np.zeros(steps, bool)
+  if not len(idx):
+    return out, valid
+  first, n = idx[0], len(idx)
+  n_out = min(steps, max(1, int(np.floor(n / rate + 1e-4))))
+  start = (steps - n_out) // 2
+  for j in range(start, start + n_out):
+    t = first + (n - 1) / 2 + (j - start - (n_out - 1) / 2) * rate
+    t = min(max(t, first), first + n - 1)
+    lo = int(np.floor(t))
+    hi = min(lo + 1, first + n - 1)
+    out[j] = x[lo] * (1 - (t - lo)) + x[hi] * (t - lo)
+    valid[j] = True
+  return out, valid
+
+
+def test_time_warp_matches_a_slow_loop_and_scales_the_motion_features():
+  from gesture_jax.pose import features
+  rng = np.random.default_rng(5)
+  n, steps = 6, 40
+  mask = np.zeros((n, steps), bool)
+  for i, (a, b) in enumerate([(0, 40), (0, 40), (5, 35), (10, 31), (0, 40), (0, 0)]):
+    mask[i, a:b] = True
+  batch = {
+      'pose': rng.normal(size=(n, steps, dr.POSE_DIM)).astype(np.float32),
+      'emb_left': rng.normal(size=(n, steps, EMB)).astype(np.float32),
+      'emb_right': rng.normal(size=(n, steps, EMB)).astype(np.float32), 'mask': mask,
+      'label': np.arange(n, dtype=np.int32)
+  }
+  rates = np.array([1.0, 2.0, 0.5, 1.3, 0.8, 1.5], np.float32)
+  out = jax.jit(dg.time_warp_batch)(batch, rates)
+  power = np.array(
+      [{'vel': 1, 'acc': 2}.get(name.split(':')[0], 0) for name in features.DYNAMIC_129_NAMES])
+  assert power.sum() == 16 * 1 + 16 * 2
+  for i in range(n):
+    for field in ('pose', 'emb_left', 'emb_right'):
+      want, valid = _warp_reference(batch[field][i], mask[i], rates[i])
+      if field == 'pose':
+        want = want * rates[i]**power
+      np.testing.assert_allclose(out[field][i], want, rtol=1e-5, atol=1e-5, err_msg=f'{field} {i}')
+      np.testing.assert_array_equal(out['mask'][i], valid)
+  # Hand-computed: rate 1 is the identity; rate 2 on 40 steps leaves 20,
+  # centred (steps 10..29), each the mean of a source pair (0.5, 2.5, ...).
+  np.testing.assert_array_equal(out['pose'][0], batch['pose'][0])
+  ramp = dict(
+      batch, pose=np.broadcast_to(
+          np.arange(steps, dtype=np.float32)[None, :, None], (n, steps, dr.POSE_DIM)).copy())
+  r2 = dg.time_warp_batch(ramp, np.full(n, 2.0, np.float32))
+  np.testing.assert_array_equal(np.flatnonzero(r2['mask'][0]), np.arange(10, 30))
+  np.testing.assert_allclose(r2['pose'][0, 10:30, 0], 0.5 + 2 * np.arange(20))
+  assert out['mask'][5].sum() == 0 and np.all(out['pose'][5] == 0)  # Empty stays empty.
+  assert out['label'] is batch['label'] or np.array_equal(out['label'], batch['label'])
+
+
+def test_time_warp_of_features_is_the_features_of_the_faster_motion():
+  # The 129-d vectors of a smooth motion at 10 fps, replayed at rate 2,
+  # against the vectors of the same motion performed twice as fast.
+  from gesture_jax.pose import features
+  steps, fps = 40, 10.0
+  t = np.arange(steps, dtype=np.float32)
+  base = np.zeros((steps, 8, 3), np.float32)
+  for k in range(8):
+    base[:, k, 0] = 100 + 20 * k + 15 * np.sin(0.06 * t + k)
+    base[:, k, 1] = 200 + 10 * k + 12 * np.cos(0.05 * t + 2 * k)
+  base[..., 2] = 1.0
+  fast = np.zeros_like(base)
+  fast[..., 2] = 1.0
+  for k in range(8):  # Twice as fast, about the clip's centre (t = 19.5).
+    tt = 19.5 + 2 * (t - 19.5)
+    fast[:, k, 0] = 100 + 20 * k + 15 * np.sin(0.06 * tt + k)
+    fast[:, k, 1] = 200 + 10 * k + 12 * np.cos(0.05 * tt + 2 * k)
+  x = np.asarray(features.dynamic_129(base, fps))[None]
+  want = np.asarray(features.dynamic_129(fast, fps))[10:30]
+  got = dg.time_warp_batch({'pose': x, 'mask': np.ones((1, steps), bool)}, np.array([2.0]))
+  got = np.asarray(got['pose'][0, 10:30])
+  vel = [i for i, n in enumerate(features.DYNAMIC_129_NAMES) if n.startswith('vel:')]
+  pos = [i for i, n in enumerate(features.DYNAMIC_129_NAMES) if n.startswith('vec:')]
+  assert pos and vel
+  # Interpolating between frames: positions within 0.2 px, velocities within 3 %.
+  np.testing.assert_allclose(got[2:-2][:, pos], want[2:-2][:, pos], atol=0.2)
+  np.testing.assert_allclose(got[2:-2][:, vel], want[2:-2][:, vel], rtol=0.03, atol=2.0)
+  # The records' speed changes: not the identity (the test fails without the scaling).
+  assert np.abs(x[0, 10:30][2:-2][:, vel] - want[2:-2][:, vel]).max() > 20
+
+
+def test_mirrored_stats_are_the_statistics_of_data_and_mirror_image():
+  from gesture_jax.pose import features
+  rng = np.random.default_rng(8)
+  pose = rng.normal(size=(300, dr.POSE_DIM)).astype(np.float64) * rng.uniform(0.5, 3, dr.POSE_DIM)
+  pose += rng.normal(size=dr.POSE_DIM) * 4
+  left, right = rng.normal(1, 2, (300, EMB)), rng.normal(-1, 1, (300, EMB))
+  stats = {
+      'pose': sequences.fit_stats(pose), 'emb_left': sequences.fit_stats(left),
+      'emb_right': sequences.fit_stats(right)
+  }
+  got = dg.mirrored_stats(stats)
+  # Reference: the statistics of the data stacked with its mirror image.
+  both = np.concatenate([pose, np.asarray(features.mirror_dynamic_129(pose))])
+  hands = np.concatenate([left, right])
+  for field, x in (('pose', both), ('emb_left', hands), ('emb_right', hands)):
+    np.testing.assert_allclose(got[field].mean, x.mean(0), rtol=1e-4, atol=1e-4, err_msg=field)
+    np.testing.assert_allclose(got[field].std, x.std(0), rtol=1e-4, atol=1e-4, err_msg=field)
+    np.testing.assert_allclose(got[field].min, x.min(0), rtol=1e-5, atol=1e-5, err_msg=field)
+    np.testing.assert_allclose(got[field].max, x.max(0), rtol=1e-5, atol=1e-5, err_msg=field)
+  # Mirroring then commutes with the normalization.
+  z = lambda v: (v - got['pose'].mean) / got['pose'].std  # noqa: E731
+  np.testing.assert_allclose(z(np.asarray(features.mirror_dynamic_129(pose))),
+                             np.asarray(features.mirror_dynamic_129(z(pose))), atol=1e-4)
+  assert not np.allclose(stats['pose'].mean, got['pose'].mean, atol=1e-2)
+
+
+def test_mirror_average_builds_the_label_permutation(folder):
+  config = tiny_config(
+      folder, **{'model.mirror_average': True, 'augment.mirror_swap': (('class_1', 'class_3'),)})
+  prepared = dg.read_prepared(config)
+  model = dg.build_model(config, prepared.num_classes, prepared)
+  assert model.mirror_labels == (0, 3, 2, 1, 4)
+  # A top-K subset with class_1 but not class_3: no averaging (the pretraining).
+  assert dg.build_model(config, 3, prepared, classes=[1, 2, 0]).mirror_labels == ()
+  assert dg.build_model(config, 2, prepared, classes=[3, 1]).mirror_labels == (1, 0)
+  assert dg.build_model(tiny_config(folder), 5, prepared).mirror_labels == ()
+  # The normalization is symmetrized with mirror averaging (and with mirror_prob).
+  sym = dg.normalization_consts(prepared, config)['shift']['pose']
+  plain = dg.normalization_consts(prepared,
+                                  tiny_config(folder,
+                                              **{'augment.mirror_prob': 0.0}))['shift']['pose']
+  np.testing.assert_allclose(sym, dg.mirrored_stats(prepared.stats)['pose'].mean, rtol=1e-6)
+  assert not np.allclose(sym, plain)
+
+
 def test_config_and_folder_errors_name_the_key_or_file(tmp_path, folder):
   config = tiny_config(folder)
   config.curriculum.topk = 3  # A typo in an experiment file.
@@ -362,7 +513,8 @@ def test_config_and_folder_errors_name_the_key_or_file(tmp_path, folder):
   for key, value, message in (('augment.mirror_prob', 1.5, 'mirror_prob=1.5 must be a number'),
                               ('augment.mirror_swap', ('a', 'b'), 'must be pairs of class names'),
                               ('augment.mirror_swap', (('a', 'b'), ('b', 'c')),
-                               'names a class twice')):
+                               'names a class twice'), ('augment.time_warp', -0.1,
+                                                        r'time_warp=-0.1 must be a number')):
     with pytest.raises(config_lib.ConfigError, match=message):
       dg.validate_config(tiny_config(folder, **{key: value}))
   with pytest.raises(config_lib.ConfigError, match=r"\['swipe'\] not among the classes"):
