@@ -17,14 +17,26 @@ Stages, each resumable (re-running the same command skips what is done):
 5. dynamic: the CNN-LSTM with the top-K curriculum
    (``dynamic_synthetic:quick``) -> ``<out>/dynamic``.
 
+Stages 2 and 3 need nothing from stage 1, so they run in a background
+process (``--no-overlap``: one after the other) at a lower CPU priority
+(``nice`` 10) beside it, their output in ``<out>/world_depth.log``. On 2 CPU
+cores one training process leaves a core partly idle (XLA's CPU convolutions
+do not use both cores fully): the world's rendering and the depth estimators
+fill it, and the static training, the longest stage, keeps most of the CPU.
+
 ``<out>/summary.json`` collects each stage's figures (``static.*``,
 ``depth.neck_rel_error``, ``dynamic.test_accuracy``, ``dynamic.num_classes``,
-``dynamic.num_test``, seconds per stage); every run folder holds its PNGs.
+``dynamic.num_test``, seconds per stage; with the overlap, ``dynamic_data`` and
+``depth`` are the background process's own times and ``wait_for_depth`` the
+time the main process waited for it); every run folder holds its PNGs.
 """
 
 from __future__ import annotations
 
+import json
+import multiprocessing
 import os
+import sys
 import time
 
 from gesture_jax import files
@@ -62,6 +74,8 @@ def add_parser(sub) -> None:
   p.add_argument('--static-only', action='store_true',
                  help='stop after the static stage (the demo of version 1)')
   p.add_argument('--seed', type=int, default=0, help='data and training seed')
+  p.add_argument('--no-overlap', dest='overlap', action='store_false',
+                 help='run the world and depth stages after the static stage, not beside it')
   p.set_defaults(func=run_demo)
 
 
@@ -111,10 +125,82 @@ def _static_summary(result: dict, run: str) -> dict:
   }
 
 
+BACKGROUND_NICE = 10  # The background stages' CPU priority, relative to the main process.
+WORLD_DEPTH_LOG = 'world_depth.log'
+WORLD_DEPTH_RESULT = 'world_depth.json'
+
+
+def _world_and_depth(world: str, depth_config, depth_run: str, world_kwargs: dict, workers: int,
+                     progress: bool = True) -> dict:
+  """Stages 2 and 3: the synthetic world, then the depth estimators on it."""
+  from gesture_jax.tasks import depth_estimators, dynamic_pipeline
+  t0 = time.perf_counter()
+  dynamic_pipeline.synthetic_world(world, num_workers=workers, progress=progress, **world_kwargs)
+  t1 = time.perf_counter()
+  depth = depth_estimators.train_depth_estimators(depth_config, depth_run)
+  return {
+      'depth': {
+          'neck_rel_error': depth['neck']['mean_relative_error'],
+          'wrist_rel_error': depth['wrist_mean_relative_error'], 'box_iou_median': depth['box_iou']
+                                                                                   ['median'],
+          'num_test_frames': depth['frames']['test'], 'run_dir': os.path.abspath(depth_run)
+      },
+      'seconds': {'dynamic_data': round(t1 - t0, 1), 'depth': round(time.perf_counter() - t1, 1)}
+  }
+
+
+def _background_main(out: str, world: str, depth_config, depth_run: str,
+                     world_kwargs: dict) -> None:
+  """The background process: stages 2 and 3 at a lower priority, output to the log file."""
+  log_path = os.path.join(out, WORLD_DEPTH_LOG)
+  with open(log_path, 'a', buffering=1) as log_file:
+    os.dup2(log_file.fileno(), 1)
+    os.dup2(log_file.fileno(), 2)
+    sys.stdout = sys.stderr = log_file
+    try:
+      os.nice(BACKGROUND_NICE)
+    except OSError:  # (not permitted: same priority)
+      pass
+    result = _world_and_depth(world, depth_config, depth_run, world_kwargs, workers=1)
+    files.write_json(os.path.join(out, WORLD_DEPTH_RESULT), result)
+
+
+class _Background:
+  """Stages 2 and 3 in a spawned process; `result()` waits for it and reads its figures."""
+
+  def __init__(self, out: str, world: str, depth_config, depth_run: str, world_kwargs: dict):
+    self.out = out
+    self.log = os.path.join(out, WORLD_DEPTH_LOG)
+    self.result_path = os.path.join(out, WORLD_DEPTH_RESULT)
+    if os.path.exists(self.result_path):  # A finished re-run resumes (the stages skip work).
+      os.remove(self.result_path)
+    os.makedirs(out, exist_ok=True)
+    ctx = multiprocessing.get_context('spawn')  # (JAX is not fork-safe.)
+    self.process = ctx.Process(target=_background_main, name='gesture-jax-demo-world-depth',
+                               args=(out, world, depth_config, depth_run, world_kwargs))
+    self.process.start()
+
+  def result(self) -> dict:
+    self.process.join()
+    if self.process.exitcode != 0 or not os.path.exists(self.result_path):
+      tail = ''
+      if os.path.exists(self.log):
+        with open(self.log, errors='replace') as f:
+          tail = ''.join(f.readlines()[-15:])
+      raise RuntimeError(f'demo: the world / depth stage failed (exit code {self.process.exitcode}'
+                         f'); its log is {self.log}:\n{tail}')
+    with open(self.result_path) as f:
+      return json.load(f)
+
+  def stop(self) -> None:
+    if self.process.is_alive():
+      self.process.terminate()
+      self.process.join(10)
+
+
 def run_demo(args, overrides=()) -> dict:
   from gesture_jax.data.synthetic import static_hands
-  from gesture_jax.tasks import depth_estimators, dynamic_gestures, dynamic_pipeline
-  from gesture_jax.tasks import static_gestures
+  from gesture_jax.tasks import dynamic_gestures, dynamic_pipeline, static_gestures
   _check_args(args)
   out = args.out or os.path.join('checkpoints', 'demo-' + time.strftime('%Y%m%d-%H%M%S'))
   # Every config, override and output folder is checked before any data is written.
@@ -133,40 +219,47 @@ def run_demo(args, overrides=()) -> dict:
         os.path.join(out, 'summary.json'),
         {**summary, 'seconds': {**seconds, 'total': round(time.perf_counter() - start, 1)}})
 
-  # 1. Static hand gestures.
-  if not os.path.exists(os.path.join(raw, 'ground_truth.jsonl')):  # Re-running resumes.
-    # overwrite=True only replaces a partial set the generator itself left.
-    static_hands.generate_static_dataset(raw, subjects=args.subjects,
-                                         frames_per_class=args.frames_per_class, seed=args.seed,
-                                         num_workers=min(2,
-                                                         os.cpu_count() or 1), overwrite=True)
-  lap('static_data')
-  static_run = os.path.join(out, 'static')
-  result = static_gestures.train_static(static_config, static_run)
-  summary['static'] = _static_summary(result, static_run)
-  lap('static')
-  save()
-  print(f"static gestures: test accuracy {summary['static']['test_accuracy']:.4f} on "
-        f"{summary['static']['num_test']} crops of unseen synthetic subjects")
-  if args.static_only:
-    print(f'run directory: {os.path.abspath(out)}')
-    return {**summary, 'seconds': seconds}
-
-  # 2. The gesture videos; 3. the depth estimators on their training subjects.
-  dynamic_pipeline.synthetic_world(world, subjects=args.dynamic_subjects, classes=args.classes,
-                                   videos_per_class=args.videos_per_class, seed=args.seed,
-                                   num_workers=min(2,
-                                                   os.cpu_count() or 1))
-  lap('dynamic_data')
+  world_kwargs = dict(subjects=args.dynamic_subjects, classes=args.classes,
+                      videos_per_class=args.videos_per_class, seed=args.seed)
   depth_run = os.path.join(out, 'depth')
-  depth = depth_estimators.train_depth_estimators(depth_config, depth_run)
-  summary['depth'] = {
-      'neck_rel_error': depth['neck']['mean_relative_error'],
-      'wrist_rel_error': depth['wrist_mean_relative_error'], 'box_iou_median': depth['box_iou']
-                                                                               ['median'],
-      'num_test_frames': depth['frames']['test'], 'run_dir': os.path.abspath(depth_run)
-  }
-  lap('depth')
+  overlap = getattr(args, 'overlap', True) and not args.static_only
+  background = _Background(out, world, depth_config, depth_run, world_kwargs) if overlap else None
+  try:
+    # 1. Static hand gestures.
+    if not os.path.exists(os.path.join(raw, 'ground_truth.jsonl')):  # Re-running resumes.
+      # overwrite=True only replaces a partial set the generator itself left.
+      static_hands.generate_static_dataset(raw, subjects=args.subjects,
+                                           frames_per_class=args.frames_per_class, seed=args.seed,
+                                           num_workers=min(2,
+                                                           os.cpu_count() or 1), overwrite=True)
+    lap('static_data')
+    static_run = os.path.join(out, 'static')
+    result = static_gestures.train_static(static_config, static_run)
+    summary['static'] = _static_summary(result, static_run)
+    lap('static')
+    save()
+    print(f"static gestures: test accuracy {summary['static']['test_accuracy']:.4f} on "
+          f"{summary['static']['num_test']} crops of unseen synthetic subjects")
+    if args.static_only:
+      print(f'run directory: {os.path.abspath(out)}')
+      return {**summary, 'seconds': seconds}
+
+    # 2. The gesture videos; 3. the depth estimators on their training subjects.
+    if background is not None:
+      print(f'waiting for the world / depth stages (log: {background.log})')
+      done = background.result()
+      lap('wait_for_depth')
+      seconds.update(done['seconds'])
+    else:
+      done = _world_and_depth(world, depth_config, depth_run, world_kwargs,
+                              workers=min(2,
+                                          os.cpu_count() or 1))
+      seconds.update(done['seconds'])
+      t0 = time.perf_counter()
+  finally:
+    if background is not None:
+      background.stop()
+  summary['depth'] = done['depth']
   save()
   print(f"depth estimators: neck depth mean relative error "
         f"{100 * summary['depth']['neck_rel_error']:.2f} %, wrists "
