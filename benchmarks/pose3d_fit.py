@@ -430,6 +430,29 @@ def sequence_section(args, rng):
             f'{m["within"]:.0%}  {1e3 * secs / args.seq_len:.2f} ms/frame')
 
 
+# A clip "shows" an arm segment when in some frame the segment's projection
+# onto the image plane is at least this fraction of its length (within 18
+# degrees of the plane).
+SHOWN = 0.95
+
+
+def arm_shown(gt, rotation):
+  """(upper arm, forearm): the largest fraction of each segment's length that
+  the clip's frames show in the image plane (either side; `gt` [T, 14, 3]
+  body-frame joints, `rotation` the camera's body-to-camera rotation)."""
+  k = body.Keypoint
+  out = []
+  for pairs in (((k.RSHOULDER, k.RELBOW), (k.LSHOULDER, k.LELBOW)), ((k.RELBOW, k.RWRIST),
+                                                                     (k.LELBOW, k.LWRIST))):
+    best = 0.0
+    for a, b in pairs:
+      v = (gt[:, b] - gt[:, a]) @ rotation.T
+      best = max(best,
+                 float(np.max(np.linalg.norm(v[:, :2], axis=-1) / np.linalg.norm(v, axis=-1))))
+    out.append(best)
+  return tuple(out)
+
+
 def bones_section(args):
   """fit_sequence on subjects whose segments are not Winter's: fixed vs estimated bones."""
   rng = np.random.default_rng(args.seed + 1)
@@ -440,7 +463,7 @@ def bones_section(args):
         f'fit_sequence with body.DEFAULT_BONES ("fixed", the baseline of the ratios), with '
         f'estimate_bones=True ("estimated"), with the true bones ("true"), and fit_pose_3d '
         f'(default setting) with the estimated bones fed back:')
-  clips = []
+  clips, shown = [], []
   for _ in range(args.subjects):
     factors = {n: rng.uniform(0.8, 1.2) for n in free + ['head_depth']}
     truth = body.Bones(
@@ -450,6 +473,7 @@ def bones_section(args):
     cams = jax.tree.map(lambda x: jnp.broadcast_to(x[0], (args.bones_len,) + x.shape[1:]), cam)
     kp, clean, gt = observe(motion, cams, rng, bones=truth)
     clips.append((truth, kp, clean, gt))
+    shown.append(arm_shown(gt, np.asarray(cam.R[0], np.float64)))
   header = (f'  {"mode":6s} {"bones":26s} {"2D RMSE px":>10s} {"PA-MPJPE":>9s} {"ms/frame":>9s} '
             f'{"bone err":>9s}   ratios vs fixed (RMSE, PA-MPJPE, time); PA-MPJPE vs true')
   print(header)
@@ -459,10 +483,10 @@ def bones_section(args):
         ('estimated', lambda kp, truth: fit.fit_sequence(kp, mode=mode, estimate_bones=True)),
         ('true', lambda kp, truth: fit.fit_sequence(kp, mode=mode, bones=truth)),
     ]
-    results = {}
+    results, per_clip = {}, {}
     for name, fn in variants:
       block(fn(clips[0][1], clips[0][0]))  # compile
-      rmse, pa, secs, errs = [], [], 0.0, []
+      rmse, pa, secs, errs = [], [], 0.0, []  # per clip
       for truth, kp, clean, gt in clips:
         res, s = timed(lambda kp=kp, truth=truth: fn(kp, truth))
         m = metrics(res, kp, clean, gt, mode)
@@ -484,6 +508,7 @@ def bones_section(args):
           results.setdefault('fed back', []).append(metrics(again, kp, clean, gt, mode))
       results[name] = (np.mean(rmse), np.mean(pa), 1e3 * secs / (len(clips) * args.bones_len),
                        np.mean(errs) if errs else np.nan)
+      per_clip[name] = np.array(pa)
     base = results['fixed']
     for name in ('fixed', 'estimated', 'true'):
       r, p, ms, e = results[name]
@@ -491,6 +516,16 @@ def bones_section(args):
       print(f'  {mode:6s} {name:26s} {r:10.2f} {p:7.0f}mm {ms:9.2f} {err:>9s}   '
             f'{r / base[0]:.2f}x, {p / base[1]:.2f}x, {ms / base[2]:.2f}x; '
             f'{p / results["true"][1]:.2f}x')
+    # The information limit: an arm segment's length is seen only as a lower
+    # bound (`bones.REACH_SEGMENTS`), tight only in clips whose motion brings
+    # it near the image plane.
+    full_view = np.array([min(s) >= SHOWN for s in shown])
+    if full_view.any():
+      ratio = per_clip['estimated'][full_view].mean() / per_clip['true'][full_view].mean()
+      print(f'  {mode:6s} PA-MPJPE estimated / true {ratio:.2f}x over the {full_view.sum()} of '
+            f'{len(clips)} clips that show both arm segments at >= {SHOWN:.0%} of their length '
+            f'(largest in-plane fraction per clip, upper arm / forearm: '
+            f'{", ".join(f"{u:.2f}/{f:.2f}" for u, f in shown)})')
     fed = results['fed back']
     r, p = np.mean([m['rmse_med'] for m in fed]), np.mean([m['pa_mpjpe'] for m in fed])
     print(f'  {mode:6s} {"fit_pose_3d, estimated bones":26s} {r:10.2f} {p:7.0f}mm {"":9s} '

@@ -38,6 +38,24 @@ alternation does not), clips it to the bounds, refits every frame's angles
 from its last pose with the new bones (warm-started LM, REFIT_ITERATIONS),
 and keeps the step only where the total objective went down (the damping
 adapts as in LM). Pure and jittable: `fit` runs it inside its programs.
+
+What a clip cannot show (benchmarks/pose3d_fit.py --sections bones, 4 clips
+of 120 frames, 2 px noise; PA-MPJPE estimated / true 1.21x in 'full', 1.53x
+in 'upper', against the issue's 1.10x). A REACH_SEGMENTS length is seen
+only as a lower bound, tight only in frames that bring the segment near the
+image plane. In one of the four clips no frame shows the upper arm at more
+than 0.88 of its length (largest in-plane fraction: the motion keeps it
+turned >= 28 deg into depth); there the estimate is 0.85-0.86 of the truth
+(the shortest that reaches every frame; per clip 1.85x 'full', 2.14x
+'upper'), and every length from there up fits the keypoints. The other
+three clips, each showing both segments at >= 0.98: 1.18, 0.93, 0.96x
+('full'). Tried and measured worse: a weaker pull to the shortest length
+(SHRINK_PX 5: 1.34x 'full', 1.50x 'upper'; 3: 1.45x, 1.55x: the arms then
+drift long in the other clips); more rounds (16: the same estimate). In
+'upper', whose arms fit exactly with any length, the trunk's turn against
+the shoulders' and hips' widths is the other open direction: two clips
+estimate both widths 3-5 % narrow (1.54x, 1.52x there; 1.18x, 0.96x in
+'full', whose legs fix the pelvis' turn).
 """
 
 from __future__ import annotations

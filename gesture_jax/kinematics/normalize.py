@@ -51,6 +51,13 @@ rest prior on hip-less frames (`objective.UPPER_REST_PRIOR_PX`) takes the
 upper-body PA-MPJPE from 1.45x that of the same frames with hips to 1.32x
 (a second seed: 1.45x to 1.41x) at a median reprojection RMSE of 1.45 px;
 the image alone does not determine more (the issue's 1.2x is not met).
+Measured on those frames (seed 40, 20 LM iterations from the true pose): the
+fit drifts to 28.1 mm without hips against 13.4 mm with them (2.1x; the
+objective at the drifted pose is below the truth's in 81 % of the hip-less
+frames), but with the three angles of that family (Trunk Z, Neck X, Neck Y)
+held at the truth to 12.0 mm against 10.1 mm (1.19x), and with only the
+turn held to 16.2 against 11.4 mm (1.42x): the gap is that family, which
+2D body keypoints without the hips leave open, not the search.
 
 Which reference. `observe(keypoints)` (modes 'lower' and 'full', which need
 the hips) uses the hip reference; any detected hip counts. With

@@ -293,7 +293,10 @@ def test_upper_fits_without_hips(with_and_without_hips):
   `objective.UPPER_REST_PRIOR_PX` decides it): measured here 1.45x the
   upper-body PA-MPJPE of the same frames with hips (45 against 31 mm)
   without that prior, 1.32x (41 mm) with it, hence the bound 1.4x (the
-  issue's 1.2x is not reached)."""
+  issue's 1.2x is not reached: an information limit, not the search. From
+  the true poses the fit drifts to 28.1 against 13.4 mm, 2.1x; with Trunk
+  Z, Neck X and Neck Y held at the truth it reaches 12.0 against 10.1 mm,
+  1.19x; `normalize`: What the hips carry)."""
   f = with_and_without_hips
   truth, hips, hipless = f['truth'], f['hips'], f['hipless']
   assert np.all(hips.status != fit.NOT_FITTABLE) and np.all(hipless.status != fit.NOT_FITTABLE)
