@@ -3,6 +3,7 @@
     PYTHONPATH=. python benchmarks/dynamic_inference.py                  # float32, batch 64
     PYTHONPATH=. python benchmarks/dynamic_inference.py --quick          # batch 8, 5 repeats
     PYTHONPATH=. python benchmarks/dynamic_inference.py --dtype bfloat16 # bf16 matmuls (AMX)
+    PYTHONPATH=. python benchmarks/dynamic_inference.py --mirror-average # video + mirror image
 
 The model is the thesis's (ch. 4.5.3, the author's script): 129-d pose ->
 Dense(256), two 1024-d hand embeddings -> Dense(1024) each, 3 x 1024 LSTMs,
@@ -54,6 +55,10 @@ def parse_args(argv=None):
   p.add_argument('--head-width', type=int, default=1024)
   p.add_argument('--unroll', type=int, default=1, help='LSTM time steps per scan iteration')
   p.add_argument('--use-mask', action='store_true', help='masked model (carry passes through)')
+  p.add_argument(
+      '--mirror-average', action='store_true',
+      help='mirror-averaged inference (model.mirror_average): also times the plain '
+      'model at batch 1 as its baseline')
   p.add_argument('--quick', action='store_true', help='batch 8, 5 repeats (~30 s on 2 busy cores)')
   args = p.parse_args(argv)
   if args.quick:
@@ -152,9 +157,14 @@ def main(argv=None):
   from gesture_jax.models import cnn_lstm
 
   dtype = jnp.bfloat16 if args.dtype == 'bfloat16' else jnp.float32
-  model = cnn_lstm.CNNLSTM(args.classes, pose_widths=args.pose_widths, hand_widths=args.hand_widths,
-                           lstm_widths=args.lstm_widths, head_width=args.head_width, dtype=dtype,
-                           unroll=args.unroll, use_mask=args.use_mask)
+  sizes = dict(pose_widths=args.pose_widths, hand_widths=args.hand_widths,
+               lstm_widths=args.lstm_widths, head_width=args.head_width, dtype=dtype,
+               unroll=args.unroll, use_mask=args.use_mask)
+  plain = cnn_lstm.CNNLSTM(args.classes, **sizes)
+  # Mirror averaging: classes 0 and 1 swap in a mirror image, the others are their own.
+  mirror = (1, 0) + tuple(range(2, args.classes))
+  model = cnn_lstm.CNNLSTM(args.classes, **sizes, mirror_labels=mirror if args.mirror_average else
+                           ())
   rng = np.random.default_rng(0)
 
   def batch(n):
@@ -167,7 +177,7 @@ def main(argv=None):
 
   one, many = batch(1), batch(args.batch)
   t = time.perf_counter()
-  host = cnn_lstm.host_init(model, jax.random.key(0), one)
+  host = cnn_lstm.host_init(plain, jax.random.key(0), one)  # (the same tree)
   init_s = time.perf_counter() - t
   variables = jax.device_put(host)
   num_params = sum(int(np.prod(v.shape)) for v in jax.tree.leaves(host['params']))
@@ -176,7 +186,8 @@ def main(argv=None):
   print(f'model: pose {cnn_lstm.POSE_DIM} -> {model.pose_widths}, hands 2 x '
         f'{cnn_lstm.EMBEDDING_DIM} -> {model.hand_widths}, LSTMs {model.lstm_widths}, fc '
         f'{model.head_width}, {args.classes} classes, T = {args.frames}, '
-        f'{num_params / 1e6:.1f} M params; compute dtype {args.dtype}; host_init {init_s:.1f} s')
+        f'{num_params / 1e6:.1f} M params; compute dtype {args.dtype}; host_init {init_s:.1f} s'
+        f'{"; mirror-averaged" if args.mirror_average else ""}')
 
   predict = jax.jit(functools.partial(cnn_lstm.predict, model))
   step = jax.jit(functools.partial(cnn_lstm.step, model))
@@ -207,7 +218,14 @@ def main(argv=None):
   np_vars = jax.tree.map(np.asarray, host)
   np_ms, np_best = median_ms(lambda: numpy_forward(model, np_vars, one), max(3, args.repeats // 5),
                              warmup=1)
-  if args.dtype == 'float32' and not args.use_mask:  # the baseline computes the same numbers
+  if args.mirror_average:
+    plain_predict = jax.jit(functools.partial(cnn_lstm.predict, plain))
+    plain_ms, plain_best = median_ms(
+        lambda: jax.block_until_ready(
+            plain_predict(variables, dev_one['pose'], dev_one['left'], dev_one['right'], dev_one[
+                'mask'])), args.repeats)
+  if args.dtype == 'float32' and not args.use_mask and not args.mirror_average:
+    # The baseline computes the same numbers.
     want = numpy_forward(model, np_vars, one)
     got = np.asarray(model.apply(variables, dev_one)[0])
     assert np.allclose(got, want, atol=1e-3), 'jitted forward and NumPy baseline disagree'
@@ -220,6 +238,8 @@ def main(argv=None):
       ('streaming step, batch 1', step_ms, step_best, 'ms/frame'),
       ('baseline: NumPy float32, batch 1', np_ms, np_best, 'ms/video'),
   ]
+  if args.mirror_average:
+    rows.append(('baseline: plain (no mirror), batch 1', plain_ms, plain_best, 'ms/video'))
   print(f'\n{"measurement":48s} {"median":>9s} {"best":>9s}          {"thesis":>7s} {"goal":>6s}')
   for name, med, best, unit in rows:
     vs = ''
@@ -234,6 +254,8 @@ def main(argv=None):
         f'needs {gflop / GOAL_MS_PER_VIDEO * 1e3:.0f} GFLOP/s')
   print(f'ratio jitted / NumPy at batch 1: {np_ms / one_ms:.1f}x faster')
   print(f'ratio batched / batch-1 per video: {one_ms / per_video:.1f}x faster')
+  if args.mirror_average:
+    print(f'ratio mirror-averaged / plain at batch 1: {one_ms / plain_ms:.2f}x the time')
   print(f'ratio {args.frames} streaming steps / one batch-1 call: '
         f'{args.frames * step_ms / one_ms:.2f}x the time')
   print(f'load average at the end: {os.getloadavg()[0]:.1f}')
