@@ -149,7 +149,8 @@ def test_record_source_random_access_and_bad_records(tmp_path, folder):
 def test_normalization_uses_training_statistics(tmp_path, kind):
   from gesture_jax.pose import features
   root = write_prepared(tmp_path / 'p', COUNTS, shards=1)
-  config = tiny_config(root, **{'data.normalize': kind, 'augment.mirror_prob': 0.0})
+  config = tiny_config(
+      root, **{'data.normalize': kind, 'augment.mirror_prob': 0.0, 'model.mirror_average': False})
   train = dr.read_split(root, 'train')
   valid = train['mask']
   rows = train['pose'][valid].astype(np.float64)  # Valid training steps only, by numpy.
@@ -494,12 +495,13 @@ def test_mirror_average_builds_the_label_permutation(folder):
   # A top-K subset with class_1 but not class_3: no averaging (the pretraining).
   assert dg.build_model(config, 3, prepared, classes=[1, 2, 0]).mirror_labels == ()
   assert dg.build_model(config, 2, prepared, classes=[3, 1]).mirror_labels == (1, 0)
-  assert dg.build_model(tiny_config(folder), 5, prepared).mirror_labels == ()
+  assert dg.build_model(tiny_config(folder, **{'model.mirror_average': False}), 5,
+                        prepared).mirror_labels == ()
   # The normalization is symmetrized with mirror averaging (and with mirror_prob).
   sym = dg.normalization_consts(prepared, config)['shift']['pose']
-  plain = dg.normalization_consts(prepared,
-                                  tiny_config(folder,
-                                              **{'augment.mirror_prob': 0.0}))['shift']['pose']
+  plain = dg.normalization_consts(
+      prepared, tiny_config(folder, **{'augment.mirror_prob': 0.0,
+                                       'model.mirror_average': False}))['shift']['pose']
   np.testing.assert_allclose(sym, dg.mirrored_stats(prepared.stats)['pose'].mean, rtol=1e-6)
   assert not np.allclose(sym, plain)
 
