@@ -169,7 +169,6 @@ class _Background:
   """Stages 2 and 3 in a spawned process; `result()` waits for it and reads its figures."""
 
   def __init__(self, out: str, world: str, depth_config, depth_run: str, world_kwargs: dict):
-    self.out = out
     self.log = os.path.join(out, WORLD_DEPTH_LOG)
     self.result_path = os.path.join(out, WORLD_DEPTH_RESULT)
     if os.path.exists(self.result_path):  # A finished re-run resumes (the stages skip work).

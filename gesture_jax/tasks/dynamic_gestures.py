@@ -576,18 +576,18 @@ def mirrored_stats(stats: Mapping) -> dict:
   """
   out = dict(stats)
 
+  def arrays(st):
+    return dataclasses.replace(
+        st, **{k: np.asarray(getattr(st, k), np.float32) for k in ('mean', 'std', 'min', 'max')})
+
   def pooled(a, b):
-    mean = (np.asarray(a.mean) + b.mean) / 2.0
-    var = (np.square(a.std) + np.square(b.std)) / 2.0 + np.square(
-        (np.asarray(a.mean) - b.mean) / 2.0)
-    return dataclasses.replace(a, mean=mean.astype(np.float32), std=np.sqrt(var).astype(np.float32),
-                               min=np.minimum(a.min, b.min).astype(np.float32),
-                               max=np.maximum(a.max, b.max).astype(np.float32))
+    a, b = arrays(a), arrays(b)
+    var = (a.std**2 + b.std**2) / 2.0 + ((a.mean - b.mean) / 2.0)**2
+    return dataclasses.replace(a, mean=(a.mean + b.mean) / 2.0, std=np.sqrt(var),
+                               min=np.minimum(a.min, b.min), max=np.maximum(a.max, b.max))
 
   if 'pose' in stats and len(stats['pose'].mean) == len(features.DYNAMIC_129_NAMES):
-    st = stats['pose']
-    st = dataclasses.replace(
-        st, **{k: np.asarray(getattr(st, k), np.float32) for k in ('mean', 'std', 'min', 'max')})
+    st = arrays(stats['pose'])
     idx, sign = features.DYNAMIC_129_MIRROR, features.DYNAMIC_129_MIRROR_SIGN
     lo, hi = st.min[idx] * sign, st.max[idx] * sign
     image = dataclasses.replace(st, mean=st.mean[idx] * sign, std=st.std[idx],
@@ -625,7 +625,6 @@ def mirror_batch(batch: Mapping, flip, mirror_label) -> dict:
 # it, accelerations with its square, positions, lengths and angles not at all.
 _RATE_POWER = np.array(
     [{'vel': 1, 'acc': 2}.get(n.split(':')[0], 0) for n in features.DYNAMIC_129_NAMES], np.float32)
-WARP_FIELDS = ('pose', 'emb_left', 'emb_right')
 
 
 def time_warp_batch(batch: Mapping, rates) -> dict:
@@ -644,7 +643,7 @@ def time_warp_batch(batch: Mapping, rates) -> dict:
   mask = jnp.asarray(batch['mask']).astype(bool)
   steps = mask.shape[1]
   rates = jnp.asarray(rates, jnp.float32)
-  fields = [f for f in WARP_FIELDS if f in batch]
+  fields = [f for f in STREAM_FIELDS.values() if f in batch]
   if 'pose' in batch and batch['pose'].shape[-1] != len(_RATE_POWER):
     raise ValueError(f'time_warp_batch: expected 129-d pose vectors, got {batch["pose"].shape}')
 
