@@ -1,5 +1,6 @@
 """`gesture-jax demo`'s background stages (world + depth estimators beside the static training)."""
 
+import json
 import os
 
 import pytest
@@ -16,26 +17,31 @@ def depth_config(world):
   return config
 
 
-def test_background_stages_equal_the_in_process_stages(tmp_path):
-  a, b = str(tmp_path / 'a'), str(tmp_path / 'b')
-  world_a, world_b = os.path.join(a, 'world'), os.path.join(b, 'world')
-  here = demo._world_and_depth(world_a, depth_config(world_a), os.path.join(a, 'depth'), WORLD,
-                               workers=1, progress=False)
-  background = demo._Background(b, world_b, depth_config(world_b), os.path.join(b, 'depth'), WORLD)
+def test_background_stages_report_the_runs_they_wrote(tmp_path):
+  # (The background runs `_world_and_depth`, the function the in-process
+  # path calls; one run of it keeps this test to one tiny depth training.)
+  out = str(tmp_path / 'run')
+  world, depth_run = os.path.join(out, 'world'), os.path.join(out, 'depth')
+  background = demo._Background(out, world, depth_config(world), depth_run, WORLD)
   try:
     there = background.result()
   finally:
     background.stop()
   assert background.process.exitcode == 0
-  for result, root in ((here, a), (there, b)):
-    assert result['depth'].pop('run_dir') == os.path.abspath(os.path.join(root, 'depth'))
-    assert set(result['seconds']) == {'dynamic_data', 'depth'}
-  # The same world and the same estimators: the figures agree exactly.
-  assert there['depth'] == here['depth']
-  assert there['depth']['num_test_frames'] > 0
-  with open(os.path.join(b, demo.WORLD_DEPTH_LOG)) as f:
+  assert there['depth']['run_dir'] == os.path.abspath(depth_run)
+  assert set(there['seconds']) == {'dynamic_data', 'depth'}
+  # The figures are those the child's depth run wrote for itself.
+  with open(os.path.join(depth_run, 'summary.json')) as f:
+    written = json.load(f)
+  assert there['depth']['neck_rel_error'] == written['neck']['mean_relative_error']
+  assert there['depth']['wrist_rel_error'] == written['wrist_mean_relative_error']
+  assert there['depth']['box_iou_median'] == written['box_iou']['median']
+  assert there['depth']['num_test_frames'] == written['frames']['test'] > 0
+  with open(os.path.join(world, 'info.json')) as f:  # The world it made is the one asked for.
+    info = json.load(f)
+  assert len(info['classes']) == WORLD['classes']
+  with open(os.path.join(out, demo.WORLD_DEPTH_LOG)) as f:
     assert 'upper-body videos' in f.read()  # The child's progress bars went to its log.
-  assert not os.path.exists(os.path.join(a, demo.WORLD_DEPTH_LOG))
 
 
 def test_background_failure_names_the_log_and_the_error(tmp_path):

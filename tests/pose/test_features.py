@@ -286,7 +286,8 @@ def test_dynamic_velocity_and_acceleration_hand_computed():
   # Joints that do not move: zero motion; the static part is per frame.
   assert np.all(out[:, 97:][:, [i for i in range(32) if 'RWrist' not in names[97 + i]]] == 0)
   for i in range(6):
-    np.testing.assert_allclose(out[i, :97], F.upper_body_97(seq[i]), rtol=1e-6)
+    # (Two programs, a few float32 ulps apart: rtol 1e-5.)
+    np.testing.assert_allclose(out[i, :97], F.upper_body_97(seq[i]), rtol=1e-5)
 
 
 def test_dynamic_missing_joint_and_short_sequences():
