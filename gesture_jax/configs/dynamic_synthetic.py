@@ -71,6 +71,9 @@ def get_config(arg=None):
   c.curriculum.pretrain.learning_rate = 1e-3
   c.curriculum.pretrain.decay = 1e-3
   c.checkpoint.keep = 1
+  # The latest checkpoint every 5th epoch (and at each phase end), not every
+  # epoch: 45 orbax saves of a 2-minute run cost ~8 s (AMD EPYC, 2 cores).
+  c.checkpoint.every_epochs = 5
   dynamic_gestures.set_phases(c, (2, 2, 3, 30))
   if arg == 'flat':
     c.curriculum.top_k = 0
@@ -78,6 +81,7 @@ def get_config(arg=None):
     c.phases = {'all': dict(epochs=20, rules=(('.*', True),))}
   elif arg == 'tiny':
     c.augment.mirror_swap = ()  # Any class names (the unit tests' are class_0, ...).
+    c.checkpoint.every_epochs = 1
     c.model.pose_widths = (16,)
     c.model.hand_widths = (8,)
     c.model.lstm_widths = (16, 16)

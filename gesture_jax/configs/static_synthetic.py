@@ -31,6 +31,11 @@ def get_config(arg=None):
   # demo); every 3rd epoch (and the last) still finds the best checkpoint
   # of the cosine schedule, which ends at the top.
   c.train.eval_every_epochs = 3
+  # The latest checkpoint with each validation (and at the end), not every
+  # epoch and every 200 steps: each save writes the weights and Adam's
+  # moments (~30 MB).
+  c.checkpoint.every_epochs = 3
+  c.train.checkpoint_every_steps = 0
   # bfloat16 on CPUs with AMX-BF16 / AVX512-BF16 (Xeon: ~35% faster steps, same
   # accuracy) and accelerators, float32 elsewhere (AVX2 EPYC: bf16 is slower).
   c.model.dtype = 'auto'
@@ -53,6 +58,7 @@ def get_config(arg=None):
     c.train.eval_batch_size = 32
     c.train.log_every_steps = 2
     c.train.checkpoint_every_steps = 4
+    c.checkpoint.every_epochs = 1
     c.phases.all.epochs = 2
     c.train.eval_every_epochs = 1
     c.data.num_backgrounds = 8

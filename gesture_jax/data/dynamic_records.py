@@ -321,6 +321,10 @@ class RecordSource:
     fields: record fields to return (numeric ones; default `TRAIN_FIELDS`).
     length: the steps per record (default: the manifest's, else 40).
     emb_dim: the embedding width (default: the manifest's).
+    cache_bytes: when the split's decoded records fit in this many bytes
+      (float32 pose and embeddings), each is kept in memory after its first
+      read, so later epochs skip reading and decoding (the demo's 288
+      training videos: ~100 MB); 0 (default) or a larger split: read on demand.
 
   Raises:
     FileNotFoundError: the folder has no shard of `split`.
@@ -328,7 +332,7 @@ class RecordSource:
   """
 
   def __init__(self, folder: str | os.PathLike, split: str, fields: Sequence[str] = TRAIN_FIELDS,
-               length: int | None = None, emb_dim: int | None = None):
+               length: int | None = None, emb_dim: int | None = None, cache_bytes: int = 0):
     from array_record.python import array_record_module
     self.folder, self.split = os.fspath(folder), split
     unknown = sorted(set(fields) - set(ARRAY_FIELDS) - set(SCALAR_FIELDS))
@@ -358,6 +362,8 @@ class RecordSource:
       counts.append(reader.num_records())
     self.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     self._lock = threading.Lock()  # The pipeline's prefetch thread and the host share readers.
+    record_bytes = 4 * self.length * (POSE_DIM + 2 * self.emb_dim + 2) + 256
+    self._cache = {} if len(self) * record_bytes <= cache_bytes else None
 
   def __len__(self) -> int:
     return int(self.offsets[-1])
@@ -380,14 +386,24 @@ class RecordSource:
     shard, local = self._locate(indices)
     out: list[dict | None] = [None] * len(indices)
     with self._lock:
+      cache = self._cache
+      if cache is not None:
+        for row, i in enumerate(indices.tolist()):
+          out[row] = cache.get(i)
       for s in np.unique(shard):
         rows = np.flatnonzero(shard == s)
+        if cache is not None:
+          rows = rows[[out[r] is None for r in rows]]
+          if not len(rows):
+            continue
         payloads = self._readers[s].read([int(i) for i in local[rows]])
         for row, payload in zip(rows, payloads):
           where = f'{self.shards[s]}[{int(local[row])}]'
           record = decode_record(payload, where)
           check_record(record, self.length, self.emb_dim, where)
           out[row] = record
+          if cache is not None:
+            cache[int(indices[row])] = record
     return out
 
   def __getitem__(self, indices) -> dict[str, np.ndarray]:

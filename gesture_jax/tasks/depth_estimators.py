@@ -534,6 +534,7 @@ def base_config() -> ml_collections.ConfigDict:
            final_lr_fraction=0.01, momentum=0.9, grad_clip_norm=1.0))
   c.phase_order = ('all',)
   c.phases = ml_collections.ConfigDict({'all': dict(epochs=60, rules=(('.*', True),))})
-  c.checkpoint = ml_collections.ConfigDict(dict(keep=2, best_metric='val/loss', best_mode='min'))
+  c.checkpoint = ml_collections.ConfigDict(
+      dict(keep=2, best_metric='val/loss', best_mode='min', every_epochs=1))
   c.eval = ml_collections.ConfigDict(dict(hand_extent_m=hands.HAND_EXTENT_M))
   return c

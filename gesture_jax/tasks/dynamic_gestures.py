@@ -96,6 +96,10 @@ DATA_KEYS = dict(
     normalize_embeddings=False,  # Also standardize / min-max the hand embeddings.
     num_classes=0,  # 0 = from the class names, else from the manifest's largest label.
     classes_file='',  # One class name a line; '' = <prepared_dir>/classes.txt if present.
+    # A split whose decoded records fit in this many GiB stays in memory after
+    # its first epoch (the demo's: ~0.1 GiB; IsoGD's ~12 GiB train split is
+    # read from disk each epoch unless this is raised); 0 = always from disk.
+    cache_gib=2.0,
 )
 MODEL_KEYS = dict(
     streams=cnn_lstm.STREAMS,
@@ -192,6 +196,9 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
   _check_keys(config.curriculum, ('top_k', 'pretrain'), 'config.curriculum')
   _check_keys(config.curriculum.get('pretrain', {}), PRETRAIN_KEYS, 'config.curriculum.pretrain')
   _check_augment(config.get('augment', {}))
+  cache = config.data.get('cache_gib', DATA_KEYS['cache_gib'])
+  if isinstance(cache, bool) or not isinstance(cache, (int, float)) or not cache >= 0:
+    raise config_lib.ConfigError(f'config.data.cache_gib={cache!r} must be a number >= 0')
   if config.data.get('normalize', 'standardize') not in sequences.KINDS:
     raise config_lib.ConfigError(f'config.data.normalize must be one of {sequences.KINDS}, got '
                                  f'{config.data.normalize!r}')
@@ -449,13 +456,15 @@ def _folder_fingerprint(prepared: Prepared) -> str:
   return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def open_splits(prepared: Prepared, workdir: str | None = None):
+def open_splits(prepared: Prepared, workdir: str | None = None, cache_gib: float = 0.0):
   """Random-access sources and record indices of the prepared splits.
 
   Args:
     prepared: the checked folder.
     workdir: where the index is cached (``record_index.json``; a changed
       folder is scanned again); None scans without a cache.
+    cache_gib: splits whose decoded records fit are kept in memory
+      (``RecordSource``'s cache_bytes).
 
   Returns:
     ({split: RecordSource}, {split: SplitIndex}).
@@ -463,7 +472,7 @@ def open_splits(prepared: Prepared, workdir: str | None = None):
   sources = {
       s:
           records_lib.RecordSource(prepared.folder, s, length=prepared.length,
-                                   emb_dim=prepared.emb_dim)
+                                   emb_dim=prepared.emb_dim, cache_bytes=int(cache_gib * 2**30))
       for s in SPLITS
       if records_lib.list_shards(prepared.folder, s)
   }
@@ -987,7 +996,8 @@ def train_dynamic(config: ml_collections.ConfigDict, workdir: str, **kwargs) -> 
     ``bad_records`` and ``curriculum`` (top_k, classes, not_loaded, ...).
   """
   prepared = validate(config, workdir)
-  sources, indexes = open_splits(prepared, workdir)
+  sources, indexes = open_splits(prepared, workdir,
+                                 cache_gib=config.data.get('cache_gib', DATA_KEYS['cache_gib']))
   top_k = int(config.curriculum.top_k)
   curriculum = {'top_k': top_k}
   init_variables = None
@@ -1081,7 +1091,8 @@ def base_config() -> ml_collections.ConfigDict:
       dict(name='adam', learning_rate=1e-3, schedule='inverse_time', decay=1e-3, warmup_steps=0,
            final_lr_fraction=0.0, momentum=0.9, grad_clip_norm=0.0))
   set_phases(c, (10, 10, 10, 10))
-  c.checkpoint = ml_collections.ConfigDict(dict(keep=2, best_metric='val/accuracy'))
+  # every_epochs: the latest checkpoint at every N-th epoch end and each phase end.
+  c.checkpoint = ml_collections.ConfigDict(dict(keep=2, best_metric='val/accuracy', every_epochs=1))
   return c
 
 

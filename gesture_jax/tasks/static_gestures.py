@@ -282,5 +282,6 @@ def base_config() -> ml_collections.ConfigDict:
           dict(epochs=10,
                rules=((r'(mixed7|mixed8|mixed9|mixed10)/.*', True), (head, True), ('.*', False))),
   })
-  c.checkpoint = ml_collections.ConfigDict(dict(keep=3, best_metric='val/accuracy'))
+  # every_epochs: the latest checkpoint at every N-th epoch end and each phase end.
+  c.checkpoint = ml_collections.ConfigDict(dict(keep=3, best_metric='val/accuracy', every_epochs=1))
   return c

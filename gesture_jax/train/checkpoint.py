@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import os
 import re
 import sys
@@ -80,7 +81,8 @@ class Checkpointer:
 
   def __init__(self, workdir: str, keep: int = 3, best_metric: str | None = 'val/accuracy',
                best_mode: str = 'max'):
-    self.best_metric = best_metric
+    self.best_metric, self.best_mode = best_metric, best_mode
+    self._best_value = None  # The kept best step's metric (None: not known yet).
     self._closed = False
     self.latest = _manager(os.path.join(workdir, 'checkpoints'),
                            ocp.CheckpointManagerOptions(max_to_keep=keep, create=True))
@@ -96,12 +98,32 @@ class Checkpointer:
     return ocp.args.Composite(state=ocp.args.StandardSave(state),
                               meta=ocp.args.JsonSave(dict(meta)))
 
-  def save(self, step: int, state, meta: Mapping, metrics: Mapping | None = None) -> None:
-    """Saves the latest series; also the best series when `metrics` holds the metric."""
-    self.latest.save(step, args=self._args(state, meta), force=True)
+  def save(self, step: int, state, meta: Mapping, metrics: Mapping | None = None, *,
+           latest: bool = True) -> None:
+    """Saves the latest series (``latest``) and the best series when `metrics` holds the metric.
+
+    A step whose metric is worse than the best kept one is not written to the
+    best series (it keeps one step, the newest among equals, as orbax would
+    after writing and pruning it).
+    """
+    if latest:
+      self.latest.save(step, args=self._args(state, meta), force=True)
     if self.best is not None and metrics and self.best_metric in metrics:
-      self.best.save(step, args=self._args(state, meta),
-                     metrics={k: float(v) for k, v in metrics.items()}, force=True)
+      value = float(metrics[self.best_metric])
+      if not self._worse_than_kept(value):
+        self.best.save(step, args=self._args(state, meta),
+                       metrics={k: float(v) for k, v in metrics.items()}, force=True)
+        self._best_value = value
+
+  def _worse_than_kept(self, value: float) -> bool:
+    if self._best_value is None:  # (A resumed run: read the kept step's metric once.)
+      step = self.best.best_step()
+      kept = None if step is None else (self.best.metrics(step) or {}).get(self.best_metric)
+      self._best_value = None if kept is None else float(kept)
+    best = self._best_value
+    if best is None or not math.isfinite(value) or not math.isfinite(best):
+      return False
+    return value < best if self.best_mode == 'max' else value > best
 
   def wait(self) -> None:
     self.latest.wait_until_finished()
@@ -124,20 +146,23 @@ class Checkpointer:
     """
     return restore_newest_intact(self.latest, abstract_for)
 
-  def discard_after(self, restored: Restored) -> None:
-    """Makes room for a run resumed from `restored` to save its next steps again.
+  def discard_after(self, restored: Restored | None) -> None:
+    """Makes room for a run resumed from `restored` (None: started afresh) to save its steps again.
 
     The damaged steps it skipped are renamed ``<step>.damaged`` (kept for a
-    look, ignored by orbax), and best-series steps after it are deleted: the
-    resumed run saves them again, as an uninterrupted run would have.
+    look, ignored by orbax), and best-series steps after it (afresh: all of
+    them, e.g. a validation saved before a kill, with no latest step yet)
+    are deleted: the run saves them again, as an uninterrupted run would have.
     """
-    for step, _ in restored.skipped:
+    after = -1 if restored is None else restored.step
+    for step, _ in () if restored is None else restored.skipped:
       _set_aside(self.latest, step)
     if self.best is not None:
       for step in self.best.all_steps():
-        if step > restored.step:
+        if step > after:
           self.best.delete(step)
       self.best.reload()
+      self._best_value = None  # The kept best may have been deleted.
     self.latest.reload()
 
   def best_step(self) -> int | None:

@@ -8,8 +8,8 @@ Config keys read here (see `gesture_jax/configs/static_synthetic.py`): ``seed``,
 ``train.{batch_size, eval_batch_size, log_every_steps, checkpoint_every_steps,
 eval_every_epochs, label_smoothing}``, ``optim.{name, learning_rate, decay, momentum,
 grad_clip_norm}``, ``phase_order`` and ``phases.<name>.{epochs, rules}``,
-``checkpoint.{keep, best_metric, best_mode}`` (best_mode 'max' by default;
-'min' for a loss), optionally ``train.early_stopping``
+``checkpoint.{keep, best_metric, best_mode, every_epochs}`` (best_mode 'max'
+by default, 'min' for a loss; every_epochs 1 by default), optionally ``train.early_stopping``
 (`gesture_jax.train.early_stopping`).
 
 `validate_config` checks these keys; tasks call it before they make or
@@ -23,9 +23,10 @@ The loop, in the order things happen:
   3. phases: each builds its masked optimizer once and compiles its step;
      epochs of steps, validation at the end of every
      ``train.eval_every_epochs``-th epoch (default 1) and of each phase
-     (best-by-metric checkpoint; early stopping ends training there), a
-     checkpoint at every epoch end, periodic logging and
-     checkpoints. The steps' measurements stay on the device and are read
+     (best-by-metric checkpoint, saved only when it is kept; early
+     stopping ends training there), a checkpoint at the end of every
+     ``checkpoint.every_epochs``-th epoch and of each phase, periodic logging
+     and checkpoints. The steps' measurements stay on the device and are read
      back only on logging, checkpoint and epoch-end steps, so the host never
      makes the device wait in between;
      the NaN guard then checks every step since the last read-back;
@@ -222,6 +223,7 @@ def validate_config(config: ml_collections.ConfigDict, num_train_examples: int |
     raise config_lib.ConfigError(f'config.train.label_smoothing={smoothing!r} must be in [0, 1)')
   _int_at_least(config, 'seed', 0)
   _int_at_least(config, 'checkpoint.keep', 1)
+  _int_at_least(config, 'checkpoint.every_epochs', 1, default=1)
   mode = _value(config, 'checkpoint.best_mode', default='max')
   if mode not in ('max', 'min'):
     raise config_lib.ConfigError(f"config.checkpoint.best_mode must be 'max' or 'min', "
@@ -388,6 +390,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
   log_every = config.train.log_every_steps
   checkpoint_every = config.train.get('checkpoint_every_steps', 0)
   eval_every = config.train.get('eval_every_epochs', 1)
+  save_every = config.checkpoint.get('every_epochs', 1)
   steps_per_epoch = pipeline.num_batches(len(train_src), batch_size)
   phase_names = tuple(config.phase_order)
   schedule = Schedule(phase_names, tuple(int(config.phases[n].epochs) for n in phase_names),
@@ -433,6 +436,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
   try:
     restored = ckpt.restore_latest(abstract_for)
     stopper, stopping = early_stopping.from_config(config), early_stopping.initial_state()
+    ckpt.discard_after(restored)
     if restored is None:
       start_step, state_phase = 0, schedule.phase_of(0)
       _, tx = build_phase(state_phase)
@@ -441,7 +445,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
           'step': jnp.asarray(0, jnp.int32), 'rng': state_rng
       }
     else:
-      ckpt.discard_after(restored)
       start_step, state_phase = restored.step, int(restored.meta['phase'])
       stopping = dict(restored.meta.get('early_stopping', stopping))
       state = restored.state
@@ -453,9 +456,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
     writer = metrics_lib.MetricWriter(workdir, resume_step=start_step if restored else None)
     base_meta = {'class_names': list(task.class_names), **dict(task.meta)}
 
-    def save(step, phase, metrics=None):
+    def save(step, phase, metrics=None, latest=True):
       meta = {**base_meta, 'step': step, 'phase': phase, 'early_stopping': stopping}
-      ckpt.save(step, state, meta=meta, metrics=metrics)
+      ckpt.save(step, state, meta=meta, metrics=metrics, latest=latest)
 
     eval_fn = jax.jit(steps.make_eval_step(task.model.apply, task.preprocess, task.loss_fn),
                       in_shardings=(replicated, replicated, data_sharding, replicated))
@@ -500,7 +503,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
           validate_now = epoch_end and (step // steps_per_epoch % eval_every == 0 or
                                         step >= phase_end)
           log_now = step % log_every == 0 or epoch_end
-          save_now = epoch_end or (checkpoint_every and step % checkpoint_every == 0)
+          save_now = (epoch_end and
+                      (step // steps_per_epoch % save_every == 0 or step >= phase_end)) or bool(
+                          checkpoint_every and step % checkpoint_every == 0)
           stop_now = interrupt_at_step is not None and step >= interrupt_at_step
           if not (log_now or save_now or stop_now or sync_every_step):
             continue  # The host queues the next step; the device never waits for it.
@@ -532,10 +537,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
                   'early stopping at step %d: no %s improvement over %.4f (step %s) in %d '
                   'validations', step, stopper.monitor, stopping['best'], stopping['best_step'],
                   stopper.patience)
-            save(step, p, metrics=val)
+            # (The latest series also holds a stop, so that a re-run ends there too.)
+            save(step, p, metrics=val, latest=save_now or stopping['stopped_at'] is not None)
           elif save_now:
             save(step, p)
-          if save_now:
+          if save_now or validate_now:
             synced = (time.perf_counter(), step)  # Evaluation and saving are not training.
           if stop_now:
             raise KeyboardInterrupt(f'interrupted at step {step} (testing aid)')

@@ -145,6 +145,36 @@ def test_record_source_random_access_and_bad_records(tmp_path, folder):
   np.testing.assert_array_equal(index.good, [0])
 
 
+class _CountingReader:
+  """An ArrayRecord reader that counts the records read through it."""
+
+  def __init__(self, reader, counts):
+    self.reader, self.counts = reader, counts
+
+  def read(self, indices):
+    self.counts.append(len(indices))
+    return self.reader.read(indices)
+
+
+@pytest.mark.parametrize('cache', [True, False])
+def test_record_source_memory_cache(folder, cache):
+  every = dr.read_split(folder, 'train')
+  n = len(every['label'])
+  size = n * 4 * 40 * (dr.POSE_DIM + 2 * EMB + 2) + n * 256  # The split's decoded size.
+  source = dr.RecordSource(folder, 'train', cache_bytes=size if cache else size - 1)
+  counts = []
+  source._readers = [_CountingReader(r, counts) for r in source._readers]
+  first = source[[3, 1, 3, 5]]
+  second = source[[5, 3, 0]]  # 5 and 3 again, 0 new.
+  for key in ('pose', 'emb_left', 'emb_right', 'mask', 'label'):
+    np.testing.assert_array_equal(first[key], every[key][[3, 1, 3, 5]])
+    np.testing.assert_array_equal(second[key], every[key][[5, 3, 0]])
+  # Cached, only record 0 is read again; else every requested record is read.
+  assert sum(counts) == (4 + 1 if cache else 4 + 3)
+  second['pose'][:] = np.nan  # A batch is a copy: the cache is not changed through it.
+  np.testing.assert_array_equal(source[[5]]['pose'], every['pose'][[5]])
+
+
 @pytest.mark.parametrize('kind', ['standardize', 'minmax'])
 def test_normalization_uses_training_statistics(tmp_path, kind):
   from gesture_jax.pose import features
@@ -516,7 +546,8 @@ def test_config_and_folder_errors_name_the_key_or_file(tmp_path, folder):
                               ('augment.mirror_swap', ('a', 'b'), 'must be pairs of class names'),
                               ('augment.mirror_swap', (('a', 'b'), ('b', 'c')),
                                'names a class twice'), ('augment.time_warp', -0.1,
-                                                        r'time_warp=-0.1 must be a number')):
+                                                        r'time_warp=-0.1 must be a number'),
+                              ('data.cache_gib', -1.0, r'cache_gib=-1.0 must be a number >= 0')):
     with pytest.raises(config_lib.ConfigError, match=message):
       dg.validate_config(tiny_config(folder, **{key: value}))
   with pytest.raises(config_lib.ConfigError, match=r"\['swipe'\] not among the classes"):

@@ -6,6 +6,7 @@ import os
 import shutil
 import time
 
+import numpy as np
 import pytest
 
 from gesture_jax.train import checkpoint as ckpt_lib
@@ -167,3 +168,35 @@ def test_short_cause_is_the_innermost_first_line():
   assert ckpt_lib.short_cause(
       error, '/r/8') == ('OSError: Error reading "a/0": Error decoding local file "state/d/x"')
   assert len(ckpt_lib.short_cause(ValueError('z' * 1000))) == len('ValueError: ') + 240
+
+
+@pytest.mark.parametrize('mode', ['max', 'min'])
+def test_best_series_writes_only_the_steps_it_keeps(tmp_path, mode):
+  sign = 1.0 if mode == 'max' else -1.0
+  state = {'w': np.arange(3, dtype=np.float32)}
+  written = []
+
+  def checkpointer():
+    ckpt = ckpt_lib.Checkpointer(str(tmp_path), keep=5, best_mode=mode)
+    save = ckpt.best.save
+    ckpt.best.save = lambda step, **kw: written.append(step) or save(step, **kw)
+    return ckpt
+
+  ckpt = checkpointer()
+  # Hand-worked: 0.5 (the first), 0.7 (better), 0.6 (worse: skipped), 0.7
+  # (equal: written; orbax keeps the newest of equals).
+  for step, value in ((1, 0.5), (2, 0.7), (3, 0.6), (4, 0.7)):
+    ckpt.save(step, state, meta={'phase': 0}, metrics={'val/accuracy': sign * value}, latest=step
+              != 3)
+  ckpt.wait()
+  assert written == [1, 2, 4] and ckpt.best.best_step() == 4
+  assert ckpt.latest.all_steps() == [1, 2, 4]  # (step 3: latest=False)
+  ckpt.close()
+  # A resumed run reads the kept step's metric: worse is skipped, better written.
+  ckpt = checkpointer()
+  ckpt.save(5, state, meta={'phase': 0}, metrics={'val/accuracy': sign * 0.65})
+  ckpt.save(6, state, meta={'phase': 0}, metrics={'val/accuracy': sign * 0.8})
+  ckpt.save(7, state, meta={'phase': 0}, metrics={'val/accuracy': float('nan')})
+  ckpt.wait()
+  assert written == [1, 2, 4, 6, 7]
+  ckpt.close()

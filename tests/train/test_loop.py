@@ -130,6 +130,28 @@ def test_validation_every_n_epochs_and_at_each_phase_end(tmp_path):
     loop.validate_config(toy.config(**{'train.eval_every_epochs': 0}))
 
 
+def test_checkpoints_every_n_epochs_and_at_each_phase_end(tmp_path, full_run):
+  # 4 steps per epoch, phases of 2 + 2 epochs: every 3rd epoch (step 12) and
+  # the phase ends (8, 16). The checkpoints' frequency changes no record.
+  full_dir, full = full_run
+  overrides = {
+      'checkpoint.every_epochs': 3, 'checkpoint.keep': 10, 'train.checkpoint_every_steps': 0
+  }
+  workdir = str(tmp_path / 'every3')
+  summary = loop.train_and_evaluate(toy.config(**overrides), workdir, toy.task())
+  assert sorted(int(s) for s in os.listdir(os.path.join(workdir, 'checkpoints'))) == [8, 12, 16]
+  assert toy.records(workdir) == toy.records(full_dir)
+  assert summary['test'] == full['test']
+  # Killed at step 7 (no checkpoint yet): it starts again and ends the same.
+  killed = str(tmp_path / 'killed')
+  with pytest.raises(KeyboardInterrupt):
+    loop.train_and_evaluate(toy.config(**overrides), killed, toy.task(), interrupt_at_step=7)
+  assert loop.train_and_evaluate(toy.config(**overrides), killed,
+                                 toy.task())['test'] == full['test']
+  with pytest.raises(Exception, match='every_epochs'):
+    loop.validate_config(toy.config(**{'checkpoint.every_epochs': 0}))
+
+
 def test_task_summary_may_not_replace_the_loops_keys(tmp_path):
   with pytest.raises(ValueError, match=r"Task.summary keys \['test'\] are written by the loop"):
     loop.train_and_evaluate(toy.config(), str(tmp_path / 'x'), toy.task(summary={'test': 1}))
