@@ -19,16 +19,20 @@ Stages, each resumable (re-running the same command skips what is done):
 
 Stages 2 and 3 need nothing from stage 1, so they run in a background
 process (``--no-overlap``: one after the other) at a lower CPU priority
-(``nice`` 10) beside it, their output in ``<out>/world_depth.log``. On 2 CPU
+(``nice`` 10) beside it, their output in ``<out>/world_depth.log``; so
+does stage 4's work up to the hand boxes (``dynamic_prepare.prepare_poses``:
+tracking, filtering, depths, pose vectors), leaving only the crops and the
+CNN for after stage 1. On 2 CPU
 cores one training process leaves a core partly idle (XLA's CPU convolutions
 do not use both cores fully): the world's rendering and the depth estimators
 fill it, and the static training, the longest stage, keeps most of the CPU.
 
 ``<out>/summary.json`` collects each stage's figures (``static.*``,
 ``depth.neck_rel_error``, ``dynamic.test_accuracy``, ``dynamic.num_classes``,
-``dynamic.num_test``, seconds per stage; with the overlap, ``dynamic_data`` and
-``depth`` are the background process's own times and ``wait_for_depth`` the
-time the main process waited for it); every run folder holds its PNGs.
+``dynamic.num_test``, seconds per stage; with the overlap, ``dynamic_data``,
+``depth`` and ``poses`` are the background process's own times and
+``wait_for_depth`` the time the main process waited for it); every run
+folder holds its PNGs.
 """
 
 from __future__ import annotations
@@ -131,26 +135,36 @@ WORLD_DEPTH_RESULT = 'world_depth.json'
 
 
 def _world_and_depth(world: str, depth_config, depth_run: str, world_kwargs: dict, workers: int,
-                     progress: bool = True) -> dict:
-  """Stages 2 and 3: the synthetic world, then the depth estimators on it."""
+                     progress: bool = True, poses_dir: str | None = None) -> dict:
+  """Stages 2 and 3: the synthetic world, then the depth estimators on it.
+
+  With ``poses_dir``, also stage 4's work but the CNN (``prepare_synthetic_poses``
+  into the prepared folder ``poses_dir``), which needs only the world and the
+  depth estimators.
+  """
   from gesture_jax.tasks import depth_estimators, dynamic_pipeline
   t0 = time.perf_counter()
   dynamic_pipeline.synthetic_world(world, num_workers=workers, progress=progress, **world_kwargs)
   t1 = time.perf_counter()
   depth = depth_estimators.train_depth_estimators(depth_config, depth_run)
+  t2 = time.perf_counter()
+  seconds = {'dynamic_data': round(t1 - t0, 1), 'depth': round(t2 - t1, 1)}
+  if poses_dir is not None:
+    dynamic_pipeline.prepare_synthetic_poses(world, poses_dir, depth_run=depth_run, workers=workers,
+                                             progress=progress)
+    seconds['poses'] = round(time.perf_counter() - t2, 1)
   return {
       'depth': {
           'neck_rel_error': depth['neck']['mean_relative_error'],
           'wrist_rel_error': depth['wrist_mean_relative_error'], 'box_iou_median': depth['box_iou']
                                                                                    ['median'],
           'num_test_frames': depth['frames']['test'], 'run_dir': os.path.abspath(depth_run)
-      },
-      'seconds': {'dynamic_data': round(t1 - t0, 1), 'depth': round(time.perf_counter() - t1, 1)}
+      }, 'seconds': seconds
   }
 
 
-def _background_main(out: str, world: str, depth_config, depth_run: str,
-                     world_kwargs: dict) -> None:
+def _background_main(out: str, world: str, depth_config, depth_run: str, world_kwargs: dict,
+                     poses_dir: str | None = None) -> None:
   """The background process: stages 2 and 3 at a lower priority, output to the log file."""
   log_path = os.path.join(out, WORLD_DEPTH_LOG)
   with open(log_path, 'a', buffering=1) as log_file:
@@ -161,14 +175,16 @@ def _background_main(out: str, world: str, depth_config, depth_run: str,
       os.nice(BACKGROUND_NICE)
     except OSError:  # (not permitted: same priority)
       pass
-    result = _world_and_depth(world, depth_config, depth_run, world_kwargs, workers=1)
+    result = _world_and_depth(world, depth_config, depth_run, world_kwargs, workers=1,
+                              poses_dir=poses_dir)
     files.write_json(os.path.join(out, WORLD_DEPTH_RESULT), result)
 
 
 class _Background:
   """Stages 2 and 3 in a spawned process; `result()` waits for it and reads its figures."""
 
-  def __init__(self, out: str, world: str, depth_config, depth_run: str, world_kwargs: dict):
+  def __init__(self, out: str, world: str, depth_config, depth_run: str, world_kwargs: dict,
+               poses_dir: str | None = None):
     self.log = os.path.join(out, WORLD_DEPTH_LOG)
     self.result_path = os.path.join(out, WORLD_DEPTH_RESULT)
     if os.path.exists(self.result_path):  # A finished re-run resumes (the stages skip work).
@@ -176,7 +192,7 @@ class _Background:
     os.makedirs(out, exist_ok=True)
     ctx = multiprocessing.get_context('spawn')  # (JAX is not fork-safe.)
     self.process = ctx.Process(target=_background_main, name='gesture-jax-demo-world-depth',
-                               args=(out, world, depth_config, depth_run, world_kwargs))
+                               args=(out, world, depth_config, depth_run, world_kwargs, poses_dir))
     self.process.start()
 
   def result(self) -> dict:
@@ -222,7 +238,9 @@ def run_demo(args, overrides=()) -> dict:
                       videos_per_class=args.videos_per_class, seed=args.seed)
   depth_run = os.path.join(out, 'depth')
   overlap = getattr(args, 'overlap', True) and not args.static_only
-  background = _Background(out, world, depth_config, depth_run, world_kwargs) if overlap else None
+  prepared_dir = os.path.join(out, 'prepared')
+  background = _Background(out, world, depth_config, depth_run, world_kwargs,
+                           poses_dir=prepared_dir) if overlap else None
   try:
     # 1. Static hand gestures.
     if not os.path.exists(os.path.join(raw, 'ground_truth.jsonl')):  # Re-running resumes.
@@ -265,8 +283,8 @@ def run_demo(args, overrides=()) -> dict:
         f"{100 * summary['depth']['wrist_rel_error']:.2f} % on unseen subjects")
 
   # 4. Stage 1 of the multi-stage training; 5. the CNN-LSTM.
-  prepared = dynamic_pipeline.prepare_synthetic(world, os.path.join(out, 'prepared'),
-                                                static_run=static_run, depth_run=depth_run,
+  prepared = dynamic_pipeline.prepare_synthetic(world, prepared_dir, static_run=static_run,
+                                                depth_run=depth_run,
                                                 workers=min(2,
                                                             os.cpu_count() or 1))
   summary['prepare'] = {

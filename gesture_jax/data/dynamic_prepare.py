@@ -69,6 +69,7 @@ import json
 import logging
 import multiprocessing
 import os
+import shutil
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
@@ -423,8 +424,30 @@ def pose_and_boxes(joints, length, neck, depth_left, depth_right, fps, focal_px,
              stack(box_l.angle, box_r.angle), stack(box_l.valid, box_r.valid))
 
 
-def prepare_video(job: VideoJob, config: PrepareConfig, models: Models) -> tuple[dict, list[str]]:
-  """One video -> one record (``dynamic_records``' fields) and notes for the report.
+class PosePart(NamedTuple):
+  """A video after steps 1-6 but the CNN: what the embedding step needs besides the pixels.
+
+  Attributes:
+    record: the record's pose fields (``pose``, ``mask``, ``label``,
+      ``subject``, ``video_id``, ``length``).
+    notes: notes for the report.
+    count: the video's frame count (checked again when it is decoded).
+    frames: int64 [n] video frame numbers of the frames the record keeps.
+    window: (first, n): the kept frames among the video's T keypoint frames.
+    boxes: (center [n, 2, 2], side [n, 2], angle [n, 2], valid [n, 2]) of
+      the kept frames.
+  """
+  record: dict
+  notes: list
+  count: int
+  frames: np.ndarray
+  window: tuple
+  boxes: tuple
+
+
+def pose_part(job: VideoJob, config: PrepareConfig, models: Models,
+              decode: bool = False) -> tuple[PosePart, np.ndarray | None]:
+  """Steps 1-6 of one video but the CNN: (its `PosePart`, RGB frames if `decode`, else None).
 
   Raises:
     SkippedVideo: the video cannot be prepared (the reason and the file are in it).
@@ -442,7 +465,7 @@ def prepare_video(job: VideoJob, config: PrepareConfig, models: Models) -> tuple
   index = np.asarray(seq.frame_index, np.int64)
   if len(index) == 0:
     raise SkippedVideo('keypoints', f'{job.pose_dir}: no keypoint frames')
-  rgb, count, fps = open_video(job.rgb_path, decode=models.embedder is not None)
+  rgb, count, fps = open_video(job.rgb_path, decode=decode)
   inside = (index >= 0) & (index < count)
   extra, unmatched = int(np.sum(~inside)), count - int(np.sum(inside))
   if max(extra, unmatched) > config.max_frame_mismatch or not np.any(inside):
@@ -475,43 +498,84 @@ def prepare_video(job: VideoJob, config: PrepareConfig, models: Models) -> tuple
   x = np.asarray(x)[:t]
   if not np.all(np.isfinite(x)):
     raise SkippedVideo('nonfinite_features', f'{job.video_id}: NaN/inf in the pose features')
+  # Only the frames that the fixed-length record keeps go through the CNN
+  # (a 60-frame video trimmed to 40: a third less of the costliest step).
+  src, _, n = sequences.symmetric_window(t, config.length)
+  kept = slice(src, src + n)
+  pose40, mask = sequences.pad_or_trim(x, config.length)
+  record = {
+      'pose': pose40, 'mask': mask, 'label': int(job.label), 'subject': int(job.subject),
+      'video_id': job.video_id, 'length': int(t)
+  }
+  part = PosePart(record, notes, int(count), index[kept], (int(src), int(n)),
+                  tuple(np.asarray(b)[:t][kept] for b in boxes))
+  return part, rgb
+
+
+def embed_part(part: PosePart, job: VideoJob, config: PrepareConfig, models: Models,
+               rgb: np.ndarray | None = None) -> dict:
+  """Step 6's CNN and step 7 for a `PosePart`: the full record (``rgb``: decoded frames, or None).
+
+  Raises:
+    SkippedVideo: the video cannot be decoded, or has another frame count than
+      when its keypoints were matched.
+  """
+  t = part.record['length']
   emb_dim = 0 if models.embedder is None else models.embedder.embedding_dim
   emb = np.zeros((t, 2, emb_dim), np.float32)
   hand_label = np.full((t, 2), -1, np.int16)
   if models.embedder is not None:
-    # Only the frames that the fixed-length record keeps go through the CNN
-    # (a 60-frame video trimmed to 40: a third less of the costliest step).
-    src, _, n = sequences.symmetric_window(t, config.length)
+    if rgb is None:
+      rgb, count, _ = open_video(job.rgb_path, decode=True)
+      if count != part.count:
+        raise SkippedVideo(
+            'frame_count_mismatch', f'{job.rgb_path}: {count} frames decoded, {part.count} '
+            'when its keypoints were matched (the file changed?)')
+    src, n = part.window
     kept = slice(src, src + n)
-    center, side, angle, valid = (np.asarray(b)[:t][kept] for b in boxes)
-    out, labels = models.embedder(rgb[index[kept]], center, np.where(valid, side, 0.0), angle)
+    center, side, angle, valid = part.boxes
+    out, labels = models.embedder(rgb[part.frames], center, np.where(valid, side, 0.0), angle)
     emb[kept] = np.where(valid[..., None], out, 0.0)
     hand_label[kept] = np.where(valid, labels, -1)
-  pose40, mask = sequences.pad_or_trim(x, config.length)
   emb40, _ = sequences.pad_or_trim(emb, config.length)
   label40, _ = sequences.pad_or_trim(hand_label + 1, config.length)  # padding -> -1 below
-  record = {
-      'pose': pose40, 'emb_left': emb40[:, 0], 'emb_right': emb40[:, 1],
-      'hand_label': (label40 - 1).astype(np.int16), 'mask': mask, 'label': int(job.label),
-      'subject': int(job.subject), 'video_id': job.video_id, 'length': int(t)
+  r = part.record
+  return {
+      'pose': r['pose'], 'emb_left': emb40[:, 0], 'emb_right': emb40[:, 1],
+      'hand_label': (label40 - 1).astype(np.int16), 'mask': r['mask'], 'label': r['label'],
+      'subject': r['subject'], 'video_id': r['video_id'], 'length': r['length']
   }
-  return record, notes
+
+
+def prepare_video(job: VideoJob, config: PrepareConfig, models: Models) -> tuple[dict, list[str]]:
+  """One video -> one record (``dynamic_records``' fields) and notes for the report.
+
+  Raises:
+    SkippedVideo: the video cannot be prepared (the reason and the file are in it).
+  """
+  part, rgb = pose_part(job, config, models, decode=models.embedder is not None)
+  return embed_part(part, job, config, models, rgb), part.notes
 
 
 # ------------------------------------------------------------------ shards --
 
 
 class ShardTask(NamedTuple):
-  """One shard to write: its split, index, count, jobs and the settings fingerprint."""
+  """One shard to write: its split, index, count, jobs and the settings fingerprints.
+
+  ``pose_fingerprint`` leaves the CNN out: a pose cache written before the
+  static run existed (`prepare_poses`) serves the full preparation.
+  """
   split: str
   index: int
   num_shards: int
   jobs: tuple[VideoJob, ...]
   fingerprint: str
+  pose_fingerprint: str = ''
 
 
-def plan_shards(jobs: Mapping[str, Sequence[VideoJob]], num_shards: int,
-                fingerprint: str) -> list[ShardTask]:
+def plan_shards(jobs: Mapping[str, Sequence[VideoJob]], num_shards: int, fingerprint: str,
+                pose_fingerprint: str = '') -> list[ShardTask]:
   """Contiguous shards per split: min(num_shards, videos) of them, in list order."""
   if num_shards < 1:
     raise ValueError(f'num_shards must be >= 1, got {num_shards}')
@@ -524,18 +588,87 @@ def plan_shards(jobs: Mapping[str, Sequence[VideoJob]], num_shards: int,
     bounds = np.linspace(0, len(items), n + 1).round().astype(int)
     for k in range(n):
       part = tuple(items[bounds[k]:bounds[k + 1]])
-      digest = hashlib.sha256((fingerprint + json.dumps([list(j) for j in part])).encode())
-      tasks.append(ShardTask(split, k, n, part, digest.hexdigest()[:16]))
+      listed = json.dumps([list(j) for j in part])
+      digest = lambda f: hashlib.sha256((f + listed).encode()).hexdigest()[:16]  # noqa: E731
+      tasks.append(ShardTask(split, k, n, part, digest(fingerprint), digest(pose_fingerprint)))
   return tasks
+
+
+POSE_CACHE = 'pose_cache'  # `prepare_poses`' folder inside the prepared folder.
+_BOX_KEYS = ('center', 'side', 'angle', 'valid')
+
+
+def _pose_cache_path(out_dir: str, task: ShardTask) -> str:
+  return os.path.join(out_dir, POSE_CACHE,
+                      records_lib.shard_name(task.split, task.index, task.num_shards) + '.msgpack')
+
+
+def write_pose_cache(task: ShardTask, out_dir: str, config: PrepareConfig, models: Models,
+                     on_video: Callable[[], None] | None = None) -> None:
+  """Steps 1-6 but the CNN for one shard's videos, saved (atomically) for `run_shard`."""
+  from flax import serialization
+  parts = {}
+  for job in task.jobs:
+    try:
+      part, _ = pose_part(job, config, models)
+      parts[job.video_id] = {
+          'record': part.record, 'notes': list(part.notes), 'count': part.count,
+          'frames': part.frames, 'window': list(part.window),
+          'boxes': dict(zip(_BOX_KEYS, part.boxes))
+      }
+    except SkippedVideo as e:
+      parts[job.video_id] = {'skipped': [e.reason, str(e)]}
+    if on_video is not None:
+      on_video()
+  path = _pose_cache_path(out_dir, task)
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  with files.atomic_write(path, 'wb') as f:
+    f.write(serialization.msgpack_serialize({'fingerprint': task.pose_fingerprint, 'parts': parts}))
+
+
+def read_pose_cache(out_dir: str, task: ShardTask) -> dict | None:
+  """{video_id: PosePart or SkippedVideo} of a shard's pose cache; None: none that fits."""
+  from flax import serialization
+  path = _pose_cache_path(out_dir, task)
+  if not task.pose_fingerprint or not os.path.isfile(path):
+    return None
+  try:
+    with open(path, 'rb') as f:
+      doc = serialization.msgpack_restore(f.read())
+    if doc.get('fingerprint') != task.pose_fingerprint:
+      return None
+    out = {}
+    for video_id, d in doc['parts'].items():
+      if 'skipped' in d:
+        out[video_id] = SkippedVideo(*d['skipped'])
+      else:
+        boxes = tuple(np.asarray(d['boxes'][k]) for k in _BOX_KEYS)
+        out[video_id] = PosePart(dict(d['record']), list(d['notes']), int(d['count']),
+                                 np.asarray(d['frames'], np.int64), tuple(d['window']), boxes)
+    return out
+  except Exception as e:  # A damaged cache only costs its recomputation.
+    log.warning('%s: unreadable pose cache (%s); preparing the shard from the videos', path, e)
+    return None
 
 
 def run_shard(task: ShardTask, out_dir: str, config: PrepareConfig, models: Models,
               on_video: Callable[[], None] | None = None) -> dict:
-  """Prepares and writes one shard (atomically), then its done marker; returns the marker."""
+  """Prepares and writes one shard (atomically), then its done marker; returns the marker.
+
+  Videos in the shard's pose cache (`prepare_poses`, same settings) only go
+  through the CNN.
+  """
   recs, bad, notes = [], [], []
+  cached = read_pose_cache(out_dir, task) or {}
   for job in task.jobs:
     try:
-      record, video_notes = prepare_video(job, config, models)
+      part = cached.get(job.video_id)
+      if isinstance(part, SkippedVideo):
+        raise part
+      if part is None:
+        record, video_notes = prepare_video(job, config, models)
+      else:
+        record, video_notes = embed_part(part, job, config, models), part.notes
       recs.append(record)
       notes += [f'{job.video_id}: {n}' for n in video_notes]
     except SkippedVideo as e:
@@ -569,6 +702,12 @@ def _worker_init(config: PrepareConfig, static_run, depth_run, out_dir) -> None:
 def _worker_run(task: ShardTask) -> tuple[ShardTask, dict]:
   s = _WORKER_STATE
   return task, run_shard(task, s['out_dir'], s['config'], s['models'])
+
+
+def _worker_pose_cache(task: ShardTask) -> ShardTask:
+  s = _WORKER_STATE
+  write_pose_cache(task, s['out_dir'], s['config'], s['models'])
+  return task
 
 
 # ------------------------------------------------------------- the driver --
@@ -675,7 +814,7 @@ def prepare(jobs: Mapping[str, Sequence[VideoJob]], out_dir: str, config: Prepar
     emb_dim = -1  # known from the first record
   depth_source = os.path.abspath(depth_run) if depth_run else config.depth_source
   fingerprint = _fingerprint(config, emb_source, depth_source)
-  tasks = plan_shards(jobs, num_shards, fingerprint)
+  tasks = plan_shards(jobs, num_shards, fingerprint, _fingerprint(config, None, depth_source))
   _check_resumable(out_dir, tasks, overwrite)
   todo = [
       t for t in tasks
@@ -751,6 +890,7 @@ def prepare(jobs: Mapping[str, Sequence[VideoJob]], out_dir: str, config: Prepar
   if class_names is not None:
     manifest['class_names'] = [str(c) for c in class_names]
   records_lib.write_manifest(out_dir, manifest)
+  shutil.rmtree(os.path.join(out_dir, POSE_CACHE), ignore_errors=True)  # (Served its shards.)
   for b in bad_videos[:20]:
     log.warning('skipped %s (%s): %s', b['video_id'], b['reason'], b['message'])
   return {
@@ -758,5 +898,53 @@ def prepare(jobs: Mapping[str, Sequence[VideoJob]], out_dir: str, config: Prepar
           k: {kk: v[kk] for kk in ('num_records', 'num_shards')} for k, v in split_info.items()
       }, 'shards_written': len(todo), 'shards_skipped': len(tasks) - len(todo),
       'report': {k: report[k] for k in ('num_bad_lines', 'num_bad_videos', 'bad_video_reasons')},
+      'seconds': time.perf_counter() - start
+  }
+
+
+def prepare_poses(jobs: Mapping[str, Sequence[VideoJob]], out_dir: str, config: PrepareConfig, *,
+                  depth_run: str | None = None, models: Models | None = None, workers: int = 1,
+                  num_shards: int = 16, progress: bool = True) -> dict:
+  """Steps 1-6 but the CNN, ahead of `prepare` (resumable): ``<out_dir>/pose_cache``.
+
+  A later `prepare` with the same jobs, settings, depth run and
+  ``num_shards`` then only decodes the videos and runs the CNN on the
+  cached hand boxes (its records are those of a preparation without the
+  cache), e.g. while the static CNN is still training (``gesture-jax
+  demo``). `prepare` deletes the cache when it is done.
+
+  Args:
+    jobs, out_dir, config, depth_run, workers, num_shards, progress: as `prepare`.
+    models: already loaded depth estimators (workers = 1 only).
+
+  Returns:
+    {'shards_written', 'shards_skipped', 'seconds'}.
+  """
+  import tqdm
+  if workers < 1:
+    raise ValueError(f'workers must be >= 1, got {workers}')
+  if models is not None and workers > 1:
+    raise ValueError('in-memory models need workers=1; pass depth_run instead')
+  out_dir = files.check_writable_dir(out_dir, '--out')
+  if models is None and workers == 1:
+    models = load_models(config, None, depth_run)
+  depth_source = os.path.abspath(depth_run) if depth_run else config.depth_source
+  pose_fingerprint = _fingerprint(config, None, depth_source)
+  tasks = plan_shards(jobs, num_shards, pose_fingerprint, pose_fingerprint)
+  todo = [t for t in tasks if read_pose_cache(out_dir, t) is None]
+  start = time.perf_counter()
+  with tqdm.tqdm(total=sum(len(t.jobs) for t in todo), disable=not progress, unit='video',
+                 desc='poses', smoothing=0.1) as bar:
+    if workers == 1:
+      for task in todo:
+        write_pose_cache(task, out_dir, config, models, on_video=lambda: bar.update(1))
+    elif todo:
+      context = multiprocessing.get_context('spawn')
+      with context.Pool(min(workers, len(todo)), initializer=_worker_init,
+                        initargs=(config, None, depth_run, out_dir)) as pool:
+        for task in pool.imap_unordered(_worker_pose_cache, todo):
+          bar.update(len(task.jobs))
+  return {
+      'shards_written': len(todo), 'shards_skipped': len(tasks) - len(todo),
       'seconds': time.perf_counter() - start
   }

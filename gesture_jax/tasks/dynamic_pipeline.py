@@ -88,6 +88,25 @@ def prepare_synthetic(world_dir: str, out_dir: str, *, static_run: str | None,
   Returns:
     ``dynamic_prepare.prepare``'s summary.
   """
+  info, config, jobs, bad_lines = _synthetic_jobs(world_dir, depth_run, options)
+  return dynamic_prepare.prepare(jobs, out_dir, config, static_run=static_run, depth_run=depth_run,
+                                 bad_lines=bad_lines, workers=workers, num_shards=num_shards,
+                                 progress=progress, dataset='synthetic',
+                                 class_names=info['classes'])
+
+
+def prepare_synthetic_poses(world_dir: str, out_dir: str, *, depth_run: str | None = None,
+                            options: Mapping | None = None, workers: int = 2, num_shards: int = 4,
+                            progress: bool = True) -> dict:
+  """``dynamic_prepare.prepare_poses`` of a synthetic world: `prepare_synthetic`'s work
+  but the CNN, done ahead (same arguments but ``static_run``)."""
+  _, config, jobs, _ = _synthetic_jobs(world_dir, depth_run, options)
+  return dynamic_prepare.prepare_poses(jobs, out_dir, config, depth_run=depth_run, workers=workers,
+                                       num_shards=num_shards, progress=progress)
+
+
+def _synthetic_jobs(world_dir: str, depth_run: str | None, options: Mapping | None):
+  """(world info, PrepareConfig, jobs, bad list lines) of a synthetic world."""
   with open(os.path.join(world_dir, 'info.json')) as f:
     info = json.load(f)
   config = dynamic_prepare.PrepareConfig(
@@ -96,7 +115,4 @@ def prepare_synthetic(world_dir: str, out_dir: str, *, static_run: str | None,
           'depth_source': 'estimators' if depth_run else 'ground_truth', **dict(options or {})
       })
   jobs, bad_lines = dynamic_prepare.read_jobs(world_dir, with_ground_truth=True)
-  return dynamic_prepare.prepare(jobs, out_dir, config, static_run=static_run, depth_run=depth_run,
-                                 bad_lines=bad_lines, workers=workers, num_shards=num_shards,
-                                 progress=progress, dataset='synthetic',
-                                 class_names=info['classes'])
+  return info, config, jobs, bad_lines

@@ -168,6 +168,41 @@ def test_pose_only_resume_and_killed_shard(world, tmp_path):
                progress=False)
 
 
+def test_pose_cache_gives_the_records_of_one_pass(world, prepared, cnn, tmp_path, monkeypatch,
+                                                  caplog):
+  root, corrupt = world
+  one_pass, jobs, summary = prepared
+  _, bad = dp.read_jobs(root, with_ground_truth=True)
+  config = dp.PrepareConfig(focal_px=FOCAL, depth_source='ground_truth')
+  out = str(tmp_path / 'two_pass')
+  ahead = dp.prepare_poses(jobs, out, config, models=dp.Models(), num_shards=2, progress=False)
+  assert ahead['shards_written'] == 6
+  assert dp.prepare_poses(jobs, out, config, models=dp.Models(), num_shards=2,
+                          progress=False)['shards_written'] == 0  # resumable
+  cache = os.path.join(out, dp.POSE_CACHE)
+  names = sorted(os.listdir(cache))
+  with open(os.path.join(cache, names[0]), 'wb') as f:  # A damaged cache file is redone.
+    f.write(b'\x00garbled')
+  calls = []
+  pose_part = dp.pose_part
+  monkeypatch.setattr(dp, 'pose_part', lambda *a, **k: calls.append(a[0]) or pose_part(*a, **k))
+  models = dp.Models(dp.embedder_from_model(*cnn, SIZE), None)
+  two = dp.prepare(jobs, out, config, models=models, bad_lines=bad, num_shards=2, progress=False)
+  # Only the damaged shard's videos went through steps 1-6 again.
+  damaged = next(t for t in dp.plan_shards(jobs, 2, '')
+                 if dr.shard_name(t.split, t.index, t.num_shards) + '.msgpack' == names[0])
+  assert [j.video_id for j in calls] == [j.video_id for j in damaged.jobs]
+  assert 'unreadable pose cache' in caplog.text
+  for split in dp.SPLITS:
+    a, b = dr.read_split(one_pass, split), dr.read_split(out, split)
+    assert a.keys() == b.keys()
+    for key in a:
+      np.testing.assert_array_equal(a[key], b[key], err_msg=f'{split} {key}')
+  assert two['report'] == summary['report']  # The corrupt video: skipped in the cache too.
+  assert two['report']['bad_video_reasons'] == {'bad_video': 1}
+  assert not os.path.exists(cache)  # Served its shards.
+
+
 @pytest.mark.parametrize('t', [1, 9])
 def test_filter_padded_equals_filter_sequence(t):
   rng = np.random.default_rng(t)
