@@ -8,10 +8,12 @@ prepares them in this process (workers = 1) twice: pose only (the baseline)
 and with a default-width ``SmallCNN`` (random init: the timing does not
 depend on the weights) for the hand embeddings. A warm-up pass over the
 same videos compiles every bucket first, so the figures are steady-state.
-Prints the CPU model, videos/s of both, their ratio, a per-stage split of
-one pass (keypoint reading, video decoding, filtering + features, CNN), and
-the projected time for all of IsoGD (47,933 videos) on this machine with
-one worker and with ``--workers`` processes (assuming linear scaling).
+A third pass times what is left after ``prepare_poses`` (done ahead,
+untimed): decoding, crops and the CNN. Prints the CPU model, videos/s of
+each, their ratios, a per-stage split of one pass (keypoint reading, video
+decoding, filtering + features, CNN), and the projected time for all of
+IsoGD (47,933 videos) on this machine with one worker and with
+``--workers`` processes (assuming linear scaling).
 """
 
 from __future__ import annotations
@@ -102,18 +104,26 @@ def main():
       out = os.path.join(tmp, name.replace(' ', '_'))
       timed_pass(jobs, out, config, models)  # compile every bucket
       results[name] = timed_pass(jobs, out, config, models)
+    # What is left after `prepare_poses` ran ahead (the demo: beside the
+    # static CNN's training): decoding, crops and the CNN.
+    out = os.path.join(tmp, 'ahead')
+    for _ in range(2):  # (the first pass compiles)
+      dp.prepare_poses(jobs, out, config, models=pose_only, num_shards=1, progress=False)
+      results['CNN after prepare_poses'] = timed_pass(jobs, out, config, with_cnn)
     stages = stage_split(jobs, config, with_cnn)
   print(f'CPU: {cpu_model()} ({os.cpu_count()} cores); {n} videos of '
         f"{size['width']} x {size['height']}, {size['frames'][0]}-{size['frames'][1]} frames")
   for name, seconds in results.items():
     rate = n / seconds
     one = ISOGD_VIDEOS / rate
-    print(f'  {name:9s}: {rate:6.2f} videos/s; IsoGD ({ISOGD_VIDEOS} videos): '
+    print(f'  {name:23s}: {rate:6.2f} videos/s; IsoGD ({ISOGD_VIDEOS} videos): '
           f'{one / 3600:.2f} h with 1 worker, {one / 3600 / args.workers:.2f} h with '
           f'{args.workers} workers (linear scaling assumed)')
   print(
       f"  ratio with CNN / pose only (baseline): {results['with CNN'] / results['pose only']:.2f}x"
       ' the time')
+  print(f"  ratio CNN after prepare_poses / with CNN (baseline): "
+        f"{results['CNN after prepare_poses'] / results['with CNN']:.2f}x the time")
   total = sum(stages.values())
   print('  stages of one pass with the CNN (s): ' +
         ', '.join(f'{k} {v:.2f}' for k, v in stages.items()) + f' (sum {total:.2f})')
