@@ -699,15 +699,41 @@ def _worker_init(config: PrepareConfig, static_run, depth_run, out_dir) -> None:
                        models=load_models(config, static_run, depth_run))
 
 
-def _worker_run(task: ShardTask) -> tuple[ShardTask, dict]:
+def _worker_run(work: Callable, task: ShardTask) -> ShardTask:
   s = _WORKER_STATE
-  return task, run_shard(task, s['out_dir'], s['config'], s['models'])
-
-
-def _worker_pose_cache(task: ShardTask) -> ShardTask:
-  s = _WORKER_STATE
-  write_pose_cache(task, s['out_dir'], s['config'], s['models'])
+  work(task, s['out_dir'], s['config'], s['models'])
   return task
+
+
+def _start(config: PrepareConfig, out_dir: str, workers: int, models: Models | None,
+           static_run: str | None, depth_run: str | None) -> tuple[str, Models | None]:
+  """Checks the worker settings; (the checked out_dir, the models: loaded here if workers = 1)."""
+  if workers < 1:
+    raise ValueError(f'workers must be >= 1, got {workers}')
+  if models is not None and workers > 1:
+    raise ValueError('in-memory models need workers=1; pass static_run / depth_run instead')
+  out_dir = files.check_writable_dir(out_dir, '--out')
+  if models is None and workers == 1:
+    models = load_models(config, static_run, depth_run)
+  return out_dir, models
+
+
+def _run_tasks(work: Callable, todo: Sequence[ShardTask], out_dir: str, config: PrepareConfig,
+               models: Models | None, workers: int, runs: tuple, desc: str, progress: bool) -> None:
+  """``work(task, out_dir, config, models, on_video)`` for each task: here, or in spawned
+  worker processes that load ``runs`` = (static_run, depth_run) once; a tqdm bar."""
+  import tqdm
+  with tqdm.tqdm(total=sum(len(t.jobs) for t in todo), disable=not progress, unit='video',
+                 desc=desc, smoothing=0.1) as bar:
+    if workers == 1:
+      for task in todo:
+        work(task, out_dir, config, models, on_video=lambda: bar.update(1))
+    elif todo:
+      context = multiprocessing.get_context('spawn')
+      with context.Pool(min(workers, len(todo)), initializer=_worker_init,
+                        initargs=(config, *runs, out_dir)) as pool:
+        for task in pool.imap_unordered(functools.partial(_worker_run, work), todo):
+          bar.update(len(task.jobs))
 
 
 # ------------------------------------------------------------- the driver --
@@ -796,14 +822,7 @@ def prepare(jobs: Mapping[str, Sequence[VideoJob]], out_dir: str, config: Prepar
       ``overwrite`` is False.
     ValueError: bad settings (missing runs, in-memory models with workers > 1).
   """
-  import tqdm
-  if workers < 1:
-    raise ValueError(f'workers must be >= 1, got {workers}')
-  if models is not None and workers > 1:
-    raise ValueError('in-memory models need workers=1; pass static_run / depth_run instead')
-  out_dir = files.check_writable_dir(out_dir, '--out')
-  if models is None and workers == 1:
-    models = load_models(config, static_run, depth_run)
+  out_dir, models = _start(config, out_dir, workers, models, static_run, depth_run)
   if models is not None:
     if config.depth_source == 'estimators' and models.estimators is None:
       raise ValueError("depth_source 'estimators' needs depth estimators")
@@ -822,18 +841,8 @@ def prepare(jobs: Mapping[str, Sequence[VideoJob]], out_dir: str, config: Prepar
           {}).get('fingerprint') != t.fingerprint
   ]
   start = time.perf_counter()
-  bar = tqdm.tqdm(total=sum(len(t.jobs) for t in todo), disable=not progress, unit='video',
-                  desc='prepare', smoothing=0.1)
-  with bar:
-    if workers == 1:
-      for task in todo:
-        run_shard(task, out_dir, config, models, on_video=lambda: bar.update(1))
-    elif todo:
-      context = multiprocessing.get_context('spawn')
-      with context.Pool(min(workers, len(todo)), initializer=_worker_init,
-                        initargs=(config, static_run, depth_run, out_dir)) as pool:
-        for task, _ in pool.imap_unordered(_worker_run, todo):
-          bar.update(len(task.jobs))
+  _run_tasks(run_shard, todo, out_dir, config, models, workers, (static_run, depth_run), 'prepare',
+             progress)
   infos = {
       (t.split, t.index):
           records_lib.read_done(records_lib.shard_path(out_dir, t.split, t.index, t.num_shards))
@@ -920,30 +929,14 @@ def prepare_poses(jobs: Mapping[str, Sequence[VideoJob]], out_dir: str, config: 
   Returns:
     {'shards_written', 'shards_skipped', 'seconds'}.
   """
-  import tqdm
-  if workers < 1:
-    raise ValueError(f'workers must be >= 1, got {workers}')
-  if models is not None and workers > 1:
-    raise ValueError('in-memory models need workers=1; pass depth_run instead')
-  out_dir = files.check_writable_dir(out_dir, '--out')
-  if models is None and workers == 1:
-    models = load_models(config, None, depth_run)
+  out_dir, models = _start(config, out_dir, workers, models, None, depth_run)
   depth_source = os.path.abspath(depth_run) if depth_run else config.depth_source
   pose_fingerprint = _fingerprint(config, None, depth_source)
   tasks = plan_shards(jobs, num_shards, pose_fingerprint, pose_fingerprint)
   todo = [t for t in tasks if read_pose_cache(out_dir, t) is None]
   start = time.perf_counter()
-  with tqdm.tqdm(total=sum(len(t.jobs) for t in todo), disable=not progress, unit='video',
-                 desc='poses', smoothing=0.1) as bar:
-    if workers == 1:
-      for task in todo:
-        write_pose_cache(task, out_dir, config, models, on_video=lambda: bar.update(1))
-    elif todo:
-      context = multiprocessing.get_context('spawn')
-      with context.Pool(min(workers, len(todo)), initializer=_worker_init,
-                        initargs=(config, None, depth_run, out_dir)) as pool:
-        for task in pool.imap_unordered(_worker_pose_cache, todo):
-          bar.update(len(task.jobs))
+  _run_tasks(write_pose_cache, todo, out_dir, config, models, workers, (None, depth_run), 'poses',
+             progress)
   return {
       'shards_written': len(todo), 'shards_skipped': len(tasks) - len(todo),
       'seconds': time.perf_counter() - start

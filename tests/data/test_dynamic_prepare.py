@@ -203,6 +203,21 @@ def test_pose_cache_gives_the_records_of_one_pass(world, prepared, cnn, tmp_path
   assert not os.path.exists(cache)  # Served its shards.
 
 
+def test_worker_processes_write_the_records_of_one_process(world, tmp_path):
+  root, _ = world
+  jobs, bad = dp.read_jobs(root, with_ground_truth=True)
+  config = dp.PrepareConfig(focal_px=FOCAL, depth_source='ground_truth')
+  here, there = str(tmp_path / 'one'), str(tmp_path / 'two')
+  dp.prepare(jobs, here, config, bad_lines=bad, num_shards=2, progress=False)
+  assert dp.prepare_poses(jobs, there, config, workers=2, num_shards=2,
+                          progress=False)['shards_written'] == 6
+  dp.prepare(jobs, there, config, bad_lines=bad, workers=2, num_shards=2, progress=False)
+  for split in dp.SPLITS:
+    a, b = dr.read_split(here, split), dr.read_split(there, split)
+    for key in a:
+      np.testing.assert_array_equal(a[key], b[key], err_msg=f'{split} {key}')
+
+
 @pytest.mark.parametrize('t', [1, 9])
 def test_filter_padded_equals_filter_sequence(t):
   rng = np.random.default_rng(t)
