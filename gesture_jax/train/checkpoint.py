@@ -118,7 +118,10 @@ class Checkpointer:
   def _worse_than_kept(self, value: float) -> bool:
     if self._best_value is None:  # (A resumed run: read the kept step's metric once.)
       step = self.best.best_step()
-      kept = None if step is None else (self.best.metrics(step) or {}).get(self.best_metric)
+      try:
+        kept = None if step is None else (self.best.metrics(step) or {}).get(self.best_metric)
+      except Exception:  # (Damaged metrics: write, and let orbax rank the steps.)
+        kept = None
       self._best_value = None if kept is None else float(kept)
     best = self._best_value
     if best is None or not math.isfinite(value) or not math.isfinite(best):
