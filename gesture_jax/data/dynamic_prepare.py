@@ -681,8 +681,9 @@ def run_shard(task: ShardTask, out_dir: str, config: PrepareConfig, models: Mode
   path = records_lib.shard_path(out_dir, task.split, task.index, task.num_shards)
   records_lib.write_shard(path, recs, config.emb_dtype)
   info = {
-      'fingerprint': task.fingerprint, 'split': task.split, 'index': task.index,
-      'num_shards': task.num_shards, 'num_records': len(recs), 'label_counts': {
+      'fingerprint': task.fingerprint, 'pose_fingerprint': task.pose_fingerprint,
+      'split': task.split, 'index': task.index, 'num_shards': task.num_shards,
+      'num_records': len(recs), 'label_counts': {
           str(k): v for k, v in sequences.label_counts(r['label'] for r in recs).items()
       }, 'bad_videos': bad, 'notes': notes
   }
@@ -933,7 +934,13 @@ def prepare_poses(jobs: Mapping[str, Sequence[VideoJob]], out_dir: str, config: 
   depth_source = os.path.abspath(depth_run) if depth_run else config.depth_source
   pose_fingerprint = _fingerprint(config, None, depth_source)
   tasks = plan_shards(jobs, num_shards, pose_fingerprint, pose_fingerprint)
-  todo = [t for t in tasks if read_pose_cache(out_dir, t) is None]
+
+  def finished(t):  # Cached, or its shard already prepared with these settings.
+    done = records_lib.read_done(records_lib.shard_path(out_dir, t.split, t.index, t.num_shards))
+    return (done or {}).get('pose_fingerprint') == t.pose_fingerprint or read_pose_cache(
+        out_dir, t) is not None
+
+  todo = [t for t in tasks if not finished(t)]
   start = time.perf_counter()
   _run_tasks(write_pose_cache, todo, out_dir, config, models, workers, (None, depth_run), 'poses',
              progress)

@@ -201,6 +201,10 @@ def test_pose_cache_gives_the_records_of_one_pass(world, prepared, cnn, tmp_path
   assert two['report'] == summary['report']  # The corrupt video: skipped in the cache too.
   assert two['report']['bad_video_reasons'] == {'bad_video': 1}
   assert not os.path.exists(cache)  # Served its shards.
+  # A re-run (the demo's, resumed) finds the shards done and writes no cache.
+  assert dp.prepare_poses(jobs, out, config, models=dp.Models(), num_shards=2,
+                          progress=False)['shards_written'] == 0
+  assert not os.path.exists(cache)
 
 
 def test_worker_processes_write_the_records_of_one_process(world, tmp_path):
