@@ -4,4 +4,5 @@
   * ``safety``: speed and separation monitoring from the pseudo-3D skeleton.
   * ``robot``: the robot adapter interface and a simulated arm.
   * ``messages``: flatbuffers messages between the nodes, verified on receipt.
+  * ``transport``: pynng sockets between the nodes, bounded, loopback by default.
 """
