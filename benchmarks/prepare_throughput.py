@@ -106,8 +106,8 @@ def main():
       results[name] = timed_pass(jobs, out, config, models)
     # What is left after `prepare_poses` ran ahead (the demo: beside the
     # static CNN's training): decoding, crops and the CNN.
-    out = os.path.join(tmp, 'ahead')
-    for _ in range(2):  # (the first pass compiles)
+    for i in range(2):  # (the first pass compiles; a fresh folder each: a done shard is skipped)
+      out = os.path.join(tmp, f'ahead{i}')
       dp.prepare_poses(jobs, out, config, models=pose_only, num_shards=1, progress=False)
       results['CNN after prepare_poses'] = timed_pass(jobs, out, config, with_cnn)
     stages = stage_split(jobs, config, with_cnn)
