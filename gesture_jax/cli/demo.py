@@ -22,10 +22,10 @@ process (``--no-overlap``: one after the other) at a lower CPU priority
 (``nice`` 10) beside it, their output in ``<out>/world_depth.log``; so
 does stage 4's work up to the hand boxes (``dynamic_prepare.prepare_poses``:
 tracking, filtering, depths, pose vectors), leaving only the crops and the
-CNN for after stage 1. On 2 CPU
-cores one training process leaves a core partly idle (XLA's CPU convolutions
-do not use both cores fully): the world's rendering and the depth estimators
-fill it, and the static training, the longest stage, keeps most of the CPU.
+CNN for after stage 1. On 2 CPU cores one training process leaves a core
+partly idle (XLA's CPU convolutions do not use both cores fully): the
+background work fills it, and the static training, the longest stage, keeps
+most of the CPU.
 
 ``<out>/summary.json`` collects each stage's figures (``static.*``,
 ``depth.neck_rel_error``, ``dynamic.test_accuracy``, ``dynamic.num_classes``,
@@ -181,7 +181,7 @@ def _background_main(out: str, world: str, depth_config, depth_run: str, world_k
 
 
 class _Background:
-  """Stages 2 and 3 in a spawned process; `result()` waits for it and reads its figures."""
+  """Stages 2, 3 (and the pose pass) in a spawned process; `result()` waits and reads its figures."""
 
   def __init__(self, out: str, world: str, depth_config, depth_run: str, world_kwargs: dict,
                poses_dir: str | None = None):
