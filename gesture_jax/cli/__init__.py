@@ -12,6 +12,7 @@
     gesture-jax eval-dynamic --workdir checkpoints/dynamic
     gesture-jax pose3d --keypoints clip_json/ --out pose3d/
     gesture-jax export checkpoints/static --out gestures.gjx [--dynamic-run DIR]
+    gesture-jax runtime scenario --out runs/scenario
 
 A thin layer: one module per command group (``demo``, ``static``, ``generate``,
 ``depth``, ``prepare``, ``dynamic``, ``pose3d``, ``export``), each with
@@ -28,11 +29,12 @@ import argparse
 import logging
 import sys
 
-from gesture_jax.cli import demo, depth, dynamic, export, generate, pose3d, prepare, static, sweep
+from gesture_jax.cli import (demo, depth, dynamic, export, generate, pose3d, prepare, runtime,
+                             static, sweep)
 from gesture_jax.config import ConfigError
 
 # Commands that take --config.key=value overrides.
-CONFIG_COMMANDS = ('train', 'demo', 'train-depth', 'train-dynamic')
+CONFIG_COMMANDS = ('train', 'demo', 'train-depth', 'train-dynamic', 'runtime')
 # The errors a user can act on: reported in one line, exit status 2.
 USER_ERRORS = (ConfigError, FileNotFoundError, NotADirectoryError, PermissionError, FileExistsError,
                ValueError)
@@ -44,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
   parser.add_argument('-v', '--verbose', action='store_true', help='debug logging')
   sub = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
-  for module in (demo, static, generate, depth, dynamic, prepare, pose3d, export, sweep):
+  for module in (demo, static, generate, depth, dynamic, prepare, pose3d, export, sweep, runtime):
     module.add_parser(sub)
   return parser
 

@@ -64,16 +64,23 @@ PHASES = tuple(phase.value for phase in fsm.Phase)
 HANDS = ('left', 'right', 'unknown')  # messages.HANDS; 'unknown' when the node could not tell
 CONTROL_NUMBERS = ('speed', 'command_speed', 'limit', 'scaling', 'distance', 'force')
 CONTROL_COLUMNS = ('t',) + CONTROL_NUMBERS + ('phase',)
+# Optional columns: the robot's own clock (control periods x period, s).
+CONTROL_OPTIONAL = ('robot_t',)
 # Event lists: (required fields, optional fields with their defaults).
 EVENTS = {
     'detections': (('t', 'seq', 'hand', 'label', 'score', 'activated'), {}),
-    'activations': (('t', 'label', 'hand'), {'command': None}),
+    'activations': (('t', 'label', 'hand'), {'command': None, 'seq': None}),
     'transitions': (('t', 'from', 'to', 'event'), {}),
+    # The FSM's actions, as the controller carried them out.
+    'actions': (('t', 'action'), {'index': None, 'pose': None, 'reason': None, 'on': None}),
     'faults': (('t', 'source', 'reason'), {'cleared_t': None}),
-    'truth': (('t', 'seq', 'label', 'false_positive'), {}),
+    'truth': (('t', 'seq', 'label', 'false_positive'),
+              {'intended': None, 'lost': False, 'distance_m': None, 'beat': None, 'reflex': False}),
 }
-OPTIONAL_LISTS = ('truth',)
-TOP_LEVEL = ('version', 'control') + tuple(EVENTS)
+OPTIONAL_LISTS = ('truth', 'actions')
+# t0: the session start, seconds since the epoch (the times are relative to it).
+TOP_LEVEL = ('version', 't0', 'control') + tuple(EVENTS)
+OPTIONAL_KEYS = OPTIONAL_LISTS + ('t0',)
 
 # The figure: 12 x 12 inches at 100 dpi, 1200 x 1200 pixels.
 FIGSIZE_IN = (12.0, 12.0)
@@ -117,16 +124,17 @@ def _check_control(control) -> dict[str, list]:
   if not isinstance(control, Mapping):
     _fail('control', f'is a {type(control).__name__}, not a mapping of columns')
   missing = [name for name in CONTROL_COLUMNS if name not in control]
-  unknown = sorted(set(control) - set(CONTROL_COLUMNS))
+  unknown = sorted(set(control) - set(CONTROL_COLUMNS) - set(CONTROL_OPTIONAL))
   if missing:
     _fail('control', f'lacks the columns {missing} (columns: {", ".join(CONTROL_COLUMNS)})')
   if unknown:
     _fail('control', f'has unknown columns {unknown} (columns: {", ".join(CONTROL_COLUMNS)})')
-  for name in CONTROL_COLUMNS:
+  present = CONTROL_COLUMNS + tuple(n for n in CONTROL_OPTIONAL if n in control)
+  for name in present:
     if isinstance(control[name],
                   (str, bytes, Mapping)) or not isinstance(control[name], (Sequence, np.ndarray)):
       _fail(f'control.{name}', f'is a {type(control[name]).__name__}, not a list')
-  lengths = {name: len(control[name]) for name in CONTROL_COLUMNS}
+  lengths = {name: len(control[name]) for name in present}
   if len(set(lengths.values())) > 1:
     _fail(
         'control',
@@ -140,6 +148,8 @@ def _check_control(control) -> dict[str, list]:
   for name in CONTROL_NUMBERS:
     out[name] = [_control_number(name, i, v) for i, v in enumerate(control[name])]
   out['phase'] = [_phase(f'control.phase[{i}]', v) for i, v in enumerate(control['phase'])]
+  if 'robot_t' in control:
+    out['robot_t'] = [_time(f'control.robot_t[{i}]', v) for i, v in enumerate(control['robot_t'])]
   return out
 
 
@@ -206,9 +216,15 @@ def _check_events(name: str, events) -> list[dict]:
     if unknown:
       _fail(where,
             f'has unknown fields {unknown} (fields: {", ".join(required + tuple(optional))})')
-    record = {**optional, **event}
+    # Optional fields left out (or null, where null is their default) take
+    # their defaults unchecked.
     out.append(
-        {field: _check_field(f'{where}.{field}', field, value) for field, value in record.items()})
+        {
+            **optional, **{
+                field: _check_field(f'{where}.{field}', field, value) for field, value in event.items(
+                ) if not (value is None and field in optional and optional[field] is None)
+            }
+        })
     cleared = out[-1].get('cleared_t')
     if cleared is not None and cleared < out[-1]['t']:
       _fail(f'{where}.cleared_t', f'= {cleared} is before the fault began (t = {out[-1]["t"]})')
@@ -252,13 +268,15 @@ def check_log(log: Mapping) -> dict:
     _fail('version', 'is missing')
   if log['version'] != VERSION or isinstance(log['version'], bool):
     _fail('version', f'= {log["version"]!r} is not supported (expected {VERSION})')
-  missing = [key for key in TOP_LEVEL if key not in log and key not in OPTIONAL_LISTS]
+  missing = [key for key in TOP_LEVEL if key not in log and key not in OPTIONAL_KEYS]
   unknown = sorted(set(log) - set(TOP_LEVEL), key=str)
   if missing:
     _fail('', f'lacks the keys {missing} (keys: {", ".join(TOP_LEVEL)})')
   if unknown:
     _fail('', f'has unknown keys {unknown} (keys: {", ".join(TOP_LEVEL)})')
   out = {'version': VERSION, 'control': _check_control(log['control'])}
+  if 't0' in log:
+    out['t0'] = _time('t0', log['t0'])
   for name in EVENTS:
     out[name] = _check_events(name, log.get(name, []))
   _check_transitions(out['transitions'])

@@ -80,10 +80,13 @@ from gesture_jax.runtime import messages
 # The streams between the nodes and the kinds of message each carries.
 STREAMS = {
     'frames': ('frame',),
-    'skeleton': ('skeleton',),
+    # The frames follow the skeletons when the gesture node classifies images.
+    'skeleton': ('skeleton', 'frame'),
     'gesture': ('gesture',),
     'status': ('status',),
     'command': ('command',),
+    # The synthetic scene's ground truth (runtime.scenario).
+    'truth': ('skeleton', 'gesture'),
 }
 # Why a received buffer was rejected (the order of messages.decode's checks).
 REJECT_REASONS = ('oversized', 'truncated', 'wrong_schema', 'malformed')
@@ -524,7 +527,7 @@ class Publisher(_Endpoint):
     found = messages.identify(buf)
     if found != kind:
       raise ValueError(f'send: the buffer is a {found} message, not {kind!r}')
-    self._socket.send(buf)
+    self._socket.send(buf if isinstance(buf, bytes) else bytes(buf))  # encode gives a bytearray
     self.stats[kind] += 1
 
 

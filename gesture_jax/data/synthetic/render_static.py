@@ -125,11 +125,13 @@ class _Arm(NamedTuple):
   hand_centre: np.ndarray  # [2] wrist + (wrist - elbow) / 3
 
 
-def _place_forearm(rng, subject, width, height, focal_px) -> _Arm:
-  """Draws the hand depth, the forearm tilt and angle, and the hand centre."""
+def _place_forearm(rng, subject, width, height, focal_px, hand_depth_m=None) -> _Arm:
+  """Draws the hand depth (unless given), the forearm tilt and angle, and the hand centre."""
   cx, cy = width / 2.0, height / 2.0
   length_f = subject['forearm_length_m']
-  hand_depth = rng.uniform(*HAND_DEPTH_M)
+  hand_depth = rng.uniform(*HAND_DEPTH_M)  # drawn either way: the same rng stream
+  if hand_depth_m is not None:
+    hand_depth = float(hand_depth_m)
   body_depth = hand_depth + rng.uniform(0.05, 0.35)
   px_per_m = focal_px / hand_depth
   side_px = focal_px * hands_lib.HAND_EXTENT_M / hand_depth
@@ -379,7 +381,7 @@ def _named_joints(cam: _Camera, pts: dict, drawn: dict, arm: _Arm, side: str):
 
 def render_frame(rng: np.random.Generator, subject: dict, label: str, side: str, *,
                  width: int = WIDTH, height: int = HEIGHT, focal_px: float = FOCAL_PX,
-                 room: np.ndarray | None = None) -> dict:
+                 room: np.ndarray | None = None, hand_depth_m: float | None = None) -> dict:
   """Renders one RGB-D frame of `subject` signing `label` with hand `side`.
 
   The scene layout is drawn from `rng` before the hand pose, so one rng
@@ -395,6 +397,9 @@ def render_frame(rng: np.random.Generator, subject: dict, label: str, side: str,
     width, height, focal_px: pinhole camera, principal point (width / 2,
       height / 2).
     room: the subject's `canvas.room_background` (computed here if None).
+    hand_depth_m: the hand's distance from the camera, metres (None: drawn
+      from `HAND_DEPTH_M`); the rest of the layout is drawn from `rng` as
+      without it, so one rng state at several depths is one person walking.
 
   Returns:
     dict with
@@ -418,7 +423,10 @@ def render_frame(rng: np.random.Generator, subject: dict, label: str, side: str,
   # The person's right side is the image's left (the person faces us).
   outward = -1.0 if side == 'right' else 1.0
 
-  arm = _place_forearm(rng, subject, width, height, focal_px)
+  if hand_depth_m is not None and not 0.3 <= hand_depth_m <= WALL_DEPTH_M[0] - 0.4:
+    raise ValueError(f'hand_depth_m = {hand_depth_m} must be in [0.3, {WALL_DEPTH_M[0] - 0.4}] m '
+                     '(in front of the body and the wall)')
+  arm = _place_forearm(rng, subject, width, height, focal_px, hand_depth_m)
   pts = _body_points(rng, arm, subject, outward)
   if room is None:
     room = canvas_lib.room_background(subject, height, width)

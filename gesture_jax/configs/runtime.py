@@ -1,0 +1,123 @@
+"""The HRI runtime (thesis ch. 3.2.3, 3.5; SPEC 7): nodes, streams, FSM, safety, robot.
+
+    gesture-jax runtime scenario --out runs/scenario          # runtime:scenario
+    gesture-jax runtime up --config runtime:camera --out runs/cell \\
+        --config.gesture.static_run=checkpoints/demo/static
+    gesture-jax runtime up --config runtime:replay --out runs/replay \\
+        --config.source.path=recording/ --config.skeleton.path=recording_json/ \\
+        --config.gesture.static_run=checkpoints/demo/static
+
+Variants:
+  ``scenario`` (default): the synthetic scripted session of ch. 3.5
+    (``runtime.scenario.SESSION``), every node on its synthetic backend and
+    the gesture node replaying the scene's labels through the 5-frame
+    activation (set ``gesture.kind='static'`` and ``gesture.static_run`` to
+    classify the rendered frames with a trained CNN instead).
+  ``camera``: a webcam (``source.device``), MediaPipe from its own venv
+    (``skeleton.python``), the static CNN; the simulated arm.
+  ``replay``: an OpenSign ``.bin`` recording (``source.path``) with its
+    OpenPose JSON (``skeleton.path``), the static CNN; the simulated arm.
+
+Addresses (``addresses.<stream>``) default to ipc sockets in the run
+folder; tcp addresses must be loopback unless ``transport.allow_remote``.
+"""
+
+import ml_collections
+
+from gesture_jax.data import opensign_io
+from gesture_jax.runtime import fsm, robot, safety, scenario
+
+
+def get_config(arg=None):
+  arg = arg or 'scenario'
+  c = ml_collections.ConfigDict()
+  c.run_dir = ''  # set by the command line (--out)
+  c.addresses = ml_collections.ConfigDict()  # stream -> address; default ipc in run_dir
+  c.transport = ml_collections.ConfigDict({
+      'recv_timeout': 0.5, 'send_timeout': 0.1, 'queue': 4, 'reconnect': 0.05, 'allow_remote': False
+  })
+  c.source = ml_collections.ConfigDict({
+      'kind': 'synthetic',  # synthetic | video | webcam | opensign
+      'path': '',
+      'device': 0,
+      'loop': False,
+      'fps': 20.0,  # ch. 3.2.3: the pipeline ran at 20 Hz
+      'width': 320,
+      'height': 240,
+      'focal_px': 336.0
+  })
+  c.scene = ml_collections.ConfigDict({
+      'seed': 0,
+      'false_positive_rate': 0.04,
+      'flip_rate': 0.03,
+      'lost_rate': 0.01,
+      'script': [b._asdict() for b in scenario.SESSION],
+  })
+  c.skeleton = ml_collections.ConfigDict({
+      'kind': 'synthetic',  # synthetic | openpose | mediapipe
+      'path': '',  # openpose: the folder of JSON frames
+      'python': '',  # mediapipe: its venv's python
+      'truth_wait_s': 0.1,  # synthetic: how long to wait for a frame's truth
+  })
+  c.gesture = ml_collections.ConfigDict({
+      'kind': 'replay',  # replay (the scene's labels) | static (the CNN of static_run)
+      'static_run': '',
+      'depth_run': '',
+      'focal_px': 336.0,
+      'class_names': list(opensign_io.CLASSES),
+      # runtime.debounce: the same label again needs the hand relaxed, or this long.
+      'rearm_s': 2.0,
+  })
+  c.controller = ml_collections.ConfigDict({
+      'robot': 'scenario',  # simulated | scenario | <module>:<RobotAdapter class>
+      'start': list(scenario.ROBOT_START),
+      'gestures': dict(fsm.THESIS_GESTURES),
+      'skeleton_timeout_s': 0.5,
+      'gesture_timeout_s': 0.5,
+      'contact_threshold_n': 8.0,
+      'stop_time_s': 0.5,  # a Stop must bring the arm to rest within this
+      'max_speed': 0.3,
+      'position_gain': 2.0,
+      'admittance': 0.01,
+      'arrive_tolerance_m': 0.005,
+      'duration_s': 180.0,
+      'end_linger_s': 0.5,
+      'log_window_s': 0.0,  # keep the whole session in session.json (> 0: the last seconds)
+      'safety': safety.SafetyConfig()._asdict(),
+      'arm': robot.ArmConfig()._asdict(),
+      'camera': {
+          'width': 320,
+          'height': 240,
+          'focal_px': 336.0,
+          # The robot base in the camera frame (m): the arm to the left of the image centre.
+          'base_in_camera': [-0.3, 0.5, 0.9],
+          'robot_size_m': 0.15,
+      },
+  })
+  c.supervisor = ml_collections.ConfigDict({
+      'restart': True,
+      'max_restarts': 3,
+      'restart_delay_s': 0.2,
+      'stop_timeout_s': 10.0,
+      'nodes': ['source', 'skeleton', 'gesture', 'controller'],
+  })
+  if arg == 'scenario':
+    pass
+  elif arg == 'camera':
+    c.source.kind = 'webcam'
+    c.source.width, c.source.height = 640, 480
+    c.skeleton.kind = 'mediapipe'
+    c.gesture.kind = 'static'
+    c.controller.robot = 'simulated'
+    c.controller.duration_s = 24 * 3600.0
+    c.controller.log_window_s = 600.0
+  elif arg == 'replay':
+    c.source.kind = 'opensign'
+    c.skeleton.kind = 'openpose'
+    c.gesture.kind = 'static'
+    c.controller.robot = 'simulated'
+    c.controller.duration_s = 24 * 3600.0
+    c.controller.log_window_s = 600.0
+  else:
+    raise ValueError(f'unknown runtime config variant {arg!r}: use scenario, camera or replay')
+  return c

@@ -1,0 +1,480 @@
+"""The runtime's processes: source, skeleton, gesture, controller (thesis ch. 3.2.3, 3.5; SPEC 7).
+
+Each node is its own process, started by the supervisor
+(``runtime.supervisor``) as::
+
+    python -m gesture_jax.runtime.nodes <node> --config <run_dir>/runtime.json
+
+and each is a small loop around pure functions, with its I/O at the edges:
+
+  ``source``      reads or renders frames and holds the newest in a
+                  ``transport.FrameServer`` (request-reply; stale frames are
+                  dropped and counted). Backends: ``runtime.sources`` (video
+                  file, webcam, OpenSign ``.bin`` recording) or the
+                  synthetic scripted scene (``runtime.scenario``), which also
+                  publishes each frame's ground truth on the ``truth`` stream.
+  ``skeleton``    asks for the newest frame when it is free, extracts the
+                  person's BODY_25 keypoints (``runtime.skeletons``: OpenPose
+                  JSON replay, MediaPipe in its own venv; or the synthetic
+                  ground truth), measures each joint's depth in the frame's
+                  depth map, and publishes a Skeleton per frame (all-zero
+                  body when nobody is seen), preceded by the frame itself
+                  when the gesture node classifies images.
+  ``gesture``     labels both hands of every frame, with the static CNN
+                  (``inference.FramePredictor.step``: crops, joint depth
+                  kept unless confidence > 0.5, 5-frame activation) or by
+                  replaying the scene's labels through the same
+                  activation; debounces (``runtime.debounce``: one command
+                  per deliberate gesture); publishes one Gesture per hand
+                  and frame.
+  ``controller``  the FSM (``runtime.fsm``), speed and separation monitoring
+                  (``runtime.safety``) and the robot adapter
+                  (``runtime.robot``) in a ``period_s`` (5 ms) loop;
+                  publishes Status; writes the session log.
+
+Fail-safe (SPEC 7). The controller goes to a monitored stop, naming why,
+when skeleton or gesture messages stop for longer than their timeouts, and
+when the supervisor reports a dead node (a ``halt`` Command); it leaves it
+when the messages (or the node) are back. Perception must be live before
+INIT ends: the robot does not start a session blind.
+
+Every node writes ``<run_dir>/nodes/<node>.json`` (its counters, rejected
+messages by reason, pid) twice a second and when it stops; SIGTERM and
+SIGINT stop a node cleanly (sockets closed, files written), and a node
+dies with its supervisor (``PR_SET_PDEATHSIG``), so none is left orphaned.
+
+Why one module: the four loops share their context (config, addresses,
+stop flag, counters file) and are each a page long; split apart they
+would be four modules importing one another's helpers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from typing import Any, Mapping
+
+import numpy as np
+
+from gesture_jax import files
+from gesture_jax.runtime import messages, transport
+
+log = logging.getLogger(__name__)
+
+NODES = ('source', 'skeleton', 'gesture', 'controller')
+STATS_EVERY_S = 0.5
+PR_SET_PDEATHSIG = 1
+
+
+class Context:
+  """What a node loop needs: its config, addresses, stop flag and counters file."""
+
+  def __init__(self, name: str, config: Mapping):
+    self.name = name
+    self.config = config
+    self.run_dir = config['run_dir']
+    self.transport = transport.TransportConfig.from_mapping(config.get('transport'))
+    self.addresses = transport.addresses(config.get('addresses'), run_dir=self.run_dir,
+                                         allow_remote=self.transport.allow_remote)
+    self.stop = threading.Event()
+    self.counts: dict[str, Any] = {}
+    self._written = 0.0
+    self.started = time.time()
+
+  def write_stats(self, force: bool = False, **extra) -> None:
+    """Writes ``nodes/<name>.json`` (at most every ``STATS_EVERY_S`` unless ``force``)."""
+    now = time.monotonic()
+    if not force and now - self._written < STATS_EVERY_S:
+      return
+    self._written = now
+    path = os.path.join(self.run_dir, 'nodes', f'{self.name}.json')
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    record = {
+        'node': self.name, 'pid': os.getpid(), 'started': self.started, 'updated': time.time(),
+        **self.counts, **extra
+    }
+    files.write_json(path, record)
+
+
+def _read_json(path: str):
+  with open(path, encoding='utf-8') as f:
+    return json.load(f)
+
+
+def _rejected(stats: Mapping[str, int]) -> int:
+  return sum(stats.get(reason, 0) for reason in transport.REJECT_REASONS)
+
+
+# ----------------------------------------------------------------------------
+# source
+# ----------------------------------------------------------------------------
+
+
+def run_source(ctx: Context) -> int:
+  """Frames -> FrameServer (and the truth stream for the synthetic scene)."""
+  cfg = ctx.config['source']
+  synthetic = cfg['kind'] == 'synthetic'
+  fps = float(cfg['fps'])
+  with transport.FrameServer(ctx.addresses['frames'], ctx.transport) as server:
+    serving = threading.Thread(target=server.serve, args=(ctx.stop,), daemon=True)
+    serving.start()
+    if synthetic:
+      return _synthetic_source(ctx, server, fps)
+    from gesture_jax.runtime import sources  # pylint: disable=import-outside-toplevel
+    options = {
+        k: v for k, v in cfg.items() if k not in ('kind', 'focal_px') and v not in ('', None)
+    }
+    with sources.open_source({'kind': cfg['kind'], **options}) as source:
+      seq, next_t = 0, time.monotonic()
+      while not ctx.stop.is_set():
+        capture = source.read()
+        if capture is None:
+          log.info('source: end of stream after %d frames', seq)
+          break
+        server.offer(
+            messages.encode(
+                messages.FrameMessage(seq, time.time(), np.ascontiguousarray(capture.rgb),
+                                      capture.depth)))
+        seq += 1
+        ctx.counts = {'server': dict(server.stats), 'source': dict(source.stats)}
+        ctx.write_stats()
+        next_t = _pace(next_t, fps, ctx.stop)
+    ctx.write_stats(force=True)
+  return 0
+
+
+def _pace(next_t: float, fps: float, stop: threading.Event) -> float:
+  """Sleeps until the next frame time; returns the one after (no catching up)."""
+  next_t += 1.0 / fps
+  delay = next_t - time.monotonic()
+  if delay > 0:
+    stop.wait(delay)
+    return next_t
+  return time.monotonic()
+
+
+def _synthetic_source(ctx: Context, server, fps: float) -> int:
+  from gesture_jax.runtime import scenario  # pylint: disable=import-outside-toplevel
+  cfg, scene_cfg = ctx.config['source'], ctx.config['scene']
+  script = scenario.check_script(scene_cfg['script'])
+  scene = scenario.SyntheticScene(scene_cfg['seed'], width=cfg['width'], height=cfg['height'],
+                                  focal_px=cfg['focal_px'],
+                                  false_positive_rate=scene_cfg['false_positive_rate'],
+                                  flip_rate=scene_cfg['flip_rate'],
+                                  lost_rate=scene_cfg['lost_rate'])
+  truth_path = os.path.join(ctx.run_dir, 'truth.json')
+  rows = _read_json(truth_path) if os.path.exists(truth_path) else []
+  seq = rows[-1]['seq'] + 1 if rows else 0  # a restarted source goes on numbering
+  person, phase = scenario.init_person(script[0].distance_m if script else 2.0), 'init'
+  with transport.Publisher(ctx.addresses['truth'], ctx.transport) as truth_pub, \
+       transport.Subscriber(ctx.addresses['status'], ('status',), ctx.transport) as status_sub:
+    next_t = time.monotonic()
+    try:
+      while not ctx.stop.is_set():
+        while (buf := status_sub.recv(0.0)) is not None:
+          phase = messages.decode(buf, 'status').state or phase
+        now = time.time()
+        person, act = scenario.person_step(person, now, phase, script)
+        rgb, depth, truth = scene.render(seq, act)
+        truth_pub.send(
+            'skeleton',
+            messages.encode(
+                messages.SkeletonMessage(seq, now, truth.body, truth.left_hand, truth.right_hand,
+                                         track_id=0)))
+        truth_pub.send(
+            'gesture',
+            messages.encode(messages.GestureMessage(seq, now, truth.label, 1.0, False, truth.side)))
+        server.offer(messages.encode(messages.FrameMessage(seq, now, rgb, depth)))
+        rows.append({
+            't': now, 'seq': seq, 'label': truth.label, 'intended': truth.intended,
+            'false_positive': truth.false_positive, 'lost': truth.lost,
+            'distance_m': act.distance_m, 'beat': act.beat, 'reflex': act.reflex
+        })
+        seq += 1
+        ctx.counts = {
+            'server': dict(server.stats), 'status': dict(status_sub.stats), 'phase_seen': phase,
+            'beat': person.beat
+        }
+        if time.monotonic() - ctx._written >= 2.0:  # pylint: disable=protected-access
+          files.write_json(truth_path, rows)
+        ctx.write_stats()
+        next_t = _pace(next_t, fps, ctx.stop)
+    finally:
+      files.write_json(truth_path, rows)
+      ctx.write_stats(force=True)
+  return 0
+
+
+# ----------------------------------------------------------------------------
+# skeleton
+# ----------------------------------------------------------------------------
+
+
+class _TruthBuffer:
+  """The recent truth messages of one kind by seq, from the truth stream."""
+
+  def __init__(self, sub: transport.Subscriber, kind: str, keep: int = 256):
+    self.sub, self.kind, self.keep = sub, kind, keep
+    self.by_seq: dict[int, Any] = {}
+    self.late = 0
+
+  def get(self, seq: int, wait_s: float):
+    deadline = time.monotonic() + wait_s
+    while seq not in self.by_seq:
+      buf = self.sub.recv(max(0.0, deadline - time.monotonic()))
+      if buf is None:
+        self.late += 1
+        return None
+      message = messages.decode(buf, messages.identify(buf))
+      if messages.identify(buf) == self.kind:
+        self.by_seq[message.seq] = message
+      if len(self.by_seq) > self.keep:
+        for old in sorted(self.by_seq)[:len(self.by_seq) - self.keep]:
+          del self.by_seq[old]
+    return self.by_seq.pop(seq)
+
+
+def run_skeleton(ctx: Context) -> int:
+  """Frame requests -> keypoints + joint depth -> Skeleton (and Frame) messages."""
+  from gesture_jax.runtime import skeletons  # pylint: disable=import-outside-toplevel
+  cfg = ctx.config['skeleton']
+  forward = ctx.config['gesture']['kind'] == 'static'
+  truth_sub = backend = None
+  if cfg['kind'] == 'synthetic':
+    truth_sub = transport.Subscriber(ctx.addresses['truth'], ('skeleton', 'gesture'), ctx.transport)
+    truth = _TruthBuffer(truth_sub, 'skeleton')
+  else:
+    options = {k: v for k, v in cfg.items() if k not in ('kind', 'truth_wait_s') and v != ''}
+    backend = skeletons.open_backend({'kind': cfg['kind'], **options})
+  counts = {'frames': 0, 'no_person': 0}
+  try:
+    with transport.FrameClient(ctx.addresses['frames'], ctx.transport) as client, \
+         transport.Publisher(ctx.addresses['skeleton'], ctx.transport) as pub:
+      while not ctx.stop.is_set():
+        buf = client.request(ctx.transport.recv_timeout)
+        ctx.counts = {'client': dict(client.stats), 'publisher': dict(pub.stats), **counts}
+        ctx.write_stats()
+        if buf is None:
+          continue
+        frame = messages.decode(buf, 'frame')
+        if truth_sub is not None:
+          found = truth.get(frame.seq, float(cfg['truth_wait_s']))
+          detection = None if found is None or not np.any(found.body[:, 2] > 0) else found
+          counts['late_truth'] = truth.late
+        else:
+          detection = backend.extract(frame.seq, frame.rgb, frame.depth)
+        counts['frames'] += 1
+        if detection is None:
+          counts['no_person'] += 1
+          body = np.zeros((messages.BODY_JOINTS, 3), np.float32)
+          left = right = None
+          track = -1
+        else:
+          body, left, right = detection.body, detection.left_hand, detection.right_hand
+          track = detection.track_id
+        depth = skeletons.joint_depth_at(body, frame.depth)
+        if forward:
+          pub.send('frame', buf)
+        pub.send(
+            'skeleton',
+            messages.encode(
+                messages.SkeletonMessage(frame.seq, frame.timestamp, body, left, right,
+                                         None if frame.depth is None else depth, track)))
+  finally:
+    if truth_sub is not None:
+      truth_sub.close()
+    if backend is not None:
+      backend.close()
+    ctx.write_stats(force=True)
+  return 0
+
+
+# ----------------------------------------------------------------------------
+# gesture
+# ----------------------------------------------------------------------------
+
+
+class _ReplayLabels:
+  """The replay classifier: the scene's label for the signing hand, the rules for the rest.
+
+  A hand whose elbow or wrist is not detected is ``missing``; the hand that
+  is not signing hangs down (the None rule). The labels then go through the
+  same 5-frame activation as the CNN's (``inference.streaming.activation``).
+  """
+
+  def __init__(self, ctx: Context, class_names):
+    import jax  # pylint: disable=import-outside-toplevel
+    from gesture_jax.inference import frames, streaming  # pylint: disable=import-outside-toplevel
+    self.frames, self.class_names = frames, tuple(class_names)
+    self.sub = transport.Subscriber(ctx.addresses['truth'], ('gesture', 'skeleton'), ctx.transport)
+    self.truth = _TruthBuffer(self.sub, 'gesture')
+    self.wait_s = float(ctx.config['skeleton']['truth_wait_s'])
+    self.state = streaming.init_state()
+    self.activation = jax.jit(streaming.activation)
+
+  def step(self, skeleton: messages.SkeletonMessage, frame) -> list[tuple[str, float, bool]]:
+    del frame
+    from gesture_jax.pose import skeleton as sk  # pylint: disable=import-outside-toplevel
+    truth = self.truth.get(skeleton.seq, self.wait_s)
+    codes = []
+    for side, elbow, wrist in (('left', sk.LELBOW, sk.LWRIST), ('right', sk.RELBOW, sk.RWRIST)):
+      if skeleton.body[elbow, 2] <= 0 or skeleton.body[wrist, 2] <= 0 or truth is None:
+        codes.append(self.frames.MISSING)
+      elif truth.hand == side and truth.label in self.class_names:
+        codes.append(self.class_names.index(truth.label))
+      else:
+        codes.append(self.frames.none_label_of(self.class_names))
+    label = np.asarray(codes, np.int32)
+    count, fired, _ = self.activation(self.state, label)
+    self.state = self.state._replace(label=label, count=count)
+    names = self.frames.label_names(self.class_names, label)
+    return [(str(n), 1.0 if c >= self.frames.NONE else 0.0, bool(f))
+            for n, c, f in zip(names, codes, np.asarray(fired))]
+
+  def close(self):
+    self.sub.close()
+
+
+class _CnnLabels:
+  """The static CNN (``inference.load_frame_predictor``) in its camera-loop form."""
+
+  def __init__(self, ctx: Context):
+    from gesture_jax.inference import frame_predictor  # pylint: disable=import-outside-toplevel
+    cfg = ctx.config['gesture']
+    self.predictor = frame_predictor.load_frame_predictor(cfg['static_run'], cfg['depth_run'] or
+                                                          None, focal_px=cfg['focal_px'])
+    self.state = self.predictor.init_state()
+
+  def step(self, skeleton: messages.SkeletonMessage, frame) -> list[tuple[str, float, bool]]:
+    depth = frame.depth if frame.depth is not None or self.predictor.has_estimators else None
+    if depth is None and not self.predictor.has_estimators:
+      raise ValueError(f'frame {frame.seq} has no depth map and no depth run is configured '
+                       '(gesture.depth_run)')
+    self.state, out = self.predictor.step(self.state, frame.rgb, skeleton.body, depth)
+    return [
+        (str(out.hands.names[i]), float(out.hands.score[i]), bool(out.fired[i])) for i in range(2)
+    ]
+
+  def close(self):
+    pass
+
+
+def run_gesture(ctx: Context) -> int:
+  """Skeleton (+ Frame) messages -> per-hand labels and activation -> Gesture messages."""
+  cfg = ctx.config['gesture']
+  if cfg['kind'] == 'static':
+    labeller, kinds = _CnnLabels(ctx), ('skeleton', 'frame')
+  else:
+    labeller, kinds = _ReplayLabels(ctx, cfg['class_names']), ('skeleton',)
+  from gesture_jax.runtime import debounce  # pylint: disable=import-outside-toplevel
+  hands_state = {'left': debounce.init(), 'right': debounce.init()}
+  rearm_s = float(cfg['rearm_s'])
+  counts = {'frames': 0, 'activated': 0, 'debounced': 0, 'unpaired': 0}
+  pending = {}  # seq -> frame, for the CNN: frames come just before their skeleton
+  try:
+    with transport.Subscriber(ctx.addresses['skeleton'], kinds, ctx.transport) as sub, \
+         transport.Publisher(ctx.addresses['gesture'], ctx.transport) as pub:
+      while not ctx.stop.is_set():
+        buf = sub.recv(ctx.transport.recv_timeout)
+        ctx.counts = {'subscriber': dict(sub.stats), 'publisher': dict(pub.stats), **counts}
+        ctx.write_stats()
+        if buf is None:
+          continue
+        kind = messages.identify(buf)
+        if kind == 'frame':
+          frame = messages.decode(buf, 'frame')
+          pending = {frame.seq: frame}  # only the newest: a skeleton follows its frame
+          continue
+        skeleton = messages.decode(buf, 'skeleton')
+        frame = pending.pop(skeleton.seq, None)
+        if kind != 'skeleton' or ('frame' in kinds and frame is None):
+          counts['unpaired'] += 1
+          continue
+        for hand, (label, score, fired) in zip(('left', 'right'), labeller.step(skeleton, frame)):
+          if fired:
+            hands_state[hand], fired = debounce.debounce(hands_state[hand], label,
+                                                         skeleton.timestamp, rearm_s=rearm_s)
+            counts['debounced'] += int(not fired)
+          pub.send(
+              'gesture',
+              messages.encode(
+                  messages.GestureMessage(skeleton.seq, skeleton.timestamp, label,
+                                          min(max(score, 0.0), 1.0), fired, hand)))
+          counts['activated'] += int(fired)
+        counts['frames'] += 1
+  finally:
+    labeller.close()
+    ctx.write_stats(force=True)
+  return 0
+
+
+# ----------------------------------------------------------------------------
+# controller
+# ----------------------------------------------------------------------------
+
+
+def run_controller(ctx: Context) -> int:
+  """The FSM, safety and robot loop (``runtime.controller``)."""
+  from gesture_jax.runtime import controller  # pylint: disable=import-outside-toplevel
+  return controller.run(ctx)
+
+
+# ----------------------------------------------------------------------------
+# The process entry point
+# ----------------------------------------------------------------------------
+
+RUNNERS = {
+    'source': run_source,
+    'skeleton': run_skeleton,
+    'gesture': run_gesture,
+    'controller': run_controller,
+}
+
+
+def _die_with_parent() -> None:
+  """Linux: SIGTERM this process when its parent (the supervisor) dies."""
+  try:
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+  except (OSError, AttributeError):
+    pass
+
+
+def main(argv=None) -> int:
+  parser = argparse.ArgumentParser(prog='python -m gesture_jax.runtime.nodes')
+  parser.add_argument('node', choices=NODES)
+  parser.add_argument('--config', required=True, help='the run\'s runtime.json')
+  args = parser.parse_args(argv)
+  _die_with_parent()
+  logging.basicConfig(level=logging.INFO, format=f'%(asctime)s {args.node} %(levelname)s '
+                      '%(message)s')
+  with open(args.config, encoding='utf-8') as f:
+    config = json.load(f)
+  ctx = Context(args.node, config)
+
+  def stop(signum, frame):
+    del frame
+    log.info('%s: signal %d, stopping', args.node, signum)
+    ctx.stop.set()
+
+  signal.signal(signal.SIGTERM, stop)
+  signal.signal(signal.SIGINT, stop)
+  if os.getppid() == 1:  # the supervisor died before the prctl took effect
+    return 1
+  try:
+    return RUNNERS[args.node](ctx)
+  except Exception:  # pylint: disable=broad-except
+    log.exception('%s failed', args.node)
+    ctx.write_stats(force=True, error=f'{sys.exc_info()[0].__name__}: {sys.exc_info()[1]}')
+    return 1
+
+
+if __name__ == '__main__':
+  sys.exit(main())

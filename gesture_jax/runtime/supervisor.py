@@ -1,0 +1,259 @@
+"""``gesture-jax runtime up``: start the nodes, watch them, stop them (SPEC 7).
+
+``up(config)`` checks the whole config first (addresses, backends, files,
+script, FSM, safety and arm settings), writes it to
+``<run_dir>/runtime.json``, and starts each node of
+``supervisor.nodes`` as its own process (``python -m
+gesture_jax.runtime.nodes <node>``, in its own session, its output appended
+to ``<run_dir>/logs/<node>.log``). Then it watches them:
+
+  * the controller ending ends the run (exit code 0: the session reached
+    END, or was shut down);
+  * another node dying is reported to the controller at once (a ``halt``
+    Command naming the node and its exit code: the robot goes to a
+    monitored stop), and the node is restarted after ``restart_delay_s``,
+    at most ``max_restarts`` times; when no node is down any more, a
+    ``resume`` Command clears that cause (the controller's own message
+    timeouts still hold the stop until the messages are back);
+  * a source that ends its stream (a video file) ends the run.
+
+Stopping (Ctrl-C, SIGTERM, the end of the run): a ``shutdown`` Command
+first (the controller brings the arm to rest and writes its log), then
+SIGTERM to every node, then SIGKILL to any still running after
+``stop_timeout_s``. Nodes also die with the supervisor (``PR_SET_PDEATHSIG``
+in ``nodes``), so no process outlives it. ``<run_dir>/supervisor.json``
+records the pids, exit codes and restarts.
+
+Example::
+
+    from gesture_jax import config as config_lib
+    from gesture_jax.runtime import supervisor
+
+    cfg = config_lib.load_config('runtime:scenario')
+    cfg.run_dir = 'runs/scenario'
+    result = supervisor.up(cfg.to_dict())
+    result['controller_exit'], result['restarts']     # 0, {'source': 0, ...}
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from typing import Callable, Mapping
+
+from gesture_jax import files
+from gesture_jax.runtime import fsm, messages, nodes, robot, safety, scenario, transport
+
+log = logging.getLogger(__name__)
+
+POLL_S = 0.05
+SOURCE_KINDS = ('synthetic', 'video', 'webcam', 'opensign')
+SKELETON_KINDS = ('synthetic', 'openpose', 'mediapipe')
+GESTURE_KINDS = ('replay', 'static')
+
+
+def check_config(config: Mapping) -> dict:
+  """Checks a runtime config before anything starts; ValueError naming the key.
+
+  Returns the config as a plain dict with ``run_dir`` absolute.
+  """
+  config = dict(config)
+  if not config.get('run_dir'):
+    raise ValueError('runtime config: run_dir is empty (use --out DIR)')
+  config['run_dir'] = os.path.abspath(config['run_dir'])
+  tc = transport.TransportConfig.from_mapping(config.get('transport'))
+  transport.addresses(config.get('addresses'), run_dir=config['run_dir'],
+                      allow_remote=tc.allow_remote)
+  source, skeleton, gesture = config['source'], config['skeleton'], config['gesture']
+  sup = config['supervisor']
+  for key, value, kinds in (('source.kind', source['kind'],
+                             SOURCE_KINDS), ('skeleton.kind', skeleton['kind'], SKELETON_KINDS),
+                            ('gesture.kind', gesture['kind'], GESTURE_KINDS)):
+    if value not in kinds:
+      raise ValueError(f'runtime config: {key} = {value!r} is not one of {kinds}')
+  unknown = sorted(set(sup['nodes']) - set(nodes.NODES))
+  if unknown or not sup['nodes']:
+    raise ValueError(f'runtime config: supervisor.nodes {sup["nodes"]} must be some of '
+                     f'{nodes.NODES}')
+  synthetic_needed = source['kind'] == 'synthetic'
+  if (skeleton['kind'] == 'synthetic' or gesture['kind'] == 'replay') and not synthetic_needed:
+    raise ValueError('runtime config: skeleton.kind = synthetic and gesture.kind = replay need '
+                     "the synthetic scene (source.kind = 'synthetic')")
+  if source['kind'] in ('video', 'opensign') and not os.path.exists(source['path']):
+    raise FileNotFoundError(f'runtime config: source.path {source["path"]!r} does not exist')
+  if skeleton['kind'] == 'openpose' and not os.path.isdir(skeleton['path']):
+    raise FileNotFoundError(f'runtime config: skeleton.path {skeleton["path"]!r} is not a '
+                            'folder of OpenPose JSON')
+  if skeleton['kind'] == 'mediapipe' and not os.path.isfile(skeleton['python']):
+    raise FileNotFoundError(f'runtime config: skeleton.python {skeleton["python"]!r} is not '
+                            "the mediapipe venv's python")
+  if gesture['kind'] == 'static':
+    for key in ('static_run', 'depth_run'):
+      if (gesture[key] or key == 'static_run') and not os.path.isdir(gesture[key]):
+        raise FileNotFoundError(f'runtime config: gesture.{key} {gesture[key]!r} is not a run '
+                                'folder')
+  if synthetic_needed:
+    scenario.check_script(config['scene']['script'])
+    scenario.SyntheticScene(config['scene']['seed'], width=source['width'], height=source['height'],
+                            focal_px=source['focal_px'],
+                            false_positive_rate=config['scene']['false_positive_rate'],
+                            flip_rate=config['scene']['flip_rate'],
+                            lost_rate=config['scene']['lost_rate'])
+  cfg = config['controller']
+  fsm.make_config(cfg['gestures'])
+  safety.check_config(safety.SafetyConfig(**cfg['safety']))
+  robot.check_arm_config(robot.ArmConfig(**cfg['arm']))
+  for key in ('skeleton_timeout_s', 'gesture_timeout_s', 'contact_threshold_n', 'stop_time_s',
+              'max_speed', 'duration_s'):
+    if not float(cfg[key]) > 0:
+      raise ValueError(f'runtime config: controller.{key} = {cfg[key]!r} must be > 0')
+  if cfg['robot'] == 'scenario' and not synthetic_needed:
+    raise ValueError("runtime config: controller.robot = 'scenario' needs the synthetic scene")
+  return config
+
+
+class _Node:
+  """One node's process and history."""
+
+  def __init__(self, name: str, config_path: str, run_dir: str):
+    self.name, self.config_path = name, config_path
+    self.log_path = os.path.join(run_dir, 'logs', f'{name}.log')
+    self.proc: subprocess.Popen | None = None
+    self.pids, self.exits, self.restarts = [], [], 0
+    self.down_since: float | None = None
+
+  def start(self) -> None:
+    os.makedirs(os.path.dirname(self.log_path), exist_ok=True)
+    with open(self.log_path, 'ab') as out:
+      self.proc = subprocess.Popen([
+          sys.executable, '-m', 'gesture_jax.runtime.nodes', self.name, '--config', self.config_path
+      ], stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+    self.pids.append(self.proc.pid)
+    self.down_since = None
+    log.info('started %s (pid %d)', self.name, self.proc.pid)
+
+  def poll(self) -> int | None:
+    return None if self.proc is None else self.proc.poll()
+
+  def record(self) -> dict:
+    return {'pids': self.pids, 'exits': self.exits, 'restarts': self.restarts, 'log': self.log_path}
+
+
+def _send(pub: transport.Publisher, seq: int, kind: str, reason: str) -> None:
+  pub.send('command', messages.encode(messages.CommandMessage(seq, time.time(), kind, reason)))
+
+
+def up(config: Mapping, *, stop: threading.Event | None = None,
+       on_tick: Callable[[dict], None] | None = None) -> dict:
+  """Runs the nodes until the controller ends, ``stop`` is set, or Ctrl-C.
+
+  Args:
+    config: a runtime config (``configs/runtime.py``), as a mapping.
+    stop: set it to stop the run (from another thread).
+    on_tick: called every poll with ``{node: pid or None}`` (tests use it to
+      inject faults).
+
+  Returns:
+    ``{'controller_exit', 'restarts', 'nodes', 'run_dir', 'stopped_by'}``,
+    also written to ``<run_dir>/supervisor.json``.
+  """
+  config = check_config(config)
+  run_dir = config['run_dir']
+  os.makedirs(run_dir, exist_ok=True)
+  config_path = os.path.join(run_dir, 'runtime.json')
+  files.write_json(config_path, config)
+  tc = transport.TransportConfig.from_mapping(config['transport'])
+  addrs = transport.addresses(config['addresses'], run_dir=run_dir, allow_remote=tc.allow_remote)
+  sup = config['supervisor']
+  stop = stop or threading.Event()
+  procs = {name: _Node(name, config_path, run_dir) for name in sup['nodes']}
+  result = {'run_dir': run_dir, 'controller_exit': None, 'stopped_by': None}
+  previous = signal.getsignal(signal.SIGTERM)
+  if threading.current_thread() is threading.main_thread():
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+  seq = 0
+  try:
+    with transport.Publisher(addrs['command'], tc) as commands:
+      for node in procs.values():
+        node.start()
+      down: dict[str, str] = {}
+      while not stop.is_set():
+        now = time.monotonic()
+        for name, node in procs.items():
+          if node.proc is None:  # waiting to be restarted
+            if now - node.down_since >= float(sup['restart_delay_s']):
+              node.restarts += 1
+              node.start()
+              down.pop(name, None)
+              if not down:
+                _send(commands, seq, 'resume', f'{name} restarted')
+                seq += 1
+            continue
+          rc = node.poll()
+          if rc is None:
+            continue
+          node.exits.append(rc)
+          node.proc = None
+          if name == 'controller':
+            result['controller_exit'], result['stopped_by'] = rc, 'controller'
+            stop.set()
+            break
+          if name == 'source' and rc == 0 and config['source']['kind'] != 'synthetic':
+            result['stopped_by'] = 'end of stream'
+            stop.set()
+            break
+          down[name] = f'{name} died (exit code {rc})'
+          log.warning('%s', down[name])
+          _send(commands, seq, 'halt', '; '.join(down.values()))
+          seq += 1
+          if not sup['restart'] or node.restarts >= int(sup['max_restarts']):
+            result['stopped_by'] = f'{name} died {len(node.exits)} times'
+            stop.set()
+            break
+          node.down_since = now
+        if on_tick is not None:
+          on_tick({n: (p.proc.pid if p.proc is not None else None) for n, p in procs.items()})
+        stop.wait(POLL_S)
+      if result['stopped_by'] is None:
+        result['stopped_by'] = 'stop requested'
+      _send(commands, seq, 'shutdown', result['stopped_by'])
+      _stop_all(procs, float(sup['stop_timeout_s']))
+  except KeyboardInterrupt:
+    result['stopped_by'] = 'interrupted'
+    _stop_all(procs, float(sup['stop_timeout_s']))
+    raise
+  finally:
+    _stop_all(procs, float(sup['stop_timeout_s']))
+    if threading.current_thread() is threading.main_thread():
+      signal.signal(signal.SIGTERM, previous)
+    result['restarts'] = {name: node.restarts for name, node in procs.items()}
+    result['nodes'] = {name: node.record() for name, node in procs.items()}
+    files.write_json(os.path.join(run_dir, 'supervisor.json'), result)
+  if 'controller' in procs and result['controller_exit'] is None:
+    result['controller_exit'] = procs['controller'].exits[-1] if procs['controller'].exits else None
+  return result
+
+
+def _stop_all(procs: Mapping[str, _Node], timeout: float) -> None:
+  """SIGTERM every running node (the controller first), SIGKILL what is left after ``timeout``."""
+  order = sorted(procs.values(), key=lambda n: n.name != 'controller')
+  running = [n for n in order if n.proc is not None and n.proc.poll() is None]
+  for node in running:
+    node.proc.send_signal(signal.SIGTERM)
+  deadline = time.monotonic() + timeout
+  for node in running:
+    try:
+      node.proc.wait(max(0.0, deadline - time.monotonic()))
+    except subprocess.TimeoutExpired:
+      log.warning('%s did not stop in %.1f s; killing it', node.name, timeout)
+      node.proc.kill()
+      node.proc.wait()
+  for node in order:
+    if node.proc is not None and node.proc.poll() is not None:
+      node.exits.append(node.proc.returncode)
+      node.proc = None

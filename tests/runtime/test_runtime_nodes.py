@@ -1,0 +1,235 @@
+"""Running nodes against bad input, a flood of frames, Ctrl-C and a killed supervisor (issue 14)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pynng
+import pytest
+
+from gesture_jax import config as config_lib
+from gesture_jax.runtime import messages, supervisor, transport
+
+pytestmark = pytest.mark.slow
+
+CLI = [sys.executable, '-c', 'import sys; from gesture_jax.cli import main; sys.exit(main())']
+
+
+def _config(run_dir, nodes, *overrides):
+  cfg = config_lib.load_config('runtime:scenario', list(overrides))
+  cfg.run_dir = str(run_dir)
+  cfg.supervisor.nodes = list(nodes)
+  cfg.supervisor.restart = False
+  return cfg.to_dict()
+
+
+def _stats(run_dir, node):
+  try:
+    with open(os.path.join(run_dir, 'nodes', f'{node}.json')) as f:
+      return json.load(f)
+  except (OSError, ValueError):
+    return None
+
+
+def _wait(predicate, timeout, what):
+  deadline = time.monotonic() + timeout
+  while time.monotonic() < deadline:
+    value = predicate()
+    if value:
+      return value
+    time.sleep(0.05)
+  raise AssertionError(f'timed out after {timeout} s waiting for {what}')
+
+
+class _Running:
+  """``supervisor.up`` in a thread, stopped on exit."""
+
+  def __init__(self, config):
+    self.config, self.stop, self.result = config, threading.Event(), None
+    self.thread = threading.Thread(target=self._run, daemon=True)
+
+  def _run(self):
+    self.result = supervisor.up(self.config, stop=self.stop)
+
+  def __enter__(self):
+    self.thread.start()
+    return self
+
+  def __exit__(self, *exc):
+    self.stop.set()
+    self.thread.join(60)
+    assert not self.thread.is_alive()
+
+
+def _skeleton(seq):
+  body = np.zeros((25, 3), np.float32)
+  body[[3, 4, 6, 7]] = [[100, 150, 0.9], [110, 100, 0.9], [220, 150, 0.9], [210, 100, 0.9]]
+  return messages.encode(messages.SkeletonMessage(seq, time.time(), body))
+
+
+def _bad_buffers(valid: bytes):
+  rng = np.random.default_rng(0)
+  return {
+      'truncated': valid[:-9],
+      'oversized': valid + bytes(messages.MAX_BYTES['skeleton']),  # within nng's 2x limit
+      'wrong_schema': bytes(messages.encode(messages.GestureMessage(1, 0.0, 'L', 0.9))),
+      'random': rng.integers(0, 256, 200, dtype=np.uint8).tobytes(),
+  }
+
+
+def test_gesture_node_rejects_and_counts_bad_messages_and_keeps_serving(tmp_path):
+  run_dir = tmp_path / 'run'
+  config = _config(run_dir, ['gesture'], '--config.skeleton.truth_wait_s=0.0')
+  addrs = transport.addresses({}, run_dir=run_dir)
+  with pynng.Pub0(listen=addrs['skeleton']) as pub, \
+       transport.Subscriber(addrs['gesture'], ('gesture',)) as sub, _Running(config):
+    _wait(lambda: len(pub.pipes) >= 1 and _stats(run_dir, 'gesture'), 60, 'the gesture node')
+    assert sub.wait_for_peers(1, 10)
+    valid = bytes(_skeleton(7))
+    for buf in _bad_buffers(valid).values():
+      pub.send(buf)
+    pub.send(valid)
+    got = [
+        messages.decode(_wait(lambda: sub.recv(0.5), 10, 'a gesture'), 'gesture') for _ in range(2)
+    ]
+    assert [(g.seq, g.hand) for g in got] == [(7, 'left'), (7, 'right')]
+    # No truth stream: both hands have arms but no scene label -> missing.
+    assert [g.label for g in got] == ['missing', 'missing']
+
+    def counted():
+      stats = _stats(run_dir, 'gesture')['subscriber']
+      return stats if sum(stats[r] for r in transport.REJECT_REASONS) == 4 else None
+
+    stats = _wait(counted, 5, 'the rejected messages in nodes/gesture.json')
+  assert stats['truncated'] >= 1 and stats['oversized'] == 1 and stats['wrong_schema'] == 1
+  assert stats['delivered'] == 1
+
+
+def test_skeleton_node_rejects_bad_frames_and_keeps_serving(tmp_path):
+  run_dir = tmp_path / 'run'
+  config = _config(run_dir, ['skeleton'], '--config.skeleton.truth_wait_s=0.0')
+  addrs = transport.addresses({}, run_dir=run_dir)
+  frame = messages.encode(
+      messages.FrameMessage(3, time.time(), np.zeros((24, 32, 3), np.uint8),
+                            np.full((24, 32), 1.5, np.float32)))
+  replies = [
+      bytes(frame)[:-5],
+      bytes(messages.encode(messages.GestureMessage(1, 0.0, 'L', 0.5))), b'\x00' * 3,
+      bytes(frame)
+  ]
+  with pynng.Rep0(listen=addrs['frames'], recv_timeout=30_000) as rep, \
+       transport.Subscriber(addrs['skeleton'], ('skeleton',)) as sub, _Running(config):
+    for reply in replies:  # the node asks again after each rejected reply
+      rep.recv_msg()
+      assert sub.wait_for_peers(1, 10)  # its publisher is up: nothing published is lost
+      rep.send(reply)
+    skeleton = messages.decode(_wait(lambda: sub.recv(0.5), 10, 'a skeleton'), 'skeleton')
+    assert skeleton.seq == 3 and not skeleton.body.any()  # nobody in a black frame
+
+    def counted():
+      stats = (_stats(run_dir, 'skeleton') or {}).get('client', {})
+      return stats if sum(stats.get(r, 0) for r in transport.REJECT_REASONS) == 3 else None
+
+    stats = _wait(counted, 5, 'the rejected frames in nodes/skeleton.json')
+  assert stats['truncated'] == 2 and stats['wrong_schema'] == 1 and stats['delivered'] >= 1
+
+
+def test_source_node_ignores_bad_requests_and_drops_stale_frames_in_bounded_memory(tmp_path):
+  run_dir = tmp_path / 'run'
+  config = _config(run_dir, ['source'], '--config.source.fps=500.0')
+  addrs = transport.addresses({}, run_dir=run_dir)
+  with _Running(config):
+    stats = _wait(lambda: _stats(run_dir, 'source'), 60, 'the source node')
+    pid = stats['pid']
+    with pynng.Req0(dial=addrs['frames']) as req:
+      req.send(b'not a request')  # counted, never answered
+    with transport.FrameClient(addrs['frames']) as client:
+      frame = messages.decode(_wait(lambda: client.request(1.0), 10, 'a frame'), 'frame')
+      assert frame.rgb.shape == (240, 320, 3)
+
+      def rss_kb():
+        with open(f'/proc/{pid}/status') as f:
+          return next(int(line.split()[1]) for line in f if line.startswith('VmRSS'))
+
+      # The flood: the scene renders as fast as it can; one request a second.
+      time.sleep(2.0)
+      before, stale_before = rss_kb(), _stats(run_dir, 'source')['server']['stale']
+      for _ in range(6):
+        assert client.request(1.0) is not None
+        time.sleep(1.0)
+      after, server = rss_kb(), _stats(run_dir, 'source')['server']
+  frame_mb = 240 * 320 * 7 / 1e6  # RGB + float32 depth
+  dropped = server['stale'] - stale_before
+  assert dropped * frame_mb > 50  # more than 50 MB of frames went stale...
+  assert after - before < 15_000  # ...and the source grew by less than 15 MB
+  assert server['bad_requests'] == 1
+
+
+def test_nothing_listens_beyond_loopback_unless_configured(tmp_path):
+  base = _config(tmp_path / 'run', ['source'])
+  assert all(
+      a.startswith('ipc://' + str(tmp_path / 'run'))
+      for a in transport.addresses({}, run_dir=tmp_path / 'run').values())
+  for address in ('tcp://0.0.0.0:5555', 'tcp://10.1.2.3:5555', 'tcp://*:5555'):
+    with pytest.raises(ValueError, match='beyond loopback'):
+      supervisor.check_config(dict(base, addresses={'frames': address}))
+  supervisor.check_config(
+      dict(base, addresses={'frames': 'tcp://0.0.0.0:5555'},
+           transport=dict(base['transport'], allow_remote=True)))
+  supervisor.check_config(dict(base, addresses={'frames': 'tcp://127.0.0.1:5555'}))
+
+
+@pytest.mark.parametrize('key,value,match', [
+    ('source.kind', 'kinect', 'source.kind'),
+    ('gesture.kind', 'static', 'gesture.static_run'),
+    ('controller.skeleton_timeout_s', -1.0, 'skeleton_timeout_s'),
+])
+def test_check_config_names_the_bad_key(tmp_path, key, value, match):
+  config = _config(tmp_path / 'run', ['source'])
+  section, name = key.split('.')
+  config[section] = dict(config[section], **{name: value})
+  with pytest.raises((ValueError, FileNotFoundError), match=match):
+    supervisor.check_config(config)
+
+
+def _alive(pid):
+  try:
+    with open(f'/proc/{pid}/stat') as f:
+      return f.read().split(') ')[1][0] != 'Z'
+  except OSError:
+    return False
+
+
+def _node_pids(run_dir):
+  return [
+      (_stats(run_dir, n) or {}).get('pid') for n in ('source', 'skeleton', 'gesture', 'controller')
+  ]
+
+
+def test_ctrl_c_stops_every_node(tmp_path):
+  run_dir = tmp_path / 'run'
+  proc = subprocess.Popen(CLI + ['runtime', 'up', '--out', str(run_dir)], stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT)
+  pids = _wait(lambda: all(_node_pids(run_dir)) and _node_pids(run_dir), 90, 'four nodes')
+  proc.send_signal(signal.SIGINT)
+  out, _ = proc.communicate(timeout=60)
+  assert proc.returncode == 130, out.decode()[-2000:]
+  assert not [pid for pid in pids if _alive(pid)]
+  record = json.load(open(run_dir / 'supervisor.json'))
+  assert record['stopped_by'] == 'interrupted'
+  assert os.path.exists(run_dir / 'session.json')  # the controller wrote its log on the way out
+
+
+def test_nodes_die_with_a_killed_supervisor(tmp_path):
+  run_dir = tmp_path / 'run'
+  proc = subprocess.Popen(CLI + ['runtime', 'up', '--out', str(run_dir)], stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
+  pids = _wait(lambda: all(_node_pids(run_dir)) and _node_pids(run_dir), 90, 'four nodes')
+  proc.kill()
+  proc.wait()
+  _wait(lambda: not [pid for pid in pids if _alive(pid)], 30, 'the orphaned nodes to exit')
