@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing
 import os
 import platform
@@ -82,6 +83,8 @@ def parse_args(argv=None):
   p.add_argument('--steps', type=int, default=40, help='timed gesture-node steps')
   p.add_argument('--quick', action='store_true', help='30 frames, 1.5 s, 5 steps (smoke run)')
   p.add_argument('--json', default='', help='also write the table (and details) here')
+  p.add_argument('--default-malloc', action='store_true',
+                 help="glibc's default malloc thresholds (not the nodes' NODE_ENV)")
   args = p.parse_args(argv)
   if args.quick:
     args.frames, args.seconds, args.steps = 30, 1.5, 5
@@ -188,10 +191,21 @@ def joint_depth(depth: np.ndarray, pose: np.ndarray) -> np.ndarray:
 
 
 def source_main(address: str, fps: float, listening, stop, results) -> None:
-  """Encodes and offers frames, at ``fps`` (0: as fast as it can), until ``stop``."""
+  """Offers frames until ``stop``: encoded at ``fps``, or pre-encoded as fast as taken (fps 0).
+
+  At 20 fps each frame is encoded when it is offered, stamped just before.
+  At max rate the source measures what the transport carries: it offers a
+  pre-encoded frame (one of four) whenever the slot was emptied, and sleeps
+  0.2 ms between looks, so that its loop does not hold the interpreter lock
+  that the serving thread needs (a camera's capture loop waits for the
+  camera the same way). Those frames carry old stamps: no latency there.
+  """
   from gesture_jax.runtime import messages, transport
   frames = make_frames()
   encode_s, offer_s = [], []
+  prepared = [
+      bytes(messages.encode(messages.FrameMessage(i, 0.0, *f))) for i, f in enumerate(frames)
+  ]
   with transport.FrameServer(address) as server:
     listening.set()
     server.wait_for_peers(1, timeout=RESULT_TIMEOUT_S)
@@ -199,9 +213,18 @@ def source_main(address: str, fps: float, listening, stop, results) -> None:
     serving.start()
     seq, tick = 0, time.monotonic()
     while not stop.is_set():
-      if fps:
-        tick += 1.0 / fps
-        time.sleep(max(0.0, tick - time.monotonic()))
+      if not fps:
+        if server.held_bytes:
+          time.sleep(0.0002)
+          continue
+        start = time.perf_counter()
+        buf = prepared[seq % len(prepared)]
+        server.offer(buf)
+        offer_s.append(time.perf_counter() - start)
+        seq += 1
+        continue
+      tick += 1.0 / fps
+      time.sleep(max(0.0, tick - time.monotonic()))
       rgb, depth = frames[seq % len(frames)]
       start = time.perf_counter()
       buf = messages.encode(messages.FrameMessage(seq, time.time(), rgb, depth))
@@ -212,9 +235,23 @@ def source_main(address: str, fps: float, listening, stop, results) -> None:
       seq += 1
     serving.join()
     results.put({
-        'stats': dict(server.stats), 'encode_ms': median_ms(encode_s),
+        'stats': dict(server.stats), 'encode_ms': median_ms(encode_s) if encode_s else math.nan,
         'offer_ms': median_ms(offer_s), 'frame_bytes': len(buf)
     })
+
+
+def raw_server_main(address: str, payload_bytes: int, listening, stop) -> None:
+  """The baseline: pynng's own rep0 answering every request with the same bytes."""
+  import pynng
+  payload = bytes(payload_bytes)
+  with pynng.Rep0(listen=address, recv_timeout=100) as rep:
+    listening.set()
+    while not stop.is_set():
+      try:
+        rep.recv_msg()
+      except pynng.Timeout:
+        continue
+      rep.send(payload)
 
 
 def subscriber_main(address: str, ready, stop, results) -> None:
@@ -352,6 +389,32 @@ def transport_run(scheme: str, fps: float, json_paths: list[str], args) -> dict:
   }
 
 
+def raw_run(scheme: str, payload_bytes: int, args) -> dict:
+  """pynng req0/rep0 of ``payload_bytes`` bytes, nothing else: the library's own floor."""
+  import pynng
+  ctx = multiprocessing.get_context('spawn')
+  with tempfile.TemporaryDirectory(prefix='gjraw', dir='/tmp') as run_dir:
+    address = stream_addresses(scheme, run_dir)[0]
+    listening, stop = ctx.Event(), ctx.Event()
+    child = ctx.Process(target=raw_server_main, args=(address, payload_bytes, listening, stop))
+    child.start()
+    try:
+      wait_started((listening,), (child,), scheme)
+      with pynng.Req0(dial=address, recv_timeout=5000) as req:
+        times = []
+        deadline = time.perf_counter() + args.seconds
+        while len(times) < WARMUP_FRAMES + args.frames and time.perf_counter() < deadline:
+          start = time.perf_counter()
+          req.send(b'x')
+          req.recv_msg().bytes  # pylint: disable=expression-not-assigned
+          times.append(time.perf_counter() - start)
+    finally:
+      stop.set()
+      child.join(RESULT_TIMEOUT_S)
+  times = times[WARMUP_FRAMES:]
+  return {'scheme': scheme, 'request_ms': median_ms(times), 'fps': len(times) / sum(times)}
+
+
 def codec_vs_copy(repeats: int) -> dict:
   """Medians (ms) of encode, decode, and a plain NumPy copy of the same frame, in this process."""
   from gesture_jax.runtime import messages
@@ -427,7 +490,7 @@ def gesture_node(steps: int) -> dict:
 # ----------------------------------------------------------------------------
 
 
-def table_rows(runs: list[dict], codec: dict, node: dict, machine: str) -> list[dict]:
+def table_rows(runs: list[dict], raws: dict, codec: dict, node: dict, machine: str) -> list[dict]:
 
   def row(figure, ours, baseline, ratio):
     return {
@@ -437,10 +500,21 @@ def table_rows(runs: list[dict], codec: dict, node: dict, machine: str) -> list[
   budget = f'{FRAME_BUDGET_MS:.0f} ms frame budget (20 fps)'
   rows = []
   for run in runs:
-    mode = f"{run['scheme']}, {'20 fps source' if run['fps_target'] else 'max-rate source'}"
+    paced = bool(run['fps_target'])
+    mode = f"{run['scheme']}, {'20 fps source' if paced else 'max rate (pre-encoded frames)'}"
+    raw = raws[run['scheme']]
     rows.append(
         row(f'{mode}: frames/s delivered', f"{run['fps']:.1f}", 'thesis 20 fps',
             f"{run['fps'] / THESIS_FPS:.2f}x"))
+    if not paced:
+      rows.append(
+          row(f'{mode}: frames/s delivered', f"{run['fps']:.1f}",
+              f"raw pynng req/rep of the same bytes {raw['fps']:.1f}",
+              f"{run['fps'] / raw['fps']:.2f}"))
+      rows.append(
+          row(f'{mode}: request (transport + verify), median ms', f"{run['request_ms']:.2f}",
+              f"raw pynng request {raw['request_ms']:.2f} ms",
+              f"{run['request_ms'] / raw['request_ms']:.2f}x"))
     rows.append(
         row(f'{mode}: stale frames dropped', f"{run['stale']}", f"{run['offered']} offered",
             f"{run['stale'] / max(run['offered'], 1):.2f}"))
@@ -448,28 +522,32 @@ def table_rows(runs: list[dict], codec: dict, node: dict, machine: str) -> list[
         row(f'{mode}: skeletons received by the subscriber', f"{run['skeletons_received']}",
             f"{run['frames']} published",
             f"{run['skeletons_received'] / max(run['frames'], 1):.2f}"))
+    if not paced:
+      rows.append(
+          row(f'{mode}: replay backend step (read JSON + encode + publish, ms)',
+              f"{run['backend_ms']:.2f}", budget, f"{run['backend_ms'] / FRAME_BUDGET_MS:.3f}"))
+      continue
     for name, key in (('frame latency, stamp -> skeleton side', 'frame_latency_ms'),
                       ('skeleton latency, stamp -> subscriber', 'skeleton_latency_ms')):
       p50, p99 = run[key]
       rows.append(
           row(f'{mode}: {name}, p50 / p99 (ms)', f'{p50:.2f} / {p99:.2f}', budget,
               f'{p50 / FRAME_BUDGET_MS:.3f} / {p99 / FRAME_BUDGET_MS:.3f}'))
-    if run['fps_target']:
-      # The skeleton side waits for each frame: the stamp -> decoded age is the whole
-      # overhead; transport + verification is what encode, offer and decode leave of it.
-      overhead = run['frame_latency_ms'][0]
-      transport_ms = overhead - run['encode_ms'] - run['offer_ms'] - run['decode_ms']
-      pieces = f"transport + verify {transport_ms:.2f}"
-    else:
-      # The skeleton side finds a frame waiting: the request is transport + verification.
-      overhead = run['encode_ms'] + run['offer_ms'] + run['request_ms'] + run['decode_ms']
-      pieces = f"request {run['request_ms']:.2f}"
+    # The skeleton side waits for each frame: the stamp -> decoded age is the whole
+    # overhead; transport + verification is what encode, offer and decode leave of it.
+    overhead = run['frame_latency_ms'][0]
+    transport_ms = overhead - run['encode_ms'] - run['offer_ms'] - run['decode_ms']
     run['overhead_ms'] = overhead
     rows.append(
         row(
             f"{mode}: runtime overhead per frame (ms): encode {run['encode_ms']:.2f} + offer "
-            f"{run['offer_ms']:.2f} + {pieces} + decode {run['decode_ms']:.2f}", f'{overhead:.2f}',
-            budget, f'{overhead / FRAME_BUDGET_MS:.3f}'))
+            f"{run['offer_ms']:.2f} + transport + verify {transport_ms:.2f} + decode "
+            f"{run['decode_ms']:.2f}", f'{overhead:.2f}', budget,
+            f'{overhead / FRAME_BUDGET_MS:.3f}'))
+    rows.append(
+        row(f'{mode}: runtime overhead per frame (ms)', f'{overhead:.2f}',
+            f"raw pynng request of the same bytes {raw['request_ms']:.2f} ms",
+            f"{overhead / raw['request_ms']:.2f}x"))
     rows.append(
         row(f'{mode}: replay backend step (read JSON + encode + publish, ms)',
             f"{run['backend_ms']:.2f}", budget, f"{run['backend_ms'] / FRAME_BUDGET_MS:.3f}"))
@@ -494,7 +572,7 @@ def markdown(rows: list[dict]) -> str:
   return '\n'.join(lines)
 
 
-def goal_lines(runs: list[dict]) -> list[str]:
+def goal_lines(runs: list[dict], raws: dict) -> list[str]:
   """Frames/s of the max-rate run, overhead of the 20 fps run (nothing waits there)."""
   lines = []
   for scheme in dict.fromkeys(run['scheme'] for run in runs):
@@ -502,18 +580,30 @@ def goal_lines(runs: list[dict]) -> list[str]:
     paced = next(r for r in runs if r['scheme'] == scheme and r['fps_target'])
     fps_ok = 'met' if fast['fps'] >= GOAL_FPS else 'not met'
     overhead_ok = 'met' if paced['overhead_ms'] <= GOAL_OVERHEAD_MS else 'not met'
-    lines.append(f'goals, {scheme}: >= {GOAL_FPS:.0f} frames/s at max rate: {fast["fps"]:.1f} '
+    lines.append(f'goals, {scheme}: >= {GOAL_FPS:.0f} frames/s transport: {fast["fps"]:.1f} '
                  f'({fps_ok}); overhead <= {GOAL_OVERHEAD_MS:.0f} ms per frame at 20 fps: '
-                 f'{paced["overhead_ms"]:.2f} ms ({overhead_ok})')
+                 f'{paced["overhead_ms"]:.2f} ms ({overhead_ok}; pynng alone moves the frame in '
+                 f'{raws[scheme]["request_ms"]:.2f} ms)')
   return lines
+
+
+NODE_ENV_KEYS = ('MALLOC_MMAP_THRESHOLD_', 'MALLOC_TRIM_THRESHOLD_')
 
 
 def main(argv=None):
   args = parse_args(argv)
+  if not args.default_malloc and any(k not in os.environ for k in NODE_ENV_KEYS):
+    # Run as the nodes run (runtime.supervisor.node_environment): glibc's
+    # thresholds are read at process start, so start again with them.
+    import sys
+    from gesture_jax.runtime import supervisor
+    os.execve(sys.executable, [sys.executable] + sys.argv, supervisor.node_environment())
   machine = f'{cpu_model()} ({os.cpu_count()} cores)'
   print(
       f'CPU: {machine}, load average {os.getloadavg()[0]:.1f}; {args.frames} frames or '
-      f'{args.seconds} s per run, {WIDTH}x{HEIGHT} RGB uint8 + float32 depth', flush=True)
+      f'{args.seconds} s per run, {WIDTH}x{HEIGHT} RGB uint8 + float32 depth; malloc '
+      f"{'glibc defaults' if args.default_malloc else 'as the nodes (supervisor.NODE_ENV)'}",
+      flush=True)
   runs = []
   with tempfile.TemporaryDirectory(prefix='gjop') as json_dir:
     json_paths = write_openpose_frames(json_dir, args.frames)
@@ -524,19 +614,26 @@ def main(argv=None):
             f"  {scheme}, {'20 fps' if fps else 'max rate'}: {run['frames']} frames in "
             f"{run['window_s']:.1f} s", flush=True)
         runs.append(run)
+  raws = {}
+  for scheme in ('ipc', 'tcp'):
+    raws[scheme] = raw_run(scheme, runs[0]['frame_bytes'], args)
+    print(f"  {scheme}, raw pynng: {raws[scheme]['request_ms']:.2f} ms per request", flush=True)
   codec = codec_vs_copy(10 if args.quick else 50)
   node = gesture_node(args.steps)
   print(f"  gesture node: first call (compile) {node['first_call_s']:.1f} s", flush=True)
-  rows = table_rows(runs, codec, node, machine)
+  rows = table_rows(runs, raws, codec, node, machine)
   print()
   print(markdown(rows))
   print()
-  for line in goal_lines(runs):
+  for line in goal_lines(runs, raws):
     print(line)
   print(f'load average at the end: {os.getloadavg()[0]:.1f} (the source, the skeleton side and '
         f'the subscriber share {os.cpu_count()} cores)')
   if args.json:
-    details = {'runs': runs, 'codec_ms': codec, 'gesture_node': node, 'args': vars(args)}
+    details = {
+        'runs': runs, 'raw_pynng': raws, 'codec_ms': codec, 'gesture_node': node,
+        'args': vars(args), 'malloc': {k: os.environ.get(k) for k in NODE_ENV_KEYS}
+    }
     with open(args.json, 'w') as f:
       json.dump({'rows': rows, 'details': details}, f, indent=2, default=str)
 

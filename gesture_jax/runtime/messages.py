@@ -375,14 +375,33 @@ def encode(message) -> bytearray:
     if type(message) is cls:
       builder = flatbuffers.Builder(_size_hint(message))
       builder.FinishSizePrefixed(build(builder, message), IDENTIFIERS[kind])
-      return builder.Output()
+      # The message is the builder's buffer from its head on. Output() would
+      # copy it; deleting a bytearray's prefix does not (CPython moves the
+      # start), which matters for a 2 MB frame.
+      buf = builder.Bytes
+      del buf[:builder.Head()]
+      return buf
   raise ValueError(f'cannot encode a {type(message).__name__} (messages: '
                    f'{", ".join(c.__name__ for c in _ENCODERS)})')
 
 
 def _size_hint(message) -> int:
   arrays = [np.asarray(v) for v in message if isinstance(v, np.ndarray)]
-  return 256 + sum(a.size * 4 for a in arrays)  # float32 or (fewer) uint8 bytes
+  itemsize = {np.dtype(np.uint8): 1}
+  return 256 + sum(a.size * itemsize.get(a.dtype, 4) for a in arrays)  # float32 or uint8
+
+
+def _vector(builder, array: np.ndarray) -> int:
+  """``builder.CreateNumpyVector`` of a flat little-endian C-contiguous array, in one copy.
+
+  The library copies twice (``tobytes``, then into the buffer); a frame's
+  2 MB make that a measurable part of the per-frame cost.
+  """
+  builder.StartVector(array.itemsize, array.size, array.dtype.alignment)
+  builder.head = builder.Head() - array.nbytes
+  builder.Bytes[builder.head:builder.head + array.nbytes] = memoryview(array).cast('B')
+  builder.vectorNumElems = array.size
+  return builder.EndVector()
 
 
 def _seq_time(kind: str, message) -> tuple[int, float]:
@@ -424,9 +443,8 @@ def _build_frame(builder, message: FrameMessage):
   height, width = rgb.shape[:2]
   depth = None
   if message.depth is not None:
-    depth = builder.CreateNumpyVector(
-        _array('frame', 'depth', message.depth, (height, width), np.float32))
-  rgb = builder.CreateNumpyVector(_array('frame', 'rgb', rgb, None, np.uint8))
+    depth = _vector(builder, _array('frame', 'depth', message.depth, (height, width), np.float32))
+  rgb = _vector(builder, _array('frame', 'rgb', rgb, None, np.uint8))
   frame_fb.Start(builder)
   frame_fb.AddSeq(builder, seq)
   frame_fb.AddTimestamp(builder, timestamp)
@@ -450,7 +468,7 @@ def _build_skeleton(builder, message: SkeletonMessage):
     if value is None and name == 'body':
       raise ValueError('skeleton: body is required')
     if value is not None:
-      vectors[name] = builder.CreateNumpyVector(_array('skeleton', name, value, shape, np.float32))
+      vectors[name] = _vector(builder, _array('skeleton', name, value, shape, np.float32))
   skeleton_fb.Start(builder)
   skeleton_fb.AddSeq(builder, seq)
   skeleton_fb.AddTimestamp(builder, timestamp)

@@ -18,8 +18,9 @@ and each is a small loop around pure functions, with its I/O at the edges:
                   JSON replay, MediaPipe in its own venv; or the synthetic
                   ground truth), measures each joint's depth in the frame's
                   depth map, and publishes a Skeleton per frame (all-zero
-                  body when nobody is seen), preceded by the frame itself
-                  when the gesture node classifies images.
+                  body when nobody is seen), and passes the frame on (the
+                  ``images`` stream) when the gesture node classifies
+                  images.
   ``gesture``     labels both hands of every frame, with the static CNN
                   (``inference.FramePredictor.step``: crops, joint depth
                   kept unless confidence > 0.5, 5-frame activation) or by
@@ -217,8 +218,8 @@ def _synthetic_source(ctx: Context, server, fps: float) -> int:
 # ----------------------------------------------------------------------------
 
 
-class _TruthBuffer:
-  """The recent truth messages of one kind by seq, from the truth stream."""
+class _BySeq:
+  """The recent messages of one kind on a stream, by seq (truth, forwarded frames)."""
 
   def __init__(self, sub: transport.Subscriber, kind: str, keep: int = 256):
     self.sub, self.kind, self.keep = sub, kind, keep
@@ -249,11 +250,12 @@ def run_skeleton(ctx: Context) -> int:
   truth_sub = backend = None
   if cfg['kind'] == 'synthetic':
     truth_sub = transport.Subscriber(ctx.addresses['truth'], ('skeleton', 'gesture'), ctx.transport)
-    truth = _TruthBuffer(truth_sub, 'skeleton')
+    truth = _BySeq(truth_sub, 'skeleton')
   else:
     options = {k: v for k, v in cfg.items() if k not in ('kind', 'truth_wait_s') and v != ''}
     backend = skeletons.open_backend({'kind': cfg['kind'], **options})
   counts = {'frames': 0, 'no_person': 0}
+  images = transport.Publisher(ctx.addresses['images'], ctx.transport) if forward else None
   try:
     with transport.FrameClient(ctx.addresses['frames'], ctx.transport) as client, \
          transport.Publisher(ctx.addresses['skeleton'], ctx.transport) as pub:
@@ -280,14 +282,16 @@ def run_skeleton(ctx: Context) -> int:
           body, left, right = detection.body, detection.left_hand, detection.right_hand
           track = detection.track_id
         depth = skeletons.joint_depth_at(body, frame.depth)
-        if forward:
-          pub.send('frame', buf)
+        if images is not None:
+          images.send('frame', buf)
         pub.send(
             'skeleton',
             messages.encode(
                 messages.SkeletonMessage(frame.seq, frame.timestamp, body, left, right,
                                          None if frame.depth is None else depth, track)))
   finally:
+    if images is not None:
+      images.close()
     if truth_sub is not None:
       truth_sub.close()
     if backend is not None:
@@ -314,7 +318,7 @@ class _ReplayLabels:
     from gesture_jax.inference import frames, streaming  # pylint: disable=import-outside-toplevel
     self.frames, self.class_names = frames, tuple(class_names)
     self.sub = transport.Subscriber(ctx.addresses['truth'], ('gesture', 'skeleton'), ctx.transport)
-    self.truth = _TruthBuffer(self.sub, 'gesture')
+    self.truth = _BySeq(self.sub, 'gesture')
     self.wait_s = float(ctx.config['skeleton']['truth_wait_s'])
     self.state = streaming.init_state()
     self.activation = jax.jit(streaming.activation)
@@ -350,6 +354,16 @@ class _CnnLabels:
     cfg = ctx.config['gesture']
     self.predictor = frame_predictor.load_frame_predictor(cfg['static_run'], cfg['depth_run'] or
                                                           None, focal_px=cfg['focal_px'])
+    # Compile before serving: the first two steps trace (the second with the
+    # state the first returned); a compile mid-session would be a silent
+    # gesture stream, a fault.
+    source = ctx.config['source']
+    rgb = np.zeros((source['height'], source['width'], 3), np.uint8)
+    body = np.zeros((messages.BODY_JOINTS, 3), np.float32)
+    depth = np.ones(rgb.shape[:2], np.float32)
+    state = self.predictor.init_state()
+    for _ in range(2):
+      state, _ = self.predictor.step(state, rgb, body, depth)
     self.state = self.predictor.init_state()
 
   def step(self, skeleton: messages.SkeletonMessage, frame) -> list[tuple[str, float, bool]]:
@@ -368,35 +382,36 @@ class _CnnLabels:
 
 def run_gesture(ctx: Context) -> int:
   """Skeleton (+ Frame) messages -> per-hand labels and activation -> Gesture messages."""
-  cfg = ctx.config['gesture']
-  if cfg['kind'] == 'static':
-    labeller, kinds = _CnnLabels(ctx), ('skeleton', 'frame')
-  else:
-    labeller, kinds = _ReplayLabels(ctx, cfg['class_names']), ('skeleton',)
   from gesture_jax.runtime import debounce  # pylint: disable=import-outside-toplevel
+  cfg = ctx.config['gesture']
+  images = None
+  if cfg['kind'] == 'static':
+    labeller = _CnnLabels(ctx)
+    images = transport.Subscriber(ctx.addresses['images'], ('frame',), ctx.transport)
+    frames = _BySeq(images, 'frame', keep=4)
+  else:
+    labeller = _ReplayLabels(ctx, cfg['class_names'])
   hands_state = {'left': debounce.init(), 'right': debounce.init()}
   rearm_s = float(cfg['rearm_s'])
   counts = {'frames': 0, 'activated': 0, 'debounced': 0, 'unpaired': 0}
-  pending = {}  # seq -> frame, for the CNN: frames come just before their skeleton
   try:
-    with transport.Subscriber(ctx.addresses['skeleton'], kinds, ctx.transport) as sub, \
+    with transport.Subscriber(ctx.addresses['skeleton'], ('skeleton',), ctx.transport) as sub, \
          transport.Publisher(ctx.addresses['gesture'], ctx.transport) as pub:
       while not ctx.stop.is_set():
         buf = sub.recv(ctx.transport.recv_timeout)
         ctx.counts = {'subscriber': dict(sub.stats), 'publisher': dict(pub.stats), **counts}
+        if images is not None:
+          ctx.counts['images'] = dict(images.stats)
         ctx.write_stats()
         if buf is None:
           continue
-        kind = messages.identify(buf)
-        if kind == 'frame':
-          frame = messages.decode(buf, 'frame')
-          pending = {frame.seq: frame}  # only the newest: a skeleton follows its frame
-          continue
         skeleton = messages.decode(buf, 'skeleton')
-        frame = pending.pop(skeleton.seq, None)
-        if kind != 'skeleton' or ('frame' in kinds and frame is None):
-          counts['unpaired'] += 1
-          continue
+        frame = None
+        if images is not None:  # the frame was published just before its skeleton
+          frame = frames.get(skeleton.seq, ctx.transport.send_timeout)
+          if frame is None:
+            counts['unpaired'] += 1
+            continue
         for hand, (label, score, fired) in zip(('left', 'right'), labeller.step(skeleton, frame)):
           if fired:
             hands_state[hand], fired = debounce.debounce(hands_state[hand], label,
@@ -411,6 +426,8 @@ def run_gesture(ctx: Context) -> int:
         counts['frames'] += 1
   finally:
     labeller.close()
+    if images is not None:
+      images.close()
     ctx.write_stats(force=True)
   return 0
 

@@ -52,6 +52,22 @@ from gesture_jax.runtime import fsm, messages, nodes, robot, safety, scenario, t
 log = logging.getLogger(__name__)
 
 POLL_S = 0.05
+# glibc serves allocations above its mmap threshold with fresh mmap'd pages,
+# so every 2 MB frame buffer would fault its pages in anew (measured on this
+# project's 2-core VM: 1.4 ms per 2 MB copy, 0.1 ms with the heap reused).
+# The nodes get fixed thresholds above a 1080p RGB-D frame; a value set in
+# the environment already wins.
+NODE_ENV = {'MALLOC_MMAP_THRESHOLD_': str(32 << 20), 'MALLOC_TRIM_THRESHOLD_': str(128 << 20)}
+
+
+def node_environment(base: Mapping[str, str] | None = None) -> dict[str, str]:
+  """The environment of a node process: ``base`` (os.environ) plus ``NODE_ENV`` defaults."""
+  env = dict(os.environ if base is None else base)
+  for key, value in NODE_ENV.items():
+    env.setdefault(key, value)
+  return env
+
+
 SOURCE_KINDS = ('synthetic', 'video', 'webcam', 'opensign')
 SKELETON_KINDS = ('synthetic', 'openpose', 'mediapipe')
 GESTURE_KINDS = ('replay', 'static')
@@ -132,7 +148,8 @@ class _Node:
     with open(self.log_path, 'ab') as out:
       self.proc = subprocess.Popen([
           sys.executable, '-m', 'gesture_jax.runtime.nodes', self.name, '--config', self.config_path
-      ], stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+      ], stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+                                   env=node_environment())
     self.pids.append(self.proc.pid)
     self.down_since = None
     log.info('started %s (pid %d)', self.name, self.proc.pid)

@@ -80,8 +80,9 @@ from gesture_jax.runtime import messages
 # The streams between the nodes and the kinds of message each carries.
 STREAMS = {
     'frames': ('frame',),
-    # The frames follow the skeletons when the gesture node classifies images.
-    'skeleton': ('skeleton', 'frame'),
+    'skeleton': ('skeleton',),
+    # The skeleton node passes the frames on when the gesture node classifies images.
+    'images': ('frame',),
     'gesture': ('gesture',),
     'status': ('status',),
     'command': ('command',),
@@ -264,6 +265,18 @@ def _verify(buf: bytes, kinds: Sequence[str], stats: dict, max_bytes: int | None
   return True
 
 
+def _send(socket, buf) -> None:
+  """Sends ``bytes`` or any buffer (a ``bytearray`` from ``messages.encode``) with one copy.
+
+  pynng's ``send`` takes only ``bytes``; converting a 2 MB frame to bytes
+  would copy it once more before nng copies it into its message.
+  """
+  if isinstance(buf, bytes):
+    socket.send(buf)
+  else:
+    socket.send_msg(pynng.Message(pynng.ffi.from_buffer(buf)))
+
+
 def _new_stats(*names: str) -> dict[str, int]:
   return dict.fromkeys(names + REJECT_REASONS, 0)
 
@@ -371,7 +384,9 @@ class FrameServer(_Endpoint):
   def offer(self, frame_buffer) -> None:
     """Holds ``frame_buffer`` (a size-prefixed Frame) as the newest frame, dropping the one held.
 
-    A ``bytes`` buffer is held as is, anything else is copied.
+    A ``bytes`` or ``bytearray`` buffer (what ``messages.encode`` returns) is
+    held as is, not copied: do not modify it after offering it. Anything
+    else is copied.
 
     Raises:
       ValueError: the buffer is not a frame message (by its identifier).
@@ -379,7 +394,7 @@ class FrameServer(_Endpoint):
     kind = messages.identify(frame_buffer)
     if kind != 'frame':
       raise ValueError(f'offer takes frame messages, got a {kind} one')
-    frame = frame_buffer if isinstance(frame_buffer, bytes) else bytes(frame_buffer)
+    frame = frame_buffer if isinstance(frame_buffer, (bytes, bytearray)) else bytes(frame_buffer)
     with self._fresh:
       if self._slot is not None:
         self.stats['stale'] += 1
@@ -423,7 +438,7 @@ class FrameServer(_Endpoint):
         self._slot = None
       self._expiry = None
       try:
-        self._socket.send(frame)
+        _send(self._socket, frame)
       except pynng.Timeout:
         return False
       self.stats['sent'] += 1
@@ -527,7 +542,7 @@ class Publisher(_Endpoint):
     found = messages.identify(buf)
     if found != kind:
       raise ValueError(f'send: the buffer is a {found} message, not {kind!r}')
-    self._socket.send(buf if isinstance(buf, bytes) else bytes(buf))  # encode gives a bytearray
+    _send(self._socket, buf)
     self.stats[kind] += 1
 
 

@@ -114,13 +114,13 @@ def test_stale_frames_are_dropped_and_counted(address):
 
 def test_frame_flood_holds_one_frame(tmp_path):
   big_rgb = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
-  frame = messages.encode(messages.FrameMessage(1, 0.05, big_rgb))  # a bytearray: offer copies it
+  frame = messages.encode(messages.FrameMessage(1, 0.05, big_rgb))
   with transport.FrameServer(f'ipc://{tmp_path}/frames.ipc', CONFIG) as server:
     tracemalloc.start()
     try:
       before = tracemalloc.get_traced_memory()[0]
-      for _ in range(10_000):  # no client asks
-        server.offer(frame)
+      for _ in range(10_000):  # no client asks; a fresh buffer each time, as a capture loop
+        server.offer(bytearray(frame))
       grown = tracemalloc.get_traced_memory()[0] - before
     finally:
       tracemalloc.stop()
