@@ -30,6 +30,12 @@ Each backend counts in ``stats``: ``'frames'`` (calls to ``extract``),
 unreadable, or on which the detector failed). Backends never raise on a bad
 frame in the middle of a stream; they return None and count it.
 
+Why one module: the skeleton node picks one backend by config and calls it
+the same way; the backends share the ``Detection`` contract, the counting
+and the joint-depth reading, and the MediaPipe backend is mostly the
+worker's process management (start, timeouts, exit codes), which no other
+module needs.
+
 Example::
 
     from gesture_jax.runtime import skeletons

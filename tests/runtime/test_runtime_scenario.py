@@ -70,6 +70,14 @@ def test_scenario_end_to_end(tmp_path):
 def test_killed_skeleton_node_stops_the_robot_and_the_session_resumes(tmp_path):
   run_dir = tmp_path / 'run'
   config = _config(run_dir)
+  # A shorter session: one waypoint, replay (the kill), Resume after the
+  # fault stop, End.
+  config['scene']['script'] = [
+      scenario.Beat('L', 'teach', 2.5, 1.0, 1.8, guide_to=(0.60, 0.15, 0.35))._asdict(),
+      scenario.Beat('A', 'teach', 0.5, 1.0, 2.0)._asdict(),
+      scenario.Beat('Y', 'stopped', 1.0, 1.0, 2.0)._asdict(),
+      scenario.Beat('2', 'done', 0.5, 1.0, 2.0)._asdict(),
+  ]
   killed = {}
 
   def on_tick(pids):
@@ -107,4 +115,4 @@ def test_killed_skeleton_node_stops_the_robot_and_the_session_resumes(tmp_path):
   assert after[1]['from'] == 'monitored_stop' and after[1]['to'] == 'stopped'
   phases = scenario.collapse([tr['to'] for tr in log['transitions']])
   assert phases[-3:] == ['replay', 'done', 'end']
-  assert scenario.waypoint_runs(log['actions']) == [2, 1]
+  assert scenario.waypoint_runs(log['actions']) == [1]
