@@ -27,11 +27,12 @@ from __future__ import annotations
 import argparse
 import functools
 import os
-import platform
 import statistics
 import time
 
 import numpy as np
+
+from gesture_jax import precision
 
 THESIS_MS_PER_VIDEO = 57.17  # ch. 4.7, GTX 1080, excluding pre-processing.
 GOAL_MS_PER_VIDEO = 2.0
@@ -66,16 +67,7 @@ def parse_args(argv=None):
   return args
 
 
-def cpu_model() -> str:
-  """The CPU model name from /proc/cpuinfo (Linux), else platform's guess."""
-  try:
-    with open('/proc/cpuinfo') as f:
-      for line in f:
-        if line.startswith('model name'):
-          return line.split(':', 1)[1].strip()
-  except OSError:
-    pass
-  return platform.processor() or 'unknown CPU'
+cpu_model = precision.cpu_model
 
 
 def median_ms(fn, repeats: int, warmup: int = 2) -> tuple[float, float]:

@@ -21,23 +21,15 @@ from __future__ import annotations
 import argparse
 import cProfile
 import os
-import platform
 import pstats
 import tempfile
 import time
 
+from gesture_jax import precision
+
 ISOGD_VIDEOS = 47933
 
-
-def cpu_model() -> str:
-  try:
-    with open('/proc/cpuinfo') as f:
-      for line in f:
-        if line.startswith('model name'):
-          return line.split(':', 1)[1].strip()
-  except OSError:
-    pass
-  return platform.processor() or 'unknown CPU'
+cpu_model = precision.cpu_model
 
 
 def timed_pass(jobs, out, config, models):

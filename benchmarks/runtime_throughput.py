@@ -55,7 +55,6 @@ import json
 import math
 import multiprocessing
 import os
-import platform
 import socket
 import statistics
 import tempfile
@@ -63,6 +62,8 @@ import threading
 import time
 
 import numpy as np
+
+from gesture_jax import precision
 
 THESIS_FPS = 20.0  # ch. 3.5: hand-gesture detection at 20 Hz
 FRAME_BUDGET_MS = 1000.0 / THESIS_FPS
@@ -91,15 +92,7 @@ def parse_args(argv=None):
   return args
 
 
-def cpu_model() -> str:
-  try:
-    with open('/proc/cpuinfo') as f:
-      for line in f:
-        if line.startswith('model name'):
-          return line.split(':', 1)[1].strip()
-  except OSError:
-    pass
-  return platform.processor() or 'unknown CPU'
+cpu_model = precision.cpu_model
 
 
 def free_port() -> int:

@@ -74,6 +74,12 @@ def read_cpuinfo(path: str = CPUINFO_PATH) -> str:
     return ''
 
 
+def cpu_model() -> str:
+  """This machine's CPU model name (``platform.processor()`` where /proc/cpuinfo names none)."""
+  import platform
+  return parse_cpu_model(read_cpuinfo()) or platform.processor() or 'unknown CPU'
+
+
 def choose(requested: str, *, backend: str, cpu_flags: Iterable[str] = (),
            key: str = 'model.dtype') -> tuple[jnp.dtype, str]:
   """Resolves a config's dtype string; pure (no I/O, no logging).

@@ -35,10 +35,21 @@ def add_parser(sub) -> None:
     a.set_defaults(func=run)
 
 
+def check_extra() -> None:
+  """The runtime extra (pynng, flatbuffers) is installed; else a one-line user error."""
+  import importlib.util
+  missing = [m for m in ('pynng', 'flatbuffers') if importlib.util.find_spec(m) is None]
+  if missing:
+    raise ValueError(f'the runtime needs {" and ".join(missing)}: install the runtime extra, '
+                     "pip install 'gesture-jax[runtime]' (from a checkout: pip install "
+                     "'.[runtime]')")
+
+
 def run(args, overrides=()) -> dict:
   import os
 
   from gesture_jax import config as config_lib
+  check_extra()
   from gesture_jax.runtime import supervisor
 
   cfg = config_lib.load_config(args.config, overrides)

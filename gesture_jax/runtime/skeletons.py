@@ -106,12 +106,14 @@ class Detection(NamedTuple):
   track_id: int = -1
 
 
-class SkeletonBackend(abc.ABC):
+class SkeletonBackend(sources.Closable, abc.ABC):
   """Frames in, keypoints out (see the module docstring).
 
   Attributes:
     stats: ``'frames'``, ``'no_person'``, ``'bad'`` counts.
   """
+
+  _use = 'extract'
 
   def __init__(self):
     self.stats = {'frames': 0, 'no_person': 0, 'bad': 0}
@@ -126,25 +128,6 @@ class SkeletonBackend(abc.ABC):
       rgb: uint8 [H, W, 3].
       depth: float32 [H, W] metres (NaN invalid), or None.
     """
-
-  def close(self) -> None:
-    """Releases the backend; later calls do nothing."""
-    if not self._closed:
-      self._closed = True
-      self._release()
-
-  def _release(self) -> None:
-    """Frees the backend's resources (called once, by ``close``)."""
-
-  def _check_open(self) -> None:
-    if self._closed:
-      raise RuntimeError(f'{type(self).__name__}: extract after close')
-
-  def __enter__(self):
-    return self
-
-  def __exit__(self, *exc_info):
-    self.close()
 
 
 def _hand_or_none(hand: np.ndarray) -> np.ndarray | None:

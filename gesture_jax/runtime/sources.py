@@ -85,7 +85,35 @@ class Capture(NamedTuple):
   timestamp: float | None
 
 
-class FrameSource(abc.ABC):
+class Closable:
+  """``close`` once (``_release``), idempotent; a context manager; ``_check_open`` guards use.
+
+  Shared by the frame sources and the skeleton backends (``runtime.skeletons``).
+  """
+  _closed = False
+  _use = 'use'  # what a call after close was, for the error
+
+  def close(self) -> None:
+    """Releases the resources; later calls do nothing."""
+    if not self._closed:
+      self._closed = True
+      self._release()
+
+  def _release(self) -> None:
+    """Frees the resources (called once, by ``close``)."""
+
+  def _check_open(self) -> None:
+    if self._closed:
+      raise RuntimeError(f'{type(self).__name__}: {self._use} after close')
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc_info):
+    self.close()
+
+
+class FrameSource(Closable, abc.ABC):
   """A stream of frames (see the module docstring).
 
   Attributes:
@@ -93,6 +121,7 @@ class FrameSource(abc.ABC):
     stats: ``'read'`` frames returned, ``'bad'`` frames skipped as unreadable.
   """
   fps: float | None = None
+  _use = 'read'
 
   def __init__(self):
     self.stats = {'read': 0, 'bad': 0}
@@ -101,25 +130,6 @@ class FrameSource(abc.ABC):
   @abc.abstractmethod
   def read(self) -> Capture | None:
     """The next frame; None at the end of the stream."""
-
-  def close(self) -> None:
-    """Releases the source; later calls do nothing."""
-    if not self._closed:
-      self._closed = True
-      self._release()
-
-  def _release(self) -> None:
-    """Frees the source's resources (called once, by ``close``)."""
-
-  def _check_open(self) -> None:
-    if self._closed:
-      raise RuntimeError(f'{type(self).__name__}: read after close')
-
-  def __enter__(self):
-    return self
-
-  def __exit__(self, *exc_info):
-    self.close()
 
 
 def _to_rgb(frame: np.ndarray) -> np.ndarray:

@@ -233,3 +233,16 @@ def test_nodes_die_with_a_killed_supervisor(tmp_path):
   proc.kill()
   proc.wait()
   _wait(lambda: not [pid for pid in pids if _alive(pid)], 30, 'the orphaned nodes to exit')
+
+
+def test_runtime_command_names_the_missing_extra(monkeypatch):
+  import importlib.util
+
+  from gesture_jax.cli import runtime as runtime_cli
+  real = importlib.util.find_spec
+  monkeypatch.setattr(importlib.util, 'find_spec', lambda name, *a: None
+                      if name == 'pynng' else real(name, *a))
+  with pytest.raises(ValueError, match=r"needs pynng: install the runtime extra"):
+    runtime_cli.check_extra()
+  monkeypatch.setattr(importlib.util, 'find_spec', real)
+  runtime_cli.check_extra()  # installed here: no error
