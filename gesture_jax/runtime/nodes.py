@@ -133,6 +133,9 @@ def run_source(ctx: Context) -> int:
         k: v for k, v in cfg.items() if k not in ('kind', 'focal_px') and v not in ('', None)
     }
     with sources.open_source({'kind': cfg['kind'], **options}) as source:
+      # A file plays at its rate (config fps, else the file's); a webcam's
+      # read waits for the camera, so it is not paced again.
+      pace = None if cfg['kind'] == 'webcam' else (fps if fps > 0 else source.fps or 20.0)
       seq, next_t = 0, time.monotonic()
       while not ctx.stop.is_set():
         capture = source.read()
@@ -146,7 +149,8 @@ def run_source(ctx: Context) -> int:
         seq += 1
         ctx.counts = {'server': dict(server.stats), 'source': dict(source.stats)}
         ctx.write_stats()
-        next_t = _pace(next_t, fps, ctx.stop)
+        if pace is not None:
+          next_t = _pace(next_t, pace, ctx.stop)
     ctx.write_stats(force=True)
   return 0
 

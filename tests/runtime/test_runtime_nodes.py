@@ -246,3 +246,44 @@ def test_runtime_command_names_the_missing_extra(monkeypatch):
     runtime_cli.check_extra()
   monkeypatch.setattr(importlib.util, 'find_spec', real)
   runtime_cli.check_extra()  # installed here: no error
+
+
+def test_source_node_plays_an_opensign_recording_and_ends_the_run(tmp_path):
+  from gesture_jax.data import opensign_io
+  rng = np.random.default_rng(1)
+  recording = tmp_path / 'rec'
+  recording.mkdir()
+  written = []
+  for i in range(3):
+    rgb = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
+    depth = rng.uniform(800, 3000, (24, 32)).astype(np.float32)
+    depth[0, :4] = 0.0  # invalid
+    opensign_io.write_bin(recording / f'frame{i}.bin', rgb, depth)
+    written.append((rgb, depth))
+  run_dir = tmp_path / 'run'
+  config = _config(run_dir, ['source'], '--config.source.kind=opensign',
+                   f'--config.source.path={recording}', '--config.source.fps=2.0')
+  config['skeleton'] = dict(config['skeleton'], kind='openpose', path=str(tmp_path))
+  config['gesture'] = dict(config['gesture'], kind='static', static_run=str(tmp_path))
+  config['controller'] = dict(config['controller'], robot='simulated')
+  addrs = transport.addresses({}, run_dir=run_dir)
+  got = {}
+  with transport.FrameClient(addrs['frames']) as client:
+    running = _Running(config)
+    with running:
+      deadline = time.monotonic() + 60
+      while len(got) < 3 and time.monotonic() < deadline:
+        buf = client.request(0.5)
+        if buf is not None:
+          frame = messages.decode(buf, 'frame')
+          got[frame.seq] = (np.array(frame.rgb), np.array(frame.depth))
+      running.thread.join(30)  # the source ends its stream: the run ends by itself
+    assert running.result['stopped_by'] == 'end of stream'
+  assert sorted(got) == [0, 1, 2]
+  for seq, (rgb, depth) in got.items():
+    want_rgb, want_mm = opensign_io.read_bin(recording / f'frame{seq}.bin')
+    np.testing.assert_array_equal(rgb, want_rgb)
+    np.testing.assert_array_equal(rgb, written[seq][0])  # what was recorded, unmirrored
+    want = want_mm / 1000.0
+    np.testing.assert_allclose(depth[want_mm > 0], want[want_mm > 0], rtol=1e-6)
+    assert np.isnan(depth[want_mm <= 0]).all() and (want_mm <= 0).any()
