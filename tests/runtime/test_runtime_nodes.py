@@ -165,6 +165,8 @@ def test_source_node_ignores_bad_requests_and_drops_stale_frames_in_bounded_memo
       after, server = rss_kb(), _stats(run_dir, 'source')['server']
   frame_mb = 240 * 320 * 7 / 1e6  # RGB + float32 depth
   dropped = server['stale'] - stale_before
+  print(f'flood: {dropped} stale frames ({dropped * frame_mb:.0f} MB) in 6 s; source RSS '
+        f'{before / 1e3:.1f} -> {after / 1e3:.1f} MB')
   assert dropped * frame_mb > 50  # more than 50 MB of frames went stale...
   assert after - before < 15_000  # ...and the source grew by less than 15 MB
   assert server['bad_requests'] == 1
