@@ -67,6 +67,13 @@ def get_config(arg=None):
       'class_names': list(opensign_io.CLASSES),
       # runtime.debounce: the same label again needs the hand relaxed, or this long.
       'rearm_s': 2.0,
+      # Dynamic gestures (runtime.dynamic_stream): a train-dynamic run and the
+      # prepared folder its data came from (its manifest gives the settings).
+      'dynamic_run': '',
+      'dynamic_prepared_dir': '',
+      'dynamic_every': 5,  # classify the last 40 rows every 5 frames
+      'dynamic_min_prob': 0.6,
+      'dynamic_stride': 1,  # 2: a 20 Hz camera for a model trained at 10 Hz
   })
   c.controller = ml_collections.ConfigDict({
       'robot': 'scenario',  # simulated | scenario | <module>:<RobotAdapter class>

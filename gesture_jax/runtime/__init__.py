@@ -5,6 +5,7 @@ Pure pieces:
   * ``safety``: speed and separation monitoring from the pseudo-3D skeleton.
   * ``robot``: the robot adapter interface and a simulated arm.
   * ``debounce``: one command per deliberate gesture.
+  * ``dynamic_stream``: the dynamic classifier's features frame by frame.
   * ``messages``: flatbuffers messages between the nodes, verified on receipt.
   * ``scenario``: the scripted session of ch. 3.5 (person, scene, operator, checks).
   * ``timeline``: the session log and its Fig. 3.15 plot.

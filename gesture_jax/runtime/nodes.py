@@ -27,7 +27,9 @@ and each is a small loop around pure functions, with its I/O at the edges:
                   replaying the scene's labels through the same
                   activation; debounces (``runtime.debounce``: one command
                   per deliberate gesture); publishes one Gesture per hand
-                  and frame.
+                  and frame; with ``gesture.dynamic_run``, also the
+                  dynamic classifier's windows (``runtime.dynamic_stream``;
+                  hand ``unknown``).
   ``controller``  the FSM (``runtime.fsm``), speed and separation monitoring
                   (``runtime.safety``) and the robot adapter
                   (``runtime.robot``) in a ``period_s`` (5 ms) loop;
@@ -102,6 +104,12 @@ class Context:
         **self.counts, **extra
     }
     files.write_json(path, record)
+
+
+def needs_images(config: Mapping) -> bool:
+  """Whether the gesture node classifies images (the static CNN, or a dynamic run)."""
+  gesture = config['gesture']
+  return gesture['kind'] == 'static' or bool(gesture.get('dynamic_run'))
 
 
 def _read_json(path: str):
@@ -250,7 +258,7 @@ def run_skeleton(ctx: Context) -> int:
   """Frame requests -> keypoints + joint depth -> Skeleton (and Frame) messages."""
   from gesture_jax.runtime import skeletons  # pylint: disable=import-outside-toplevel
   cfg = ctx.config['skeleton']
-  forward = ctx.config['gesture']['kind'] == 'static'
+  forward = needs_images(ctx.config)
   truth_sub = backend = None
   if cfg['kind'] == 'synthetic':
     truth_sub = transport.Subscriber(ctx.addresses['truth'], ('skeleton', 'gesture'), ctx.transport)
@@ -384,18 +392,79 @@ class _CnnLabels:
     pass
 
 
+class _DynamicLabels:
+  """The dynamic classifier of ``gesture.dynamic_run`` on the stream (``runtime.dynamic_stream``).
+
+  The settings the classifier's data was prepared with (filter window,
+  reference depth, scale normalization, the static run of the embeddings)
+  come from the prepared folder's ``manifest.json``
+  (``gesture.dynamic_prepared_dir``). The neck and wrist depths are the
+  skeleton's, kept unless a joint's confidence is > 0.5 (ch. 3.2.3). Every
+  ``dynamic_stride``-th frame goes in, so that a 20 Hz camera feeds a model
+  trained at 10 Hz the frame rate it knows.
+  """
+
+  def __init__(self, ctx: Context):
+    from gesture_jax.data import dynamic_prepare  # pylint: disable=import-outside-toplevel
+    from gesture_jax.inference import dynamic  # pylint: disable=import-outside-toplevel
+    from gesture_jax.runtime import dynamic_stream  # pylint: disable=import-outside-toplevel
+    cfg = ctx.config['gesture']
+    manifest = _read_json(os.path.join(cfg['dynamic_prepared_dir'], 'manifest.json'))
+    prepared = manifest['config']
+    classifier = dynamic.load_dynamic_classifier(cfg['dynamic_run'])
+    embedder = None
+    if 'left' in classifier.streams or 'right' in classifier.streams:
+      static_run = manifest.get('static_run') or cfg['static_run']
+      if not static_run or not os.path.isdir(static_run):
+        static_run = cfg['static_run']
+      embedder = dynamic_prepare.load_embedder(static_run, mirror_left=prepared['mirror_left'])
+    self.stride = int(cfg['dynamic_stride'])
+    fps = float(ctx.config['source']['fps']) / self.stride
+    make = lambda: dynamic_stream.DynamicStream(
+        classifier, embedder, fps=fps, focal_px=float(cfg['focal_px']), filter_window=int(prepared[
+            'filter_window']), reference_depth_m=float(prepared['reference_depth_m']),
+        scale_normalization=bool(prepared['scale_normalization']), every=int(cfg[
+            'dynamic_every']), min_prob=float(cfg['dynamic_min_prob']))
+    # Compile before serving (a compile mid-session would silence the stream).
+    source = ctx.config['source']
+    warm = make()
+    rgb = np.zeros((source['height'], source['width'], 3), np.uint8)
+    for _ in range(classifier.length + warm.lag + dynamic_stream.CONTEXT):
+      warm.push(rgb, np.zeros((dynamic_stream.JOINTS, 3), np.float32), (np.nan,) * 3)
+    self.stream = make()
+    self.kept = np.full((messages.BODY_JOINTS,), np.nan, np.float32)
+    self.frames = 0
+
+  def step(self, skeleton: messages.SkeletonMessage, frame):
+    """The window's result when one was classified at this frame, else None."""
+    from gesture_jax.pose import hands as hands_lib  # pylint: disable=import-outside-toplevel
+    from gesture_jax.pose import skeleton as sk  # pylint: disable=import-outside-toplevel
+    if skeleton.joint_depth is not None:
+      self.kept = np.asarray(
+          hands_lib.update_joint_depth(self.kept, skeleton.joint_depth, skeleton.body[:, 2]))
+    self.frames += 1
+    if (self.frames - 1) % self.stride:
+      return None
+    zeros = np.zeros((messages.HAND_JOINTS, 3), np.float32)
+    joints = np.concatenate([
+        skeleton.body, zeros if skeleton.left_hand is None else skeleton.left_hand,
+        zeros if skeleton.right_hand is None else skeleton.right_hand
+    ])
+    depths = (self.kept[sk.NECK], self.kept[sk.LWRIST], self.kept[sk.RWRIST])
+    return self.stream.push(frame.rgb, joints, depths)
+
+
 def run_gesture(ctx: Context) -> int:
   """Skeleton (+ Frame) messages -> per-hand labels and activation -> Gesture messages."""
   from gesture_jax.runtime import debounce  # pylint: disable=import-outside-toplevel
   cfg = ctx.config['gesture']
   images = None
-  if cfg['kind'] == 'static':
-    labeller = _CnnLabels(ctx)
+  labeller = _CnnLabels(ctx) if cfg['kind'] == 'static' else _ReplayLabels(ctx, cfg['class_names'])
+  dynamic = _DynamicLabels(ctx) if cfg.get('dynamic_run') else None
+  if needs_images(ctx.config):
     images = transport.Subscriber(ctx.addresses['images'], ('frame',), ctx.transport)
     frames = _BySeq(images, 'frame', keep=4)
-  else:
-    labeller = _ReplayLabels(ctx, cfg['class_names'])
-  hands_state = {'left': debounce.init(), 'right': debounce.init()}
+  hands_state = {'left': debounce.init(), 'right': debounce.init(), 'unknown': debounce.init()}
   rearm_s = float(cfg['rearm_s'])
   counts = {'frames': 0, 'activated': 0, 'debounced': 0, 'unpaired': 0}
   try:
@@ -426,6 +495,19 @@ def run_gesture(ctx: Context) -> int:
               messages.encode(
                   messages.GestureMessage(skeleton.seq, skeleton.timestamp, label,
                                           min(max(score, 0.0), 1.0), fired, hand)))
+          counts['activated'] += int(fired)
+        result = None if dynamic is None else dynamic.step(skeleton, frame)
+        if result is not None:  # a dynamic gesture (hand 'unknown': both hands' motion)
+          fired = result.detected
+          if fired:
+            hands_state['unknown'], fired = debounce.debounce(hands_state['unknown'], result.label,
+                                                              skeleton.timestamp, rearm_s=rearm_s)
+          pub.send(
+              'gesture',
+              messages.encode(
+                  messages.GestureMessage(skeleton.seq, skeleton.timestamp, result.label,
+                                          min(max(result.prob, 0.0), 1.0), fired, 'unknown')))
+          counts['dynamic'] = counts.get('dynamic', 0) + 1
           counts['activated'] += int(fired)
         counts['frames'] += 1
   finally:

@@ -356,7 +356,7 @@ def waypoint_runs(actions: Sequence[Mapping]) -> list[int]:
 
 
 def activations_from_single_frames(log: Mapping, frames: int = 5) -> list[dict]:
-  """Activations whose ``frames`` preceding truth frames are not all their label.
+  """Static activations whose ``frames`` preceding truth frames are not all their label.
 
   An activation is legitimate when the sign really was shown in the frames
   that activated it: the last ``frames`` truth frames up to the activating
@@ -366,7 +366,8 @@ def activations_from_single_frames(log: Mapping, frames: int = 5) -> list[dict]:
   bad = []
   for act in log['activations']:
     seq = act.get('seq')
-    if seq is None or act['label'] == IDLE:
+    # Dynamic gestures (hand 'unknown') come from 40-frame windows, not frames.
+    if seq is None or act['label'] == IDLE or act.get('hand') == 'unknown':
       continue
     window = [truth.get(s) for s in range(seq - frames + 1, seq + 1)]
     if any(w != act['label'] for w in window):

@@ -113,6 +113,17 @@ def check_config(config: Mapping) -> dict:
       if (gesture[key] or key == 'static_run') and not os.path.isdir(gesture[key]):
         raise FileNotFoundError(f'runtime config: gesture.{key} {gesture[key]!r} is not a run '
                                 'folder')
+  if gesture.get('dynamic_run'):
+    if not os.path.isdir(gesture['dynamic_run']):
+      raise FileNotFoundError(f'runtime config: gesture.dynamic_run {gesture["dynamic_run"]!r} '
+                              'is not a run folder')
+    manifest = os.path.join(gesture['dynamic_prepared_dir'] or '.', 'manifest.json')
+    if not os.path.isfile(manifest):
+      raise FileNotFoundError(f'runtime config: gesture.dynamic_prepared_dir '
+                              f'{gesture["dynamic_prepared_dir"]!r} has no manifest.json (the '
+                              'prepared folder the dynamic run was trained on)')
+    if not int(gesture['dynamic_stride']) >= 1 or not int(gesture['dynamic_every']) >= 1:
+      raise ValueError('runtime config: gesture.dynamic_stride and dynamic_every must be >= 1')
   if synthetic_needed:
     scenario.check_script(config['scene']['script'])
     scenario.SyntheticScene(config['scene']['seed'], width=source['width'], height=source['height'],

@@ -190,6 +190,7 @@ def test_nothing_listens_beyond_loopback_unless_configured(tmp_path):
     ('source.kind', 'kinect', 'source.kind'),
     ('gesture.kind', 'static', 'gesture.static_run'),
     ('controller.skeleton_timeout_s', -1.0, 'skeleton_timeout_s'),
+    ('gesture.dynamic_run', '/no/such/run', 'gesture.dynamic_run'),
 ])
 def test_check_config_names_the_bad_key(tmp_path, key, value, match):
   config = _config(tmp_path / 'run', ['source'])
