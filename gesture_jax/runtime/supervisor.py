@@ -12,9 +12,10 @@ to ``<run_dir>/logs/<node>.log``). Then it watches them:
   * another node dying is reported to the controller at once (a ``halt``
     Command naming the node and its exit code: the robot goes to a
     monitored stop), and the node is restarted after ``restart_delay_s``,
-    at most ``max_restarts`` times; when no node is down any more, a
-    ``resume`` Command clears that cause (the controller's own message
-    timeouts still hold the stop until the messages are back);
+    at most ``max_restarts`` times; once every restarted node runs its loop
+    again (its ``nodes/<node>.json`` names its new pid), a ``resume``
+    Command clears that cause (the controller's own message timeouts still
+    hold the stop until the messages are back);
   * a source that ends its stream (a video file) ends the run.
 
 Stopping (Ctrl-C, SIGTERM, the end of the run): a ``shutdown`` Command
@@ -37,6 +38,7 @@ Example::
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -217,13 +219,17 @@ def up(config: Mapping, *, stop: threading.Event | None = None,
             if now - node.down_since >= float(sup['restart_delay_s']):
               node.restarts += 1
               node.start()
-              down.pop(name, None)
-              if not down:
-                _send(commands, seq, 'resume', f'{name} restarted')
-                seq += 1
             continue
           rc = node.poll()
           if rc is None:
+            # A restarted node is back once its loop runs (its counters file
+            # names its new pid); when no node is down any more, resume.
+            if name in down and _serving(run_dir, name, node.proc.pid):
+              down.pop(name)
+              log.info('%s is serving again (pid %d)', name, node.proc.pid)
+              if not down:
+                _send(commands, seq, 'resume', f'{name} restarted')
+                seq += 1
             continue
           node.exits.append(rc)
           node.proc = None
@@ -265,6 +271,15 @@ def up(config: Mapping, *, stop: threading.Event | None = None,
   if 'controller' in procs and result['controller_exit'] is None:
     result['controller_exit'] = procs['controller'].exits[-1] if procs['controller'].exits else None
   return result
+
+
+def _serving(run_dir: str, name: str, pid: int) -> bool:
+  """Whether ``nodes/<name>.json`` was written by process ``pid`` (its loop is running)."""
+  try:
+    with open(os.path.join(run_dir, 'nodes', f'{name}.json'), encoding='utf-8') as f:
+      return json.load(f).get('pid') == pid
+  except (OSError, ValueError):
+    return False
 
 
 def _stop_all(procs: Mapping[str, _Node], timeout: float) -> None:

@@ -95,6 +95,8 @@ def test_killed_skeleton_node_stops_the_robot_and_the_session_resumes(tmp_path):
   # The monitored stop: the first transition after the kill, within the
   # skeleton timeout (0.5 s) plus the supervisor's poll and CI slack.
   after = [tr for tr in log['transitions'] if tr['t'] >= kill_t]
+  print(f'kill at {kill_t:.2f} s; then ' +
+        ', '.join(f"{tr['to']} at +{tr['t'] - kill_t:.2f} s" for tr in after))
   assert after[0]['to'] == 'monitored_stop'
   assert after[0]['t'] - kill_t <= config['controller']['skeleton_timeout_s'] + 0.5
   faults = [f for f in log['faults'] if f['t'] >= kill_t]
