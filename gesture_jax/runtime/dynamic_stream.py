@@ -107,8 +107,8 @@ class DynamicStream:
     self.reference_depth_m = float(reference_depth_m)
     self.scale_normalization = bool(scale_normalization)
     self.every, self.min_prob = int(every), float(min_prob)
-    self.lag = (filtering._check_window(filter_window) - 1) // 2  # pylint: disable=protected-access
-    self._filter = filtering.init_filter(JOINTS, filter_window)
+    self._filter = filtering.init_filter(JOINTS, filter_window)  # checks K: odd, >= 1
+    self.lag = (int(filter_window) - 1) // 2
     self._raw = collections.deque()  # (rgb, depths) of frames not yet out of the filter
     self._filtered = collections.deque(maxlen=2 * CONTEXT + 1)  # (joints, depths, rgb)
     length = classifier.length
