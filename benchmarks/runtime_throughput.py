@@ -298,7 +298,7 @@ def skeleton_loop(client, pub, json_paths: list[str], frames_wanted: int, second
     pose, left, right = openpose.read_frame(json_paths[frame.seq % len(json_paths)])
     skeleton = messages.SkeletonMessage(frame.seq, frame.timestamp, pose, left, right,
                                         joint_depth(frame.depth, pose))
-    pub.send('skeleton', bytes(messages.encode(skeleton)))  # (pynng sends bytes, not bytearray)
+    pub.send('skeleton', messages.encode(skeleton))
     published = time.perf_counter()
     received += 1
     if received == WARMUP_FRAMES:

@@ -370,7 +370,7 @@ def run(ctx) -> int:  # pylint: disable=too-many-locals,too-many-branches,too-ma
                   messages.StatusMessage(
                       status_seq, now, 'controller', healthy=not faulted, state=state.phase.value,
                       reason='; '.join(r for _, r in state.holds) or reason,
-                      rejected=sum(_rejected(s.stats) for s in (skel_sub, gest_sub, cmd_sub)),
+                      rejected=sum(s.rejected for s in (skel_sub, gest_sub, cmd_sub)),
                       dropped=counts['late_ticks'], distance=float(out.distance),
                       velocity_limit=float(out.limit), scaling=scaling, speed=speed,
                       force=force_n)))
@@ -401,7 +401,3 @@ def run(ctx) -> int:  # pylint: disable=too-many-locals,too-many-branches,too-ma
       session.write(force=True)
       ctx.write_stats(force=True)
   return 0
-
-
-def _rejected(stats) -> int:
-  return sum(stats.get(reason, 0) for reason in transport.REJECT_REASONS)

@@ -73,6 +73,7 @@ log = logging.getLogger(__name__)
 
 NODES = ('source', 'skeleton', 'gesture', 'controller')
 STATS_EVERY_S = 0.5
+TRUTH_EVERY_S = 2.0  # the synthetic source rewrites truth.json this often
 PR_SET_PDEATHSIG = 1
 
 
@@ -115,10 +116,6 @@ def needs_images(config: Mapping) -> bool:
 def _read_json(path: str):
   with open(path, encoding='utf-8') as f:
     return json.load(f)
-
-
-def _rejected(stats: Mapping[str, int]) -> int:
-  return sum(stats.get(reason, 0) for reason in transport.REJECT_REASONS)
 
 
 # ----------------------------------------------------------------------------
@@ -188,7 +185,7 @@ def _synthetic_source(ctx: Context, server, fps: float) -> int:
   person, phase = scenario.init_person(script[0].distance_m if script else 2.0), 'init'
   with transport.Publisher(ctx.addresses['truth'], ctx.transport) as truth_pub, \
        transport.Subscriber(ctx.addresses['status'], ('status',), ctx.transport) as status_sub:
-    next_t = time.monotonic()
+    next_t = truth_written = time.monotonic()
     try:
       while not ctx.stop.is_set():
         while (buf := status_sub.recv(0.0)) is not None:
@@ -215,8 +212,9 @@ def _synthetic_source(ctx: Context, server, fps: float) -> int:
             'server': dict(server.stats), 'status': dict(status_sub.stats), 'phase_seen': phase,
             'beat': person.beat
         }
-        if time.monotonic() - ctx._written >= 2.0:  # pylint: disable=protected-access
+        if time.monotonic() - truth_written >= TRUTH_EVERY_S:
           files.write_json(truth_path, rows)
+          truth_written = time.monotonic()
         ctx.write_stats()
         next_t = _pace(next_t, fps, ctx.stop)
     finally:
@@ -245,8 +243,8 @@ class _BySeq:
       if buf is None:
         self.late += 1
         return None
-      message = messages.decode(buf, messages.identify(buf))
-      if messages.identify(buf) == self.kind:
+      if messages.identify(buf) == self.kind:  # (the subscriber verified it)
+        message = messages.decode(buf, self.kind)
         self.by_seq[message.seq] = message
       if len(self.by_seq) > self.keep:
         for old in sorted(self.by_seq)[:len(self.by_seq) - self.keep]:
@@ -337,10 +335,10 @@ class _ReplayLabels:
 
   def step(self, skeleton: messages.SkeletonMessage, frame) -> list[tuple[str, float, bool]]:
     del frame
-    from gesture_jax.pose import skeleton as sk  # pylint: disable=import-outside-toplevel
     truth = self.truth.get(skeleton.seq, self.wait_s)
     codes = []
-    for side, elbow, wrist in (('left', sk.LELBOW, sk.LWRIST), ('right', sk.RELBOW, sk.RWRIST)):
+    f = self.frames
+    for side, elbow, wrist in zip(f.HANDS, f.ELBOWS, f.WRISTS):
       if skeleton.body[elbow, 2] <= 0 or skeleton.body[wrist, 2] <= 0 or truth is None:
         codes.append(self.frames.MISSING)
       elif truth.hand == side and truth.label in self.class_names:
@@ -434,14 +432,18 @@ class _DynamicLabels:
     self.stream = make()
     self.kept = np.full((messages.BODY_JOINTS,), np.nan, np.float32)
     self.frames = 0
+    self._init_gates()
+
+  def _init_gates(self):
+    from gesture_jax.pose import hands, skeleton  # pylint: disable=import-outside-toplevel
+    self.update_depth = hands.update_joint_depth
+    self.depth_joints = (skeleton.NECK, skeleton.LWRIST, skeleton.RWRIST)
 
   def step(self, skeleton: messages.SkeletonMessage, frame):
     """The window's result when one was classified at this frame, else None."""
-    from gesture_jax.pose import hands as hands_lib  # pylint: disable=import-outside-toplevel
-    from gesture_jax.pose import skeleton as sk  # pylint: disable=import-outside-toplevel
     if skeleton.joint_depth is not None:
-      self.kept = np.asarray(
-          hands_lib.update_joint_depth(self.kept, skeleton.joint_depth, skeleton.body[:, 2]))
+      self.kept = np.asarray(self.update_depth(self.kept, skeleton.joint_depth, skeleton.body[:,
+                                                                                              2]))
     self.frames += 1
     if (self.frames - 1) % self.stride:
       return None
@@ -450,7 +452,7 @@ class _DynamicLabels:
         skeleton.body, zeros if skeleton.left_hand is None else skeleton.left_hand,
         zeros if skeleton.right_hand is None else skeleton.right_hand
     ])
-    depths = (self.kept[sk.NECK], self.kept[sk.LWRIST], self.kept[sk.RWRIST])
+    depths = tuple(self.kept[j] for j in self.depth_joints)
     return self.stream.push(frame.rgb, joints, depths)
 
 

@@ -292,7 +292,8 @@ class SyntheticScene:
     self._previous_misdetected = -1  # seq of the last misdetection frame
 
   def _misdetection(self, seq: int, label: str) -> tuple[str, bool, bool]:
-    """(label shown, false positive, lost) of frame ``seq``, from the seed alone."""
+    """(label shown, false positive, lost) of frame ``seq``: drawn from (seed, seq); a frame
+    right after a misdetection is never one (the only state: frames come in seq order)."""
     rng = np.random.default_rng([self.seed, 1, seq])
     fp_rate, flip_rate, lost_rate = self.rates
     draw, pick, lost_draw = rng.random(3)

@@ -259,17 +259,17 @@ def up(config: Mapping, *, stop: threading.Event | None = None,
       _stop_all(procs, float(sup['stop_timeout_s']))
   except KeyboardInterrupt:
     result['stopped_by'] = 'interrupted'
-    _stop_all(procs, float(sup['stop_timeout_s']))
     raise
   finally:
-    _stop_all(procs, float(sup['stop_timeout_s']))
+    _stop_all(procs, float(sup['stop_timeout_s']))  # (a no-op when the nodes are stopped)
     if threading.current_thread() is threading.main_thread():
       signal.signal(signal.SIGTERM, previous)
+    controller = procs.get('controller')
+    if controller is not None and result['controller_exit'] is None and controller.exits:
+      result['controller_exit'] = controller.exits[-1]
     result['restarts'] = {name: node.restarts for name, node in procs.items()}
     result['nodes'] = {name: node.record() for name, node in procs.items()}
     files.write_json(os.path.join(run_dir, 'supervisor.json'), result)
-  if 'controller' in procs and result['controller_exit'] is None:
-    result['controller_exit'] = procs['controller'].exits[-1] if procs['controller'].exits else None
   return result
 
 

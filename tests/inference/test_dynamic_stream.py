@@ -114,6 +114,7 @@ def test_gesture_node_feeds_the_stream_gated_depths_every_stride_frames(static_r
   node = nodes._DynamicLabels.__new__(nodes._DynamicLabels)  # without a run folder
   node.stream, node.stride, node.frames = make(), 2, 0
   node.kept = np.full(25, np.nan, np.float32)
+  node._init_gates()
   reference, kept, got, want = make(), np.full(25, np.nan, np.float32), [], []
   for i in range(T):
     body = np.nan_to_num(joints[i, :25])

@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from gesture_jax.pose import mediapipe_openpose as mo
 from gesture_jax.pose import confidence, openpose, skeleton
@@ -67,9 +68,11 @@ def test_json_round_trip_through_openpose_reader(tmp_path):
   assert not seq.hand_right.any()
 
 
-def test_module_has_no_heavy_imports():
-  code = ('import sys, gesture_jax.pose.mediapipe_openpose; '
-          'print(sorted(m for m in ("jax", "flax", "tensorflow", "cv2", "mediapipe") '
+@pytest.mark.parametrize('module', ['mediapipe_openpose', 'mediapipe_worker'])
+def test_module_has_no_heavy_imports(module):
+  # Both run in the MediaPipe venv, where these are absent or would clash.
+  code = (f'import sys, gesture_jax.pose.{module}; '
+          'print(sorted(m for m in ("jax", "flax", "tensorflow", "cv2", "mediapipe", "orbax") '
           'if m in sys.modules))')
   out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True)
   assert out.stdout.strip() == '[]'

@@ -99,15 +99,15 @@ def test_scenario_arm_adds_the_contact():
 
 
 def test_scene_renders_the_distance_and_the_misdetections():
-  scene = scenario.SyntheticScene(seed=3, false_positive_rate=0.3, flip_rate=0.3, lost_rate=0.2)
-  rgb, depth, truth = scene.render(0, scenario.Act('L', 1.3, 0))
+  clean = scenario.SyntheticScene(seed=3, false_positive_rate=0.0, flip_rate=0.0, lost_rate=0.0)
+  rgb, depth, truth = clean.render(0, scenario.Act('L', 1.3, 0))
   assert rgb.shape == (240, 320, 3) and rgb.dtype == np.uint8
   assert depth.shape == (240, 320) and depth.dtype == np.float32
   assert np.isnan(depth).any() and np.nanmax(depth) < 4.5  # metres, invalid = NaN
-  if not truth.lost:
-    wrist = truth.body[4, :2].round().astype(int)  # RWrist: the signing hand's
-    patch = depth[wrist[1] - 2:wrist[1] + 3, wrist[0] - 2:wrist[0] + 3]
-    assert np.nanmedian(patch) == pytest.approx(1.3, abs=0.1)
+  assert truth.label == 'L' and not truth.lost and not truth.false_positive
+  wrist = truth.body[4, :2].round().astype(int)  # RWrist: the signing hand's
+  patch = depth[wrist[1] - 2:wrist[1] + 3, wrist[0] - 2:wrist[0] + 3]
+  assert np.nanmedian(patch) == pytest.approx(1.3, abs=0.1)
   # Misdetections: a pure function of (seed, seq) over a sequence; never two in a row.
   labels = []
   scene = scenario.SyntheticScene(seed=3, false_positive_rate=0.3, flip_rate=0.3, lost_rate=0.2)

@@ -8,7 +8,6 @@ import math
 import os
 import signal
 import statistics
-import subprocess
 import sys
 import time
 
@@ -326,14 +325,6 @@ def test_worker_start_errors(tmp_path):
   assert 'exited with code 1 before it was ready' in message
   assert "No module named 'mediapipe'" in message  # the worker's stderr tail
   assert 'pip install mediapipe' in message
-
-
-def test_worker_module_imports_nothing_heavy():
-  code = ('import sys; import gesture_jax.pose.mediapipe_worker; '
-          "print(sorted(m for m in ('jax', 'flax', 'tensorflow', 'mediapipe', 'cv2', 'orbax') "
-          'if m in sys.modules))')
-  out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True)
-  assert out.stdout.strip() == '[]'
 
 
 def _request(seq, rgb):
