@@ -261,6 +261,11 @@ def run(ctx) -> int:  # pylint: disable=too-many-locals,too-many-branches,too-ma
        transport.Subscriber(ctx.addresses['gesture'], ('gesture',), ctx.transport) as gest_sub, \
        transport.Subscriber(ctx.addresses['command'], ('command',), ctx.transport) as cmd_sub, \
        transport.Publisher(ctx.addresses['status'], ctx.transport) as status_pub:
+    ctx.snapshot = lambda: {
+        'phase': state.phase.value, 'waypoints': len(state.waypoints), 'faults': sorted(faulted),
+        **counts, 'skeleton_sub': dict(skel_sub.stats), 'gesture_sub': dict(
+            gest_sub.stats), 'command_sub': dict(cmd_sub.stats)
+    }
     next_tick = time.monotonic()
     try:
       while not ctx.stop.is_set():
@@ -375,11 +380,6 @@ def run(ctx) -> int:  # pylint: disable=too-many-locals,too-many-branches,too-ma
                       velocity_limit=float(out.limit), scaling=scaling, speed=speed,
                       force=force_n)))
           status_seq += 1
-        ctx.counts = {
-            'phase': state.phase.value, 'waypoints': len(state.waypoints),
-            'faults': sorted(faulted), **counts, 'skeleton_sub': dict(skel_sub.stats),
-            'gesture_sub': dict(gest_sub.stats), 'command_sub': dict(cmd_sub.stats)
-        }
         ctx.write_stats()
         session.write()
         if end_at is not None and now >= end_at:

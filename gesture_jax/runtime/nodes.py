@@ -62,7 +62,7 @@ import signal
 import sys
 import threading
 import time
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -88,7 +88,8 @@ class Context:
     self.addresses = transport.addresses(config.get('addresses'), run_dir=self.run_dir,
                                          allow_remote=self.transport.allow_remote)
     self.stop = threading.Event()
-    self.counts: dict[str, Any] = {}
+    # The node's counters, read at each write (so the last write has the last frame's).
+    self.snapshot: Callable[[], Mapping[str, Any]] = dict
     self._written = 0.0
     self.started = time.time()
 
@@ -102,7 +103,7 @@ class Context:
     os.makedirs(os.path.dirname(path), exist_ok=True)
     record = {
         'node': self.name, 'pid': os.getpid(), 'started': self.started, 'updated': time.time(),
-        **self.counts, **extra
+        **self.snapshot(), **extra
     }
     files.write_json(path, record)
 
@@ -138,6 +139,7 @@ def run_source(ctx: Context) -> int:
         k: v for k, v in cfg.items() if k not in ('kind', 'focal_px') and v not in ('', None)
     }
     with sources.open_source({'kind': cfg['kind'], **options}) as source:
+      ctx.snapshot = lambda: {'server': dict(server.stats), 'source': dict(source.stats)}
       # A file plays at its rate (config fps, else the file's); a webcam's
       # read waits for the camera, so it is not paced again.
       pace = None if cfg['kind'] == 'webcam' else (fps if fps > 0 else source.fps or 20.0)
@@ -152,7 +154,6 @@ def run_source(ctx: Context) -> int:
                 messages.FrameMessage(seq, time.time(), np.ascontiguousarray(capture.rgb),
                                       capture.depth)))
         seq += 1
-        ctx.counts = {'server': dict(server.stats), 'source': dict(source.stats)}
         ctx.write_stats()
         if pace is not None:
           next_t = _pace(next_t, pace, ctx.stop)
@@ -185,6 +186,10 @@ def _synthetic_source(ctx: Context, server, fps: float) -> int:
   person, phase = scenario.init_person(script[0].distance_m if script else 2.0), 'init'
   with transport.Publisher(ctx.addresses['truth'], ctx.transport) as truth_pub, \
        transport.Subscriber(ctx.addresses['status'], ('status',), ctx.transport) as status_sub:
+    ctx.snapshot = lambda: {
+        'server': dict(server.stats), 'status': dict(status_sub.stats), 'phase_seen': phase,
+        'beat': person.beat
+    }
     next_t = truth_written = time.monotonic()
     try:
       while not ctx.stop.is_set():
@@ -208,10 +213,6 @@ def _synthetic_source(ctx: Context, server, fps: float) -> int:
             'distance_m': act.distance_m, 'beat': act.beat, 'reflex': act.reflex
         })
         seq += 1
-        ctx.counts = {
-            'server': dict(server.stats), 'status': dict(status_sub.stats), 'phase_seen': phase,
-            'beat': person.beat
-        }
         if time.monotonic() - truth_written >= TRUTH_EVERY_S:
           files.write_json(truth_path, rows)
           truth_written = time.monotonic()
@@ -269,9 +270,9 @@ def run_skeleton(ctx: Context) -> int:
   try:
     with transport.FrameClient(ctx.addresses['frames'], ctx.transport) as client, \
          transport.Publisher(ctx.addresses['skeleton'], ctx.transport) as pub:
+      ctx.snapshot = lambda: {'client': dict(client.stats), 'publisher': dict(pub.stats), **counts}
       while not ctx.stop.is_set():
         buf = client.request(ctx.transport.recv_timeout)
-        ctx.counts = {'client': dict(client.stats), 'publisher': dict(pub.stats), **counts}
         ctx.write_stats()
         if buf is None:
           continue
@@ -472,11 +473,12 @@ def run_gesture(ctx: Context) -> int:
   try:
     with transport.Subscriber(ctx.addresses['skeleton'], ('skeleton',), ctx.transport) as sub, \
          transport.Publisher(ctx.addresses['gesture'], ctx.transport) as pub:
+      ctx.snapshot = lambda: {
+          'subscriber': dict(sub.stats), 'publisher': dict(pub.stats), **counts,
+          **({} if images is None else {'images': dict(images.stats)})
+      }
       while not ctx.stop.is_set():
         buf = sub.recv(ctx.transport.recv_timeout)
-        ctx.counts = {'subscriber': dict(sub.stats), 'publisher': dict(pub.stats), **counts}
-        if images is not None:
-          ctx.counts['images'] = dict(images.stats)
         ctx.write_stats()
         if buf is None:
           continue

@@ -155,6 +155,9 @@ class _CountingReader:
     self.counts.append(len(indices))
     return self.reader.read(indices)
 
+  def close(self):
+    self.reader.close()
+
 
 @pytest.mark.parametrize('cache', [True, False])
 def test_record_source_memory_cache(folder, cache):
