@@ -20,6 +20,19 @@ Three processes, as the runtime's nodes (ch. 3.2.3):
   * a subscriber (a spawned process) decodes the skeletons and records when
     each arrived.
 
+Frames travel two ways (``transport.frames``, ``runtime.frame_ring``):
+inline, in Frame messages through the socket, and through the source's
+shared-memory ring, where the source writes each frame once into a slot in
+``/dev/shm`` and the socket carries a ~150-byte FrameRef; the skeleton side
+reads it as views of the slot (``FrameReader.view``, checked intact after
+the backend, as the skeleton node does). Two ring modes: the source copies
+its frame into the slot (``FrameWriter.encode``), or, as the source node
+does with a video, a webcam or an OpenSign recording, the frame is
+converted straight into the slot (``FrameWriter.alloc``, then ``publish``;
+the benchmark's stand-in for that conversion, a copy every mode's capture
+makes, precedes the stamp, as the inline and copied-in modes' stamps precede
+their encode). The runtime's default, 'auto', is the ring on one host.
+
 Each run goes over ipc and over tcp on 127.0.0.1 and stops after
 ``--frames`` frames or ``--seconds`` seconds. It reports the frames/s
 delivered, the stale frames dropped (replaced in the source's one-frame slot
@@ -41,8 +54,10 @@ frames with depth and a BODY_25 skeleton with both arms raised (both hands
 cropped and classified), after warm-up.
 
 Baselines, all measured or fixed in this run: the thesis's 20 fps pipeline
-(frames/s), its 50 ms frame budget (overhead and latency), and a plain
-NumPy copy of the same frame (encode + decode alone). Goals: runtime
+(frames/s), its 50 ms frame budget (overhead and latency), pynng's own
+req/rep of the frame's bytes (the floor of inline frames), and a plain
+NumPy copy of the same frame (encode + decode, and ring write + read,
+alone). Goals: runtime
 overhead <= 1 ms per frame, >= 200 frames/s transport on loopback. Prints
 numbers, never fails on them; the three processes share the machine's
 cores, so quote the core count and load printed with them.
@@ -75,6 +90,12 @@ FOCAL_PX = 672.0
 PERSON_DEPTH_M = 1.5
 WARMUP_FRAMES = 3  # received before the timed window starts
 RESULT_TIMEOUT_S = 30.0
+# How frames travel, in the table's words.
+FRAMES_MODES = {
+    'inline': 'inline frames',
+    'ring': 'ring frames (copied in)',
+    'capture': 'ring frames (captured into the slot)',
+}
 
 
 def parse_args(argv=None):
@@ -183,23 +204,29 @@ def joint_depth(depth: np.ndarray, pose: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------
 
 
-def source_main(address: str, fps: float, listening, stop, results) -> None:
-  """Offers frames until ``stop``: encoded at ``fps``, or pre-encoded as fast as taken (fps 0).
+def source_main(address: str, fps: float, frames_mode: str, ring_key: str, listening, stop,
+                results) -> None:
+  """Offers frames until ``stop``: encoded at ``fps``, or as fast as taken (fps 0).
 
-  At 20 fps each frame is encoded when it is offered, stamped just before.
-  At max rate the source measures what the transport carries: it offers a
-  pre-encoded frame (one of four) whenever the slot was emptied, and sleeps
-  0.2 ms between looks, so that its loop does not hold the interpreter lock
-  that the serving thread needs (a camera's capture loop waits for the
-  camera the same way). Those frames carry old stamps: no latency there.
+  At 20 fps each frame is encoded when it is offered, stamped just before
+  (``frame_ring.FrameWriter``: a Frame message, or written into the ring and
+  a FrameRef message). At max rate the source measures what the transport
+  carries: whenever the slot was emptied it offers a pre-encoded Frame
+  message (one of four) inline, or writes the frame into the ring (that
+  write is the ring's transport), and sleeps 0.2 ms between looks, so that
+  its loop does not hold the interpreter lock that the serving thread needs
+  (a camera's capture loop waits for the camera the same way). Those frames
+  carry old stamps: no latency there.
   """
-  from gesture_jax.runtime import messages, transport
+  from gesture_jax.runtime import frame_ring, messages, transport
   frames = make_frames()
   encode_s, offer_s = [], []
   prepared = [
       bytes(messages.encode(messages.FrameMessage(i, 0.0, *f))) for i, f in enumerate(frames)
   ]
-  with transport.FrameServer(address) as server:
+  with transport.FrameServer(address) as server, \
+       frame_ring.FrameWriter('inline' if frames_mode == 'inline' else 'ring',
+                              run_key=ring_key) as writer:
     listening.set()
     server.wait_for_peers(1, timeout=RESULT_TIMEOUT_S)
     serving = threading.Thread(target=server.serve, args=(stop,), daemon=True)
@@ -211,7 +238,10 @@ def source_main(address: str, fps: float, listening, stop, results) -> None:
           time.sleep(0.0002)
           continue
         start = time.perf_counter()
-        buf = prepared[seq % len(prepared)]
+        if frames_mode == 'inline':
+          buf = prepared[seq % len(prepared)]
+        else:
+          buf = writer.encode(messages.FrameMessage(seq, 0.0, *frames[seq % len(frames)]))
         server.offer(buf)
         offer_s.append(time.perf_counter() - start)
         seq += 1
@@ -219,8 +249,20 @@ def source_main(address: str, fps: float, listening, stop, results) -> None:
       tick += 1.0 / fps
       time.sleep(max(0.0, tick - time.monotonic()))
       rgb, depth = frames[seq % len(frames)]
-      start = time.perf_counter()
-      buf = messages.encode(messages.FrameMessage(seq, time.time(), rgb, depth))
+      if frames_mode == 'capture':
+        # The camera's frame is converted straight into the slot (the source
+        # node's read(alloc=writer.alloc)); this copy stands for that
+        # conversion, which every mode does, so it is the capture's, not
+        # the runtime's, and the stamp follows it, as the others' precedes
+        # their encode.
+        slot_rgb, slot_depth = writer.alloc(HEIGHT, WIDTH, True)
+        np.copyto(slot_rgb, rgb)
+        np.copyto(slot_depth, depth)
+        start = time.perf_counter()
+        buf = writer.publish(seq, time.time())
+      else:
+        start = time.perf_counter()
+        buf = writer.encode(messages.FrameMessage(seq, time.time(), rgb, depth))
       encoded = time.perf_counter()
       server.offer(buf)
       encode_s.append(encoded - start)
@@ -229,7 +271,7 @@ def source_main(address: str, fps: float, listening, stop, results) -> None:
     serving.join()
     results.put({
         'stats': dict(server.stats), 'encode_ms': median_ms(encode_s) if encode_s else math.nan,
-        'offer_ms': median_ms(offer_s), 'frame_bytes': len(buf)
+        'offer_ms': median_ms(offer_s), 'frame_bytes': len(prepared[0]), 'message_bytes': len(buf)
     })
 
 
@@ -276,8 +318,14 @@ def stream_addresses(scheme: str, run_dir: str) -> tuple[str, str]:
   return f'tcp://127.0.0.1:{free_port()}', f'tcp://127.0.0.1:{free_port()}'
 
 
-def skeleton_loop(client, pub, json_paths: list[str], frames_wanted: int, seconds: float) -> dict:
-  """Requests, decodes and publishes frames: ``frames_wanted`` after warm-up, or ``seconds``."""
+def skeleton_loop(client, reader, pub, json_paths: list[str], frames_wanted: int,
+                  seconds: float) -> dict:
+  """Requests, decodes and publishes frames: ``frames_wanted`` after warm-up, or ``seconds``.
+
+  ``reader`` (``frame_ring.FrameReader``) decodes a Frame message, or gives
+  a FrameRef's frame as views of its ring slot, checked intact after the
+  backend, as the skeleton node does.
+  """
   from gesture_jax.pose import openpose
   from gesture_jax.runtime import messages
   pieces = {'request': [], 'decode': [], 'backend': []}
@@ -291,13 +339,17 @@ def skeleton_loop(client, pub, json_paths: list[str], frames_wanted: int, second
       if deadline is not None and requested > deadline:
         break
       continue
-    frame = messages.decode(buf, 'frame')
+    frame, ref = reader.view(buf, client.message)
     decoded = time.perf_counter()
+    if frame is None:  # its slot was rewritten (counted by the reader)
+      continue
     age = time.time() - frame.timestamp
     # The replay backend: the frame's OpenPose output, its joint depths, one skeleton.
     pose, left, right = openpose.read_frame(json_paths[frame.seq % len(json_paths)])
     skeleton = messages.SkeletonMessage(frame.seq, frame.timestamp, pose, left, right,
                                         joint_depth(frame.depth, pose))
+    if not reader.intact(ref):  # the source rewrote the slot meanwhile (counted)
+      continue
     pub.send('skeleton', messages.encode(skeleton))
     published = time.perf_counter()
     received += 1
@@ -326,17 +378,19 @@ def wait_started(events, children, scheme: str) -> None:
     time.sleep(0.05)
 
 
-def transport_run(scheme: str, fps: float, json_paths: list[str], args) -> dict:
+def transport_run(scheme: str, frames_mode: str, fps: float, json_paths: list[str], args) -> dict:
   """One run source -> skeleton -> subscriber; returns its figures."""
-  from gesture_jax.runtime import transport
+  from gesture_jax.runtime import frame_ring, transport
   ctx = multiprocessing.get_context('spawn')
   frames_wanted = args.frames if not fps else min(args.frames, int(args.seconds * fps))
   with tempfile.TemporaryDirectory(prefix='gjrt', dir='/tmp') as run_dir:
     frames_address, skeleton_address = stream_addresses(scheme, run_dir)
     listening, sub_ready, stop = ctx.Event(), ctx.Event(), ctx.Event()
     source_results, sub_results = ctx.Queue(), ctx.Queue()
-    children = (ctx.Process(target=source_main,
-                            args=(frames_address, fps, listening, stop, source_results)),
+    ring_key = frame_ring.run_key(run_dir)
+    children = (ctx.Process(
+        target=source_main,
+        args=(frames_address, fps, frames_mode, ring_key, listening, stop, source_results)),
                 ctx.Process(target=subscriber_main,
                             args=(skeleton_address, sub_ready, stop, sub_results)))
     try:
@@ -345,10 +399,12 @@ def transport_run(scheme: str, fps: float, json_paths: list[str], args) -> dict:
           child.start()
         wait_started((listening, sub_ready), children, scheme)
         pub.wait_for_peers(1, timeout=RESULT_TIMEOUT_S)
-        with transport.FrameClient(frames_address) as client:
+        with transport.FrameClient(frames_address) as client, \
+             frame_ring.FrameReader(run_key=ring_key) as reader:
           client.wait_for_peers(1, timeout=RESULT_TIMEOUT_S)
-          loop = skeleton_loop(client, pub, json_paths, frames_wanted, args.seconds)
+          loop = skeleton_loop(client, reader, pub, json_paths, frames_wanted, args.seconds)
           client_stats = dict(client.stats)
+          reader_stats = dict(reader.stats)
         stop.set()
         source_out = source_results.get(timeout=RESULT_TIMEOUT_S)
         sub_out = sub_results.get(timeout=RESULT_TIMEOUT_S)
@@ -362,6 +418,7 @@ def transport_run(scheme: str, fps: float, json_paths: list[str], args) -> dict:
   skeleton_ages = [sub_out['ages'][s] for s in seqs if s in sub_out['ages']]
   return {
       'scheme': scheme,
+      'frames_mode': frames_mode,
       'fps_target': fps or None,
       'frames': len(seqs),
       'window_s': loop['window'],
@@ -369,6 +426,8 @@ def transport_run(scheme: str, fps: float, json_paths: list[str], args) -> dict:
       'stale': source_out['stats']['stale'],
       'offered': source_out['stats']['offered'],
       'frame_bytes': source_out['frame_bytes'],
+      'message_bytes': source_out['message_bytes'],
+      'reader_stats': reader_stats,
       'encode_ms': source_out['encode_ms'],
       'offer_ms': source_out['offer_ms'],
       'request_ms': median_ms(pieces['request']),
@@ -409,11 +468,26 @@ def raw_run(scheme: str, payload_bytes: int, args) -> dict:
 
 
 def codec_vs_copy(repeats: int) -> dict:
-  """Medians (ms) of encode, decode, and a plain NumPy copy of the same frame, in this process."""
-  from gesture_jax.runtime import messages
+  """Medians (ms) in this process of one frame's encode and decode, inline and through the ring.
+
+  Inline: a Frame message (decode: views of the buffer, no copy). Ring:
+  written into a slot and a FrameRef encoded; decoded, the frame copied out.
+  Against a plain NumPy copy of the same arrays.
+  """
+  from gesture_jax.runtime import frame_ring, messages
   rgb, depth = make_frames(1)[0]
-  times = {'encode': [], 'decode': [], 'copy': []}
+  times = {'encode': [], 'decode': [], 'copy': [], 'ring_write': [], 'ring_read': []}
   buf = bytes(messages.encode(messages.FrameMessage(0, 0.0, rgb, depth)))
+  with frame_ring.FrameWriter('ring', run_key=f'bench{os.getpid()}') as writer, \
+       frame_ring.FrameReader(run_key=f'bench{os.getpid()}') as reader:
+    for i in range(repeats + 2):
+      start = time.perf_counter()
+      ref = writer.encode(messages.FrameMessage(i, 0.0, rgb, depth))
+      written = time.perf_counter()
+      reader.decode(ref)
+      if i >= 2:
+        times['ring_write'].append(written - start)
+        times['ring_read'].append(time.perf_counter() - written)
   for i in range(repeats + 2):
     start = time.perf_counter()
     messages.encode(messages.FrameMessage(i, time.time(), rgb, depth))
@@ -494,7 +568,10 @@ def table_rows(runs: list[dict], raws: dict, codec: dict, node: dict, machine: s
   rows = []
   for run in runs:
     paced = bool(run['fps_target'])
-    mode = f"{run['scheme']}, {'20 fps source' if paced else 'max rate (pre-encoded frames)'}"
+    inline = run['frames_mode'] == 'inline'
+    rate = ('20 fps source' if paced else 'max rate (pre-encoded frames)'
+            if inline else 'max rate (frames written into the ring)')
+    mode = f"{run['scheme']} + {FRAMES_MODES[run['frames_mode']]}, {rate}"
     raw = raws[run['scheme']]
     rows.append(
         row(f'{mode}: frames/s delivered', f"{run['fps']:.1f}", 'thesis 20 fps',
@@ -550,6 +627,13 @@ def table_rows(runs: list[dict], raws: dict, codec: dict, node: dict, machine: s
           f"{codec['encode'] + codec['decode']:.3f}",
           f"NumPy copy of the same arrays {codec['copy']:.3f} ms",
           f"{(codec['encode'] + codec['decode']) / codec['copy']:.2f}x"))
+  ring_ms = codec['ring_write'] + codec['ring_read']
+  rows.append(
+      row(
+          f"ring write {codec['ring_write']:.3f} + read (copy out) {codec['ring_read']:.3f} of "
+          f'one {bytes_mb:.2f} MB frame (ms), this process alone', f'{ring_ms:.3f}',
+          f"NumPy copy of the same arrays {codec['copy']:.3f} ms",
+          f"{ring_ms / codec['copy']:.2f}x"))
   rows.append(
       row(
           f"gesture node: SmallCNN ({node['dtype']}, random init) predictor.step, 640x480, "
@@ -566,17 +650,24 @@ def markdown(rows: list[dict]) -> str:
 
 
 def goal_lines(runs: list[dict], raws: dict) -> list[str]:
-  """Frames/s of the max-rate run, overhead of the 20 fps run (nothing waits there)."""
+  """Frames/s of the max-rate run, overhead of the 20 fps run (nothing waits there).
+
+  The captured-into-the-slot mode has no max-rate run of its own: at max
+  rate the ring run already writes each frame into its slot.
+  """
   lines = []
-  for scheme in dict.fromkeys(run['scheme'] for run in runs):
-    fast = next(r for r in runs if r['scheme'] == scheme and not r['fps_target'])
-    paced = next(r for r in runs if r['scheme'] == scheme and r['fps_target'])
+  for scheme, frames_mode in dict.fromkeys((run['scheme'], run['frames_mode']) for run in runs):
+    same = [r for r in runs if (r['scheme'], r['frames_mode']) == (scheme, frames_mode)]
+    paced = next(r for r in same if r['fps_target'])
+    fast_mode = 'ring' if frames_mode == 'capture' else frames_mode
+    fast = next(r for r in runs
+                if (r['scheme'], r['frames_mode']) == (scheme, fast_mode) and not r['fps_target'])
     fps_ok = 'met' if fast['fps'] >= GOAL_FPS else 'not met'
     overhead_ok = 'met' if paced['overhead_ms'] <= GOAL_OVERHEAD_MS else 'not met'
-    lines.append(f'goals, {scheme}: >= {GOAL_FPS:.0f} frames/s transport: {fast["fps"]:.1f} '
-                 f'({fps_ok}); overhead <= {GOAL_OVERHEAD_MS:.0f} ms per frame at 20 fps: '
-                 f'{paced["overhead_ms"]:.2f} ms ({overhead_ok}; pynng alone moves the frame in '
-                 f'{raws[scheme]["request_ms"]:.2f} ms)')
+    lines.append(f'goals, {scheme} + {FRAMES_MODES[frames_mode]}: >= {GOAL_FPS:.0f} frames/s '
+                 f'transport: {fast["fps"]:.1f} ({fps_ok}); overhead <= {GOAL_OVERHEAD_MS:.0f} ms '
+                 f'per frame at 20 fps: {paced["overhead_ms"]:.2f} ms ({overhead_ok}; pynng alone '
+                 f'moves the frame in {raws[scheme]["request_ms"]:.2f} ms)')
   return lines
 
 
@@ -600,13 +691,17 @@ def main(argv=None):
   runs = []
   with tempfile.TemporaryDirectory(prefix='gjop') as json_dir:
     json_paths = write_openpose_frames(json_dir, args.frames)
-    for scheme in ('ipc', 'tcp'):
-      for fps in (0.0, THESIS_FPS):
-        run = transport_run(scheme, fps, json_paths, args)
-        print(
-            f"  {scheme}, {'20 fps' if fps else 'max rate'}: {run['frames']} frames in "
-            f"{run['window_s']:.1f} s", flush=True)
-        runs.append(run)
+    for frames_mode in FRAMES_MODES:
+      for scheme in ('ipc', 'tcp'):
+        for fps in (0.0, THESIS_FPS):
+          if frames_mode == 'capture' and not fps:
+            continue  # (the max-rate ring run writes every frame into its slot already)
+          run = transport_run(scheme, frames_mode, fps, json_paths, args)
+          print(
+              f"  {scheme} + {FRAMES_MODES[frames_mode]}, {'20 fps' if fps else 'max rate'}: "
+              f"{run['frames']} frames in {run['window_s']:.1f} s; reader {run['reader_stats']}",
+              flush=True)
+          runs.append(run)
   raws = {}
   for scheme in ('ipc', 'tcp'):
     raws[scheme] = raw_run(scheme, runs[0]['frame_bytes'], args)

@@ -34,7 +34,16 @@ def get_config(arg=None):
   c.run_dir = ''  # set by the command line (--out)
   c.addresses = ml_collections.ConfigDict()  # stream -> address; default ipc in run_dir
   c.transport = ml_collections.ConfigDict({
-      'recv_timeout': 0.5, 'send_timeout': 0.1, 'queue': 4, 'reconnect': 0.05, 'allow_remote': False
+      'recv_timeout': 0.5,
+      'send_timeout': 0.1,
+      'queue': 4,
+      'reconnect': 0.05,
+      'allow_remote': False,
+      # Frames between the nodes: through a shared-memory ring in ring_dir
+      # ('ring'), in the messages ('inline'), or the ring when possible ('auto').
+      'frames': 'auto',
+      'ring_slots': 8,
+      'ring_dir': '/dev/shm'
   })
   c.source = ml_collections.ConfigDict({
       'kind': 'synthetic',  # synthetic | video | webcam | opensign

@@ -1,13 +1,16 @@
 """Messages between the runtime's nodes: flatbuffers, verified before use (ch. 3.2.3; SPEC 7).
 
 The thesis serialized frames and skeletons with flatbuffers between its
-processes (ch. 3.2.3); here every message is one of five flatbuffers tables,
+processes (ch. 3.2.3); here every message is one of six flatbuffers tables,
 schemas in ``gesture_jax/runtime/schemas/*.fbs``:
 
   ==========  ==========  ==============================================
   kind        identifier  contents
   ==========  ==========  ==============================================
   frame       GJFR        seq, timestamp, RGB [H, W, 3], depth [H, W]?
+  frame_ref   GJFS        seq, timestamp, W, H, depth?, ring name, ring
+                          token, slot, generation: a frame left in the
+                          source's shared-memory ring (runtime.frame_ring)
   skeleton    GJSK        seq, timestamp, BODY_25 [25, 3], hands [21, 3]?,
                           joint depth [25]?, track id
   gesture     GJGE        seq, timestamp, label, score, activated, hand
@@ -46,6 +49,12 @@ this order, and raises ``ValueError`` naming the problem:
 
 Decoded arrays are NumPy views of the buffer (no copy; read-only when it is
 ``bytes``). ``encode`` returns a ``bytearray``.
+``FrameRefTemplate`` encodes one ring's FrameRef messages by patching a
+template, for the frame source's per-frame path.
+
+Why one module: each kind's table layout (``TABLES``), decoder and builder
+must change together with its ``.fbs``; side by side here, the
+schema test (``tests/runtime/test_messages.py``) checks them as one.
 
 Example::
 
@@ -60,6 +69,8 @@ Example::
 from __future__ import annotations
 
 import math
+import re
+import struct
 from typing import NamedTuple
 
 import flatbuffers
@@ -69,6 +80,7 @@ from gesture_jax.runtime import flatbuffer_check
 from gesture_jax.runtime.flatbuffer_check import InvalidBuffer
 from gesture_jax.runtime.messages_generated import Command as command_fb
 from gesture_jax.runtime.messages_generated import Frame as frame_fb
+from gesture_jax.runtime.messages_generated import FrameRef as frame_ref_fb
 from gesture_jax.runtime.messages_generated import Gesture as gesture_fb
 from gesture_jax.runtime.messages_generated import Skeleton as skeleton_fb
 from gesture_jax.runtime.messages_generated import Status as status_fb
@@ -79,9 +91,10 @@ HAND_JOINTS = 21
 HANDS = ('unknown', 'left', 'right')
 COMMAND_KINDS = ('halt', 'resume', 'report_status', 'shutdown')
 
-KINDS = ('frame', 'skeleton', 'gesture', 'command', 'status')
+KINDS = ('frame', 'frame_ref', 'skeleton', 'gesture', 'command', 'status')
 IDENTIFIERS = {
     'frame': b'GJFR',
+    'frame_ref': b'GJFS',
     'skeleton': b'GJSK',
     'gesture': b'GJGE',
     'command': b'GJCM',
@@ -91,12 +104,15 @@ IDENTIFIERS = {
 # is 14.5 MB; everything else is small.
 MAX_BYTES = {
     'frame': 32 << 20,
+    'frame_ref': 1 << 10,
     'skeleton': 16 << 10,
     'gesture': 4 << 10,
     'command': 4 << 10,
     'status': 4 << 10,
 }
 HEADER_BYTES = flatbuffer_check.HEADER_BYTES
+# A ring's file name (frame_ref.fbs): a name in the ring directory, never a path.
+RING_NAME = re.compile(r'gesture_jax-[A-Za-z0-9_.-]{1,200}')
 
 # ----------------------------------------------------------------------------
 # Messages
@@ -108,6 +124,18 @@ class FrameMessage(NamedTuple):
   timestamp: float  # s
   rgb: np.ndarray  # [H, W, 3] uint8
   depth: np.ndarray | None = None  # [H, W] float32 m
+
+
+class FrameRefMessage(NamedTuple):
+  seq: int
+  timestamp: float  # s
+  width: int
+  height: int
+  has_depth: bool
+  ring: str  # the ring's file name (RING_NAME)
+  token: int  # the ring's id, in [0, 2^64)
+  slot: int
+  generation: int  # > 0
 
 
 class SkeletonMessage(NamedTuple):
@@ -166,6 +194,17 @@ TABLES = {
         Field('height', 'uint'),
         Field('rgb', '[ubyte]'),
         Field('depth', '[float]'),
+    ),
+    'frame_ref': (
+        Field('seq', 'ulong'),
+        Field('timestamp', 'double'),
+        Field('width', 'uint'),
+        Field('height', 'uint'),
+        Field('has_depth', 'bool'),
+        Field('ring', 'string', required=True),
+        Field('token', 'ulong'),
+        Field('slot', 'uint'),
+        Field('generation', 'ulong'),
     ),
     'skeleton': (
         Field('seq', 'ulong'),
@@ -306,6 +345,21 @@ def _decode_frame(view: memoryview) -> FrameMessage:
   return FrameMessage(seq, timestamp, rgb.reshape(height, width, 3), depth)
 
 
+def _decode_frame_ref(view: memoryview) -> FrameRefMessage:
+  table = frame_ref_fb.FrameRef.GetRootAs(view, 4)
+  seq, timestamp = _common(table)
+  width, height = table.Width(), table.Height()
+  if width == 0 or height == 0:
+    raise InvalidBuffer(f'image size {width} x {height} is empty')
+  ring = _text(table.Ring(), 'ring')
+  if not RING_NAME.fullmatch(ring):
+    raise InvalidBuffer(f'ring name {ring[:80]!r} is not a ring file name ({RING_NAME.pattern})')
+  if table.Generation() == 0:
+    raise InvalidBuffer('generation 0 (a slot never written)')
+  return FrameRefMessage(seq, timestamp, width, height, table.HasDepth(), ring, table.Token(),
+                         table.Slot(), table.Generation())
+
+
 def _decode_skeleton(view: memoryview) -> SkeletonMessage:
   table = skeleton_fb.Skeleton.GetRootAs(view, 4)
   seq, timestamp = _common(table)
@@ -354,6 +408,7 @@ def _decode_status(view: memoryview) -> StatusMessage:
 
 _DECODERS = {
     'frame': _decode_frame,
+    'frame_ref': _decode_frame_ref,
     'skeleton': _decode_skeleton,
     'gesture': _decode_gesture,
     'command': _decode_command,
@@ -456,6 +511,81 @@ def _build_frame(builder, message: FrameMessage):
   return frame_fb.End(builder)
 
 
+def _build_frame_ref(builder, message: FrameRefMessage):
+  seq, timestamp = _seq_time('frame_ref', message)
+  for name, low, high in (('width', 1, 1 << 32), ('height', 1, 1 << 32), ('token', 0, 1 << 64),
+                          ('slot', 0, 1 << 32), ('generation', 1, 1 << 64)):
+    value = getattr(message, name)
+    if not (isinstance(value, (int, np.integer)) and low <= value < high):
+      raise ValueError(f'frame_ref: {name} = {value!r} must be an integer in [{low}, {high})')
+  name = _string('frame_ref', 'ring', message.ring, required=True)
+  if not RING_NAME.fullmatch(name):
+    raise ValueError(f'frame_ref: ring = {name!r} must match {RING_NAME.pattern}')
+  ring = builder.CreateString(name)
+  frame_ref_fb.Start(builder)
+  frame_ref_fb.AddSeq(builder, seq)
+  frame_ref_fb.AddTimestamp(builder, timestamp)
+  frame_ref_fb.AddWidth(builder, int(message.width))
+  frame_ref_fb.AddHeight(builder, int(message.height))
+  frame_ref_fb.AddHasDepth(builder, bool(message.has_depth))
+  frame_ref_fb.AddRing(builder, ring)
+  frame_ref_fb.AddToken(builder, int(message.token))
+  frame_ref_fb.AddSlot(builder, int(message.slot))
+  frame_ref_fb.AddGeneration(builder, int(message.generation))
+  return frame_ref_fb.End(builder)
+
+
+class FrameRefTemplate:
+  """Encodes one ring's FrameRef messages in microseconds: a template with its scalars patched.
+
+  ``encode(FrameRefMessage(...))`` runs flatbuffers' Python builder, ~50 us
+  a message; a frame source sends one per frame, on the path whose cost
+  the runtime's overhead goal counts. Only the scalars change between a
+  ring's references, so the template is built once with every field
+  present (``ForceDefaults``: flatbuffers leaves out fields equal to their
+  default, which would leave nothing to patch) and each reference is a copy
+  with seq, timestamp, sizes, slot and generation written at their places.
+  The result is a well-formed FrameRef buffer that ``decode`` reads as
+  ``encode``'s (tested).
+  """
+  # (name, struct format) in field order (TABLES['frame_ref'], minus the ring).
+  SCALARS = (('seq', '<Q'), ('timestamp', '<d'), ('width', '<I'), ('height', '<I'),
+             ('has_depth', '<?'), ('token', '<Q'), ('slot', '<I'), ('generation', '<Q'))
+
+  def __init__(self, ring: str, token: int):
+    builder = flatbuffers.Builder(128)
+    builder.ForceDefaults(True)
+    template = FrameRefMessage(0, 0.0, 1, 1, False, ring, token, 0, 1)
+    builder.FinishSizePrefixed(_build_frame_ref(builder, template), IDENTIFIERS['frame_ref'])
+    self._buf = bytes(builder.Output())
+    table = frame_ref_fb.FrameRef.GetRootAs(self._buf, 4)._tab  # pylint: disable=protected-access
+    names = [field.name for field in TABLES['frame_ref']]
+    self._places = []
+    for name, fmt in self.SCALARS:
+      offset = table.Offset(4 + 2 * names.index(name))  # the field's vtable entry
+      assert offset, name  # present: forced
+      self._places.append((struct.Struct(fmt), table.Pos + offset))
+    self.ring, self.token = ring, token
+
+  def encode(self, seq: int, timestamp: float, width: int, height: int, has_depth: bool, slot: int,
+             generation: int) -> bytearray:
+    """The reference; ValueError naming a value that does not fit (as ``encode``)."""
+    seq, timestamp = _seq_time('frame_ref', FrameRefMessage(seq, timestamp, 0, 0, False, '', 0, 0,
+                                                            0))
+    values = (seq, timestamp, width, height, bool(has_depth), self.token, slot, generation)
+    for (name, _), value in zip(self.SCALARS, values):
+      if name in ('seq', 'timestamp', 'has_depth', 'token'):
+        continue
+      low = 1 if name in ('width', 'height', 'generation') else 0
+      high = 1 << (64 if name == 'generation' else 32)
+      if not (isinstance(value, (int, np.integer)) and low <= value < high):
+        raise ValueError(f'frame_ref: {name} = {value!r} must be an integer in [{low}, {high})')
+    buf = bytearray(self._buf)
+    for (packer, position), value in zip(self._places, values):
+      packer.pack_into(buf, position, value)
+    return buf
+
+
 def _build_skeleton(builder, message: SkeletonMessage):
   seq, timestamp = _seq_time('skeleton', message)
   track_id = message.track_id
@@ -543,6 +673,7 @@ def _build_status(builder, message: StatusMessage):
 
 _ENCODERS = {
     FrameMessage: ('frame', _build_frame),
+    FrameRefMessage: ('frame_ref', _build_frame_ref),
     SkeletonMessage: ('skeleton', _build_skeleton),
     GestureMessage: ('gesture', _build_gesture),
     CommandMessage: ('command', _build_command),

@@ -67,7 +67,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from gesture_jax import files
-from gesture_jax.runtime import messages, transport
+from gesture_jax.runtime import frame_ring, messages, transport
 
 log = logging.getLogger(__name__)
 
@@ -129,11 +129,12 @@ def run_source(ctx: Context) -> int:
   cfg = ctx.config['source']
   synthetic = cfg['kind'] == 'synthetic'
   fps = float(cfg['fps'])
-  with transport.FrameServer(ctx.addresses['frames'], ctx.transport) as server:
+  with transport.FrameServer(ctx.addresses['frames'], ctx.transport) as server, \
+       frame_ring.FrameWriter.for_run(ctx.transport, ctx.run_dir) as writer:
     serving = threading.Thread(target=server.serve, args=(ctx.stop,), daemon=True)
     serving.start()
     if synthetic:
-      return _synthetic_source(ctx, server, fps)
+      return _synthetic_source(ctx, server, writer, fps)
     from gesture_jax.runtime import sources  # pylint: disable=import-outside-toplevel
     options = {
         k: v for k, v in cfg.items() if k not in ('kind', 'focal_px') and v not in ('', None)
@@ -145,14 +146,11 @@ def run_source(ctx: Context) -> int:
       pace = None if cfg['kind'] == 'webcam' else (fps if fps > 0 else source.fps or 20.0)
       seq, next_t = 0, time.monotonic()
       while not ctx.stop.is_set():
-        capture = source.read()
-        if capture is None:
+        # The source converts the frame straight into the ring's next slot.
+        if source.read(alloc=writer.alloc) is None:
           log.info('source: end of stream after %d frames', seq)
           break
-        server.offer(
-            messages.encode(
-                messages.FrameMessage(seq, time.time(), np.ascontiguousarray(capture.rgb),
-                                      capture.depth)))
+        server.offer(writer.publish(seq, time.time()))
         seq += 1
         ctx.write_stats()
         if pace is not None:
@@ -171,7 +169,7 @@ def _pace(next_t: float, fps: float, stop: threading.Event) -> float:
   return time.monotonic()
 
 
-def _synthetic_source(ctx: Context, server, fps: float) -> int:
+def _synthetic_source(ctx: Context, server, writer, fps: float) -> int:
   from gesture_jax.runtime import scenario  # pylint: disable=import-outside-toplevel
   cfg, scene_cfg = ctx.config['source'], ctx.config['scene']
   script = scenario.check_script(scene_cfg['script'])
@@ -206,7 +204,7 @@ def _synthetic_source(ctx: Context, server, fps: float) -> int:
         truth_pub.send(
             'gesture',
             messages.encode(messages.GestureMessage(seq, now, truth.label, 1.0, False, truth.side)))
-        server.offer(messages.encode(messages.FrameMessage(seq, now, rgb, depth)))
+        server.offer(writer.encode(messages.FrameMessage(seq, now, rgb, depth)))
         rows.append({
             't': now, 'seq': seq, 'label': truth.label, 'intended': truth.intended,
             'false_positive': truth.false_positive, 'lost': truth.lost,
@@ -230,10 +228,16 @@ def _synthetic_source(ctx: Context, server, fps: float) -> int:
 
 
 class _BySeq:
-  """The recent messages of one kind on a stream, by seq (truth, forwarded frames)."""
+  """The recent messages of some kinds on a stream, by seq (truth, forwarded frames).
 
-  def __init__(self, sub: transport.Subscriber, kind: str, keep: int = 256):
-    self.sub, self.kind, self.keep = sub, kind, keep
+  ``decode`` turns a verified buffer into a message with a ``seq``, or None
+  (a frame no longer in the source's ring); default ``messages.decode``.
+  """
+
+  def __init__(self, sub: transport.Subscriber, kinds: tuple[str, ...], keep: int = 256,
+               decode=None):
+    self.sub, self.kinds, self.keep = sub, kinds, keep
+    self.decode = decode or (lambda buf: messages.decode(buf, messages.identify(buf)))
     self.by_seq: dict[int, Any] = {}
     self.late = 0
 
@@ -244,9 +248,10 @@ class _BySeq:
       if buf is None:
         self.late += 1
         return None
-      if messages.identify(buf) == self.kind:  # (the subscriber verified it)
-        message = messages.decode(buf, self.kind)
-        self.by_seq[message.seq] = message
+      if messages.identify(buf) in self.kinds:  # (the subscriber verified it)
+        message = self.decode(buf)
+        if message is not None:
+          self.by_seq[message.seq] = message
       if len(self.by_seq) > self.keep:
         for old in sorted(self.by_seq)[:len(self.by_seq) - self.keep]:
           del self.by_seq[old]
@@ -261,22 +266,29 @@ def run_skeleton(ctx: Context) -> int:
   truth_sub = backend = None
   if cfg['kind'] == 'synthetic':
     truth_sub = transport.Subscriber(ctx.addresses['truth'], ('skeleton', 'gesture'), ctx.transport)
-    truth = _BySeq(truth_sub, 'skeleton')
+    truth = _BySeq(truth_sub, ('skeleton',))
   else:
     options = {k: v for k, v in cfg.items() if k not in ('kind', 'truth_wait_s') and v != ''}
     backend = skeletons.open_backend({'kind': cfg['kind'], **options})
   counts = {'frames': 0, 'no_person': 0}
   images = transport.Publisher(ctx.addresses['images'], ctx.transport) if forward else None
+  reader = frame_ring.FrameReader.for_run(ctx.transport, ctx.run_dir)
   try:
     with transport.FrameClient(ctx.addresses['frames'], ctx.transport) as client, \
          transport.Publisher(ctx.addresses['skeleton'], ctx.transport) as pub:
-      ctx.snapshot = lambda: {'client': dict(client.stats), 'publisher': dict(pub.stats), **counts}
+      ctx.snapshot = lambda: {
+          'client': dict(client.stats), 'publisher': dict(pub.stats), 'reader': dict(reader.stats),
+          **counts
+      }
       while not ctx.stop.is_set():
         buf = client.request(ctx.transport.recv_timeout)
         ctx.write_stats()
         if buf is None:
           continue
-        frame = messages.decode(buf, 'frame')
+        # Read-only views of the ring slot, no copy; checked intact after use.
+        frame, ref = reader.view(buf, client.message)
+        if frame is None:  # its ring slot was rewritten, or no ring (counted by the reader)
+          continue
         if truth_sub is not None:
           found = truth.get(frame.seq, float(cfg['truth_wait_s']))
           detection = None if found is None or not np.any(found.body[:, 2] > 0) else found
@@ -293,14 +305,17 @@ def run_skeleton(ctx: Context) -> int:
           body, left, right = detection.body, detection.left_hand, detection.right_hand
           track = detection.track_id
         depth = skeletons.joint_depth_at(body, frame.depth)
-        if images is not None:
-          images.send('frame', buf)
+        if not reader.intact(ref):  # the source rewrote the slot meanwhile (counted)
+          continue
+        if images is not None:  # as it came (a reference stays a reference)
+          images.send(messages.identify(buf), buf)
         pub.send(
             'skeleton',
             messages.encode(
                 messages.SkeletonMessage(frame.seq, frame.timestamp, body, left, right,
                                          None if frame.depth is None else depth, track)))
   finally:
+    reader.close()
     if images is not None:
       images.close()
     if truth_sub is not None:
@@ -329,7 +344,7 @@ class _ReplayLabels:
     from gesture_jax.inference import frames, streaming  # pylint: disable=import-outside-toplevel
     self.frames, self.class_names = frames, tuple(class_names)
     self.sub = transport.Subscriber(ctx.addresses['truth'], ('gesture', 'skeleton'), ctx.transport)
-    self.truth = _BySeq(self.sub, 'gesture')
+    self.truth = _BySeq(self.sub, ('gesture',))
     self.wait_s = float(ctx.config['skeleton']['truth_wait_s'])
     self.state = streaming.init_state()
     self.activation = jax.jit(streaming.activation)
@@ -464,9 +479,11 @@ def run_gesture(ctx: Context) -> int:
   images = None
   labeller = _CnnLabels(ctx) if cfg['kind'] == 'static' else _ReplayLabels(ctx, cfg['class_names'])
   dynamic = _DynamicLabels(ctx) if cfg.get('dynamic_run') else None
+  reader = frame_ring.FrameReader.for_run(ctx.transport, ctx.run_dir)
   if needs_images(ctx.config):
-    images = transport.Subscriber(ctx.addresses['images'], ('frame',), ctx.transport)
-    frames = _BySeq(images, 'frame', keep=4)
+    images = transport.Subscriber(ctx.addresses['images'], transport.STREAMS['images'],
+                                  ctx.transport)
+    frames = _BySeq(images, transport.STREAMS['images'], keep=4, decode=reader.decode)
   hands_state = {'left': debounce.init(), 'right': debounce.init(), 'unknown': debounce.init()}
   rearm_s = float(cfg['rearm_s'])
   counts = {'frames': 0, 'activated': 0, 'debounced': 0, 'unpaired': 0}
@@ -475,7 +492,7 @@ def run_gesture(ctx: Context) -> int:
          transport.Publisher(ctx.addresses['gesture'], ctx.transport) as pub:
       ctx.snapshot = lambda: {
           'subscriber': dict(sub.stats), 'publisher': dict(pub.stats), **counts,
-          **({} if images is None else {'images': dict(images.stats)})
+          **({} if images is None else {'images': dict(images.stats), 'reader': dict(reader.stats)})
       }
       while not ctx.stop.is_set():
         buf = sub.recv(ctx.transport.recv_timeout)
@@ -516,6 +533,7 @@ def run_gesture(ctx: Context) -> int:
         counts['frames'] += 1
   finally:
     labeller.close()
+    reader.close()
     if images is not None:
       images.close()
     ctx.write_stats(force=True)

@@ -43,7 +43,7 @@ import math
 import os
 import re
 import time
-from typing import Mapping, NamedTuple
+from typing import Callable, Mapping, NamedTuple
 
 import cv2
 import numpy as np
@@ -128,17 +128,32 @@ class FrameSource(Closable, abc.ABC):
     self._closed = False
 
   @abc.abstractmethod
-  def read(self) -> Capture | None:
-    """The next frame; None at the end of the stream."""
+  def read(self, alloc: Alloc | None = None) -> Capture | None:
+    """The next frame; None at the end of the stream.
+
+    Args:
+      alloc: ``alloc(height, width, has_depth) -> (rgb, depth)``, the arrays
+        to write the frame into (the frame ring's next slot,
+        ``frame_ring.FrameWriter.alloc``: the colour conversion and the depth
+        scaling write there, with no copy after); the capture's arrays are
+        then those. None: new arrays.
+    """
 
 
-def _to_rgb(frame: np.ndarray) -> np.ndarray:
-  """OpenCV's BGR (or grey, or BGRA) frame -> uint8 [H, W, 3] RGB."""
+# alloc(height, width, has_depth) -> (uint8 [H, W, 3], float32 [H, W] or None)
+Alloc = Callable[[int, int, bool], tuple]
+
+
+def _to_rgb(frame: np.ndarray, alloc: Alloc | None = None) -> np.ndarray:
+  """OpenCV's BGR (or grey, or BGRA) frame -> uint8 [H, W, 3] RGB (into ``alloc``'s array)."""
+  out = None if alloc is None else alloc(frame.shape[0], frame.shape[1], False)[0]
   if frame.ndim == 2:
-    return cv2.cvtColor(frame, cv2.COLOR_GRAY2RGB)
-  if frame.shape[2] == 4:
-    return cv2.cvtColor(frame, cv2.COLOR_BGRA2RGB)
-  return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+    code = cv2.COLOR_GRAY2RGB
+  elif frame.shape[2] == 4:
+    code = cv2.COLOR_BGRA2RGB
+  else:
+    code = cv2.COLOR_BGR2RGB
+  return cv2.cvtColor(frame, code) if out is None else cv2.cvtColor(frame, code, dst=out)
 
 
 def _capture_fps(capture: cv2.VideoCapture) -> float | None:
@@ -202,27 +217,29 @@ class VideoFileSource(FrameSource):
       raise ValueError(f'{self.path}: OpenCV cannot open it (not a video, or damaged)')
     return capture
 
-  def _next_frame(self) -> Capture | None:
+  def _next_frame(self) -> tuple[np.ndarray, float | None] | None:
+    """The next decoded (BGR) frame and its timestamp, or None."""
     ok, frame = self._capture.read()
     if not ok or frame is None:
       return None
     position = float(self._capture.get(cv2.CAP_PROP_POS_MSEC))
     timestamp = position / 1000.0 if math.isfinite(position) and position >= 0 else None
-    return Capture(_to_rgb(frame), None, timestamp)
+    return frame, timestamp
 
-  def read(self) -> Capture | None:
+  def read(self, alloc: Alloc | None = None) -> Capture | None:
     self._check_open()
-    capture, self._pending = self._pending, None
-    if capture is None:
-      capture = self._next_frame()
-    if capture is None and self.loop:
+    decoded, self._pending = self._pending, None
+    if decoded is None:
+      decoded = self._next_frame()
+    if decoded is None and self.loop:
       # Reopening rewinds every container; seeking does not.
       self._capture.release()
       self._capture = self._open()
-      capture = self._next_frame()
-    if capture is not None:
-      self.stats['read'] += 1
-    return capture
+      decoded = self._next_frame()
+    if decoded is None:
+      return None
+    self.stats['read'] += 1
+    return Capture(_to_rgb(decoded[0], alloc), None, decoded[1])
 
   def _release(self) -> None:
     self._capture.release()
@@ -269,13 +286,13 @@ class WebcamSource(FrameSource):
         self._capture.set(prop, value)
     self.fps = _capture_fps(self._capture) or fps
 
-  def read(self) -> Capture | None:
+  def read(self, alloc: Alloc | None = None) -> Capture | None:
     self._check_open()
     for failures in range(1, self.max_failures + 1):
       ok, frame = self._capture.read()
       if ok and frame is not None:
         self.stats['read'] += 1
-        return Capture(_to_rgb(frame), None, None)
+        return Capture(_to_rgb(frame, alloc), None, None)
       self.stats['bad'] += 1
       if failures < self.max_failures:
         time.sleep(RETRY_S)
@@ -297,18 +314,23 @@ def _natural_key(name: str) -> list:
   return [int(part) if part.isdigit() else part for part in re.split(r'(\d+)', name)]
 
 
-def depth_to_metres(depth_mm: np.ndarray) -> np.ndarray:
+def depth_to_metres(depth_mm: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
   """OpenSign depth in millimetres -> float32 metres, NaN where invalid (``valid_depth_mask``).
 
   Args:
     depth_mm: [H, W] millimetres; < 1 mm, NaN and +-inf are invalid.
+    out: float32 [H, W] to write into; None: a new array.
 
   Returns:
-    float32 [H, W] metres.
+    float32 [H, W] metres (``out`` when given).
   """
   depth_mm = np.asarray(depth_mm, np.float32)
   valid = opensign_io.valid_depth_mask(depth_mm)
-  return np.where(valid, depth_mm / np.float32(MM_PER_M), np.float32(np.nan)).astype(np.float32)
+  if out is None:
+    out = np.empty(depth_mm.shape, np.float32)
+  np.divide(depth_mm, np.float32(MM_PER_M), out=out)
+  out[~valid] = np.nan
+  return out
 
 
 class OpenSignSource(FrameSource):
@@ -353,7 +375,7 @@ class OpenSignSource(FrameSource):
     self._next = 0
     self._warned: set[str] = set()
 
-  def read(self) -> Capture | None:
+  def read(self, alloc: Alloc | None = None) -> Capture | None:
     self._check_open()
     while True:
       if self._next == len(self.files):
@@ -374,7 +396,11 @@ class OpenSignSource(FrameSource):
           log.warning('skipping the unreadable OpenSign frame %s: %s', path, e)
         continue
       self.stats['read'] += 1
-      return Capture(rgb, depth_to_metres(depth_mm), index / self.fps)
+      if alloc is None:
+        return Capture(rgb, depth_to_metres(depth_mm), index / self.fps)
+      rgb_out, depth_out = alloc(rgb.shape[0], rgb.shape[1], True)
+      np.copyto(rgb_out, rgb)
+      return Capture(rgb_out, depth_to_metres(depth_mm, depth_out), index / self.fps)
 
 
 # ----------------------------------------------------------------------------

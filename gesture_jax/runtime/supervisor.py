@@ -49,7 +49,7 @@ import time
 from typing import Callable, Mapping
 
 from gesture_jax import files
-from gesture_jax.runtime import fsm, messages, nodes, robot, safety, scenario, transport
+from gesture_jax.runtime import fsm, frame_ring, messages, nodes, robot, safety, scenario, transport
 
 log = logging.getLogger(__name__)
 
@@ -200,6 +200,9 @@ def up(config: Mapping, *, stop: threading.Event | None = None,
   tc = transport.TransportConfig.from_mapping(config['transport'])
   addrs = transport.addresses(config['addresses'], run_dir=run_dir, allow_remote=tc.allow_remote)
   sup = config['supervisor']
+  ring_key = frame_ring.run_key(run_dir)
+  for path in frame_ring.remove_rings(tc.ring_dir, ring_key):  # a killed run's frames
+    log.info('removed %s, a frame ring left by an earlier run', path)
   stop = stop or threading.Event()
   procs = {name: _Node(name, config_path, run_dir) for name in sup['nodes']}
   result = {'run_dir': run_dir, 'controller_exit': None, 'stopped_by': None}
@@ -232,6 +235,8 @@ def up(config: Mapping, *, stop: threading.Event | None = None,
                 seq += 1
             continue
           node.exits.append(rc)
+          if name == 'source':  # a killed source leaves its frame ring
+            frame_ring.remove_rings(tc.ring_dir, ring_key, node.proc.pid)
           node.proc = None
           if name == 'controller':
             result['controller_exit'], result['stopped_by'] = rc, 'controller'
@@ -269,6 +274,7 @@ def up(config: Mapping, *, stop: threading.Event | None = None,
       result['controller_exit'] = controller.exits[-1]
     result['restarts'] = {name: node.restarts for name, node in procs.items()}
     result['nodes'] = {name: node.record() for name, node in procs.items()}
+    frame_ring.remove_rings(tc.ring_dir, ring_key)
     files.write_json(os.path.join(run_dir, 'supervisor.json'), result)
   return result
 

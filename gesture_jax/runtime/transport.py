@@ -75,14 +75,14 @@ from typing import Mapping, NamedTuple, Sequence
 
 import pynng
 
-from gesture_jax.runtime import messages
+from gesture_jax.runtime import frame_ring, messages
 
 # The streams between the nodes and the kinds of message each carries.
 STREAMS = {
-    'frames': ('frame',),
+    'frames': ('frame', 'frame_ref'),
     'skeleton': ('skeleton',),
     # The skeleton node passes the frames on when the gesture node classifies images.
-    'images': ('frame',),
+    'images': ('frame', 'frame_ref'),
     'gesture': ('gesture',),
     'status': ('status',),
     'command': ('command',),
@@ -119,12 +119,21 @@ class TransportConfig(NamedTuple):
     reconnect: the dialer's first retry interval (nng's
       ``reconnect-time-min``); retries back off to 10 times that.
     allow_remote: accept addresses beyond loopback.
+    frames: how frames travel (``frame_ring``): 'ring' (written once into
+      the source's shared-memory ring, a reference sent), 'inline' (in
+      ``Frame`` messages), or 'auto' (the ring, or inline when it cannot be
+      made or ``allow_remote`` is set).
+    ring_slots: the frames the ring holds (how far a reader may lag).
+    ring_dir: where ring files live (a tmpfs).
   """
   recv_timeout: float = 0.5
   send_timeout: float = 0.1
   queue: int = 4
   reconnect: float = 0.05
   allow_remote: bool = False
+  frames: str = 'auto'
+  ring_slots: int = 8
+  ring_dir: str = '/dev/shm'
 
   @classmethod
   def from_mapping(cls, mapping: Mapping | None) -> TransportConfig:
@@ -140,6 +149,7 @@ class TransportConfig(NamedTuple):
         raise ValueError(f'{name} = {value!r} must be a finite number of seconds >= 0')
     if not (isinstance(config.queue, int) and 1 <= config.queue <= 8192):
       raise ValueError(f'queue = {config.queue!r} must be an integer in [1, 8192] (nng\'s limit)')
+    frame_ring.check_settings(config._asdict())
     return config
 
 
@@ -246,8 +256,11 @@ def reject_reason(error: ValueError) -> str:
   return 'malformed'
 
 
-def _verify(buf: bytes, kinds: Sequence[str], stats: dict, max_bytes: int | None = None) -> bool:
-  """Verifies ``buf`` as one of ``kinds``, counting it in ``stats``; True if it passed."""
+def _verify(buf: bytes, kinds: Sequence[str], stats: dict, max_bytes: int | None = None):
+  """Verifies ``buf`` as one of ``kinds``, counting it in ``stats``; its message, or None.
+
+  ``max_bytes`` is the limit of ``kinds[0]``; the others have their defaults.
+  """
   kind = kinds[0]
   if len(kinds) > 1:
     try:
@@ -257,12 +270,12 @@ def _verify(buf: bytes, kinds: Sequence[str], stats: dict, max_bytes: int | None
     if found in kinds:
       kind = found
   try:
-    messages.decode(buf, kind, max_bytes)
+    message = messages.decode(buf, kind, max_bytes if kind == kinds[0] else None)
   except ValueError as e:
     stats[reject_reason(e)] += 1
-    return False
+    return None
   stats['delivered'] += 1
-  return True
+  return message
 
 
 def _send(socket, buf) -> None:
@@ -382,7 +395,7 @@ class FrameServer(_Endpoint):
     return 0 if slot is None else len(slot)
 
   def offer(self, frame_buffer) -> None:
-    """Holds ``frame_buffer`` (a size-prefixed Frame) as the newest frame, dropping the one held.
+    """Holds ``frame_buffer`` (a Frame or FrameRef message) as the newest frame, dropping the one held.
 
     A ``bytes`` or ``bytearray`` buffer (what ``messages.encode`` returns) is
     held as is, not copied: do not modify it after offering it. Anything
@@ -392,8 +405,8 @@ class FrameServer(_Endpoint):
       ValueError: the buffer is not a frame message (by its identifier).
     """
     kind = messages.identify(frame_buffer)
-    if kind != 'frame':
-      raise ValueError(f'offer takes frame messages, got a {kind} one')
+    if kind not in STREAMS['frames']:
+      raise ValueError(f'offer takes frame or frame_ref messages, got a {kind} one')
     frame = frame_buffer if isinstance(frame_buffer, (bytes, bytearray)) else bytes(frame_buffer)
     with self._fresh:
       if self._slot is not None:
@@ -493,12 +506,15 @@ class FrameClient(_Endpoint):
     self.max_bytes = messages.MAX_BYTES['frame'] if max_bytes is None else max_bytes
     super().__init__(pynng.Req0, address, config, listen=False, max_bytes=2 * self.max_bytes)
     self.stats = _new_stats('delivered', 'timeouts')
+    # The decoded message of the last frame ``request`` returned (no need to decode it again).
+    self.message = None
 
   def request(self, timeout: float | None = None) -> bytes | None:
     """The newest frame, a verified size-prefixed Frame buffer; None after ``timeout`` seconds.
 
     A rejected reply is counted and also returns None (the request is spent).
     """
+    self.message = None
     timeout = self.config.recv_timeout if timeout is None else timeout
     deadline = time.monotonic() + timeout
     # With no server connected, req0's send waits for one: at most this long.
@@ -512,9 +528,8 @@ class FrameClient(_Endpoint):
     if buf is None:
       self.stats['timeouts'] += 1
       return None
-    if not _verify(buf, ('frame',), self.stats, self.max_bytes):
-      return None
-    return buf
+    self.message = _verify(buf, STREAMS['frames'], self.stats, self.max_bytes)
+    return None if self.message is None else buf
 
 
 # ----------------------------------------------------------------------------
@@ -580,5 +595,5 @@ class Subscriber(_Endpoint):
       buf = self._recv(max(0.0, deadline - time.monotonic()))
       if buf is None:
         return None
-      if _verify(buf, self.kinds, self.stats):
+      if _verify(buf, self.kinds, self.stats) is not None:
         return buf

@@ -13,6 +13,7 @@ import pytest
 
 from gesture_jax.runtime import messages
 from gesture_jax.runtime.messages_generated import Frame as frame_fb
+from gesture_jax.runtime.messages_generated import FrameRef as frame_ref_fb
 from gesture_jax.runtime.messages_generated import Gesture as gesture_fb
 
 RUNTIME = pathlib.Path(messages.__file__).parent
@@ -26,6 +27,9 @@ JOINT_DEPTH = np.concatenate([rng.uniform(0.5, 3, 24), [np.nan]]).astype(np.floa
 EXAMPLES = {
     'frame':
         messages.FrameMessage(7, 0.35, RGB, DEPTH),
+    'frame_ref':
+        messages.FrameRefMessage(7, 0.35, 7, 5, True, 'gesture_jax-3f2a9c01b7-1234-0', 2**64 - 3, 6,
+                                 41),
     'skeleton':
         messages.SkeletonMessage(8, 0.40, BODY, HAND, None, JOINT_DEPTH, 3),
     'gesture':
@@ -152,7 +156,7 @@ def test_random_bytes_are_rejected_cleanly():
   generator = np.random.default_rng(1)
   for i in range(1000):
     buf = generator.integers(0, 256, generator.integers(0, 300), dtype=np.uint8).tobytes()
-    kind = messages.KINDS[i % 5]
+    kind = messages.KINDS[i % len(messages.KINDS)]
     with pytest.raises(ValueError):
       messages.verify(buf, kind)
     # The same bytes behind a correct header: rejected by the structure checks.
@@ -211,18 +215,42 @@ def _frame_buffer(width, height, rgb_bytes, depth_values=None):
   return builder.Output()
 
 
-@pytest.mark.parametrize('buf, kind, match', [
-    (_gesture_buffer(with_label=False), 'gesture', 'required field label is missing'),
-    (_gesture_buffer(label=b'\xff\xfe'), 'gesture', 'label is not valid UTF-8'),
-    (_gesture_buffer(label=b''), 'gesture', 'label is empty'),
-    (_gesture_buffer(score=1.5), 'gesture', r'score 1.5 is not in \[0, 1\]'),
-    (_gesture_buffer(hand=7), 'gesture', 'hand 7 is not a Hand value'),
-    (_gesture_buffer(timestamp=float('nan')), 'gesture', 'timestamp nan is not finite'),
-    (_frame_buffer(4, 3, 35), 'frame', 'rgb has 35 bytes, expected 4 x 3 x 3'),
-    (_frame_buffer(4, 3, 36, 11), 'frame', 'depth has 11 values, expected 12'),
-    (_frame_buffer(0, 3, 0), 'frame', 'image size 0 x 3 is empty'),
-])
+def _frame_ref_buffer(ring=b'gesture_jax-abc-1-0', generation=1, width=4):
+  builder = flatbuffers.Builder(64)
+  name = builder.CreateString(ring)
+  frame_ref_fb.Start(builder)
+  frame_ref_fb.AddWidth(builder, width)
+  frame_ref_fb.AddHeight(builder, 3)
+  frame_ref_fb.AddRing(builder, name)
+  frame_ref_fb.AddGeneration(builder, generation)
+  builder.FinishSizePrefixed(frame_ref_fb.End(builder), b'GJFS')
+  return builder.Output()
+
+
+@pytest.mark.parametrize(
+    'buf, kind, match',
+    [
+        (_gesture_buffer(with_label=False), 'gesture', 'required field label is missing'),
+        (_gesture_buffer(label=b'\xff\xfe'), 'gesture', 'label is not valid UTF-8'),
+        (_gesture_buffer(label=b''), 'gesture', 'label is empty'),
+        (_gesture_buffer(score=1.5), 'gesture', r'score 1.5 is not in \[0, 1\]'),
+        (_gesture_buffer(hand=7), 'gesture', 'hand 7 is not a Hand value'),
+        (_gesture_buffer(timestamp=float('nan')), 'gesture', 'timestamp nan is not finite'),
+        (_frame_buffer(4, 3, 35), 'frame', 'rgb has 35 bytes, expected 4 x 3 x 3'),
+        (_frame_buffer(4, 3, 36, 11), 'frame', 'depth has 11 values, expected 12'),
+        (_frame_buffer(0, 3, 0), 'frame', 'image size 0 x 3 is empty'),
+        (_frame_ref_buffer(), 'frame_ref',
+         None),  # (well-formed: the cases below differ in one field)
+        (_frame_ref_buffer(ring=b'../../etc/passwd'), 'frame_ref', 'is not a ring file name'),
+        (_frame_ref_buffer(ring=b'gesture_jax-a/b'), 'frame_ref', 'is not a ring file name'),
+        (_frame_ref_buffer(ring=b'other-ring'), 'frame_ref', 'is not a ring file name'),
+        (_frame_ref_buffer(generation=0), 'frame_ref', 'generation 0'),
+        (_frame_ref_buffer(width=0), 'frame_ref', 'image size 0 x 3 is empty'),
+    ])
 def test_bad_contents_are_named(buf, kind, match):
+  if match is None:
+    messages.verify(buf, kind)
+    return
   with pytest.raises(ValueError, match=match):
     messages.verify(buf, kind)
 
@@ -253,6 +281,9 @@ def test_structure_errors_are_named():
     (messages.GestureMessage(0, 0.0, 'L', 0.5, hand='both'), 'hand'),
     (messages.GestureMessage(0, 0.0, 'L', float('nan')), 'score'),
     (messages.CommandMessage(0, 0.0, 'reboot'), 'kind'),
+    (messages.FrameRefMessage(0, 0.0, 4, 3, False, '/dev/shm/x', 1, 0, 1), 'ring = '),
+    (messages.FrameRefMessage(0, 0.0, 4, 3, False, 'gesture_jax-a', 1, 0, 0), 'generation = 0'),
+    (messages.FrameRefMessage(0, 0.0, 0, 3, False, 'gesture_jax-a', 1, 0, 1), 'width = 0'),
     (messages.StatusMessage(0, 0.0, 'x', rejected=-1), 'rejected'),
     ((1, 2), 'cannot encode a tuple'),
 ])
@@ -266,3 +297,23 @@ def test_bad_arguments():
     messages.verify(BUFFERS['frame'], 'frames')
   with pytest.raises(TypeError, match='bytes-like'):
     messages.verify('text', 'frame')
+
+
+def test_the_frame_ref_template_encodes_as_encode_does():
+  template = messages.FrameRefTemplate('gesture_jax-k-1-0-aa', 2**64 - 5)
+  for values in [(0, 0.0, 1, 1, False, 0, 1), (2**64 - 1, -3.5, 640, 480, True, 7, 2**64 - 1),
+                 (12, 1.7e9, 1920, 1080, True, 0, 3)]:
+    seq, timestamp, width, height, has_depth, slot, generation = values
+    want = messages.FrameRefMessage(seq, timestamp, width, height, has_depth,
+                                    'gesture_jax-k-1-0-aa', 2**64 - 5, slot, generation)
+    buf = template.encode(*values)
+    assert messages.identify(buf) == 'frame_ref'
+    _assert_same(messages.decode(buf, 'frame_ref'), want)
+    _assert_same(messages.decode(messages.encode(want), 'frame_ref'), want)
+  for bad, match in [((-1, 0.0, 1, 1, False, 0, 1), 'seq = -1'),
+                     ((0, float('inf'), 1, 1, False, 0, 1), 'timestamp'),
+                     ((0, 0.0, 0, 1, False, 0, 1), 'width = 0'),
+                     ((0, 0.0, 1, 1, False, 2**32, 1), 'slot = 4294967296'),
+                     ((0, 0.0, 1, 1, False, 0, 0), 'generation = 0')]:
+    with pytest.raises(ValueError, match=match):
+      template.encode(*bad)

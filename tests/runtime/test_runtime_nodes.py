@@ -1,5 +1,6 @@
 """Running nodes against bad input, a flood of frames, Ctrl-C and a killed supervisor (issue 14)."""
 
+import glob
 import json
 import os
 import signal
@@ -13,7 +14,7 @@ import pynng
 import pytest
 
 from gesture_jax import config as config_lib
-from gesture_jax.runtime import messages, supervisor, transport
+from gesture_jax.runtime import frame_ring, messages, supervisor, transport
 
 pytestmark = pytest.mark.slow
 
@@ -139,18 +140,28 @@ def test_skeleton_node_rejects_bad_frames_and_keeps_serving(tmp_path):
   assert stats['truncated'] == 2 and stats['wrong_schema'] == 1 and stats['delivered'] >= 1
 
 
-def test_source_node_ignores_bad_requests_and_drops_stale_frames_in_bounded_memory(tmp_path):
+def _reader(config, run_dir):
+  return frame_ring.FrameReader.for_run(transport.TransportConfig.from_mapping(config['transport']),
+                                        str(run_dir))
+
+
+@pytest.mark.parametrize('frames', ['ring', 'inline'])
+def test_source_node_ignores_bad_requests_and_drops_stale_frames_in_bounded_memory(
+    tmp_path, frames):
   run_dir = tmp_path / 'run'
-  config = _config(run_dir, ['source'], '--config.source.fps=500.0')
+  config = _config(run_dir, ['source'], '--config.source.fps=500.0',
+                   f'--config.transport.frames={frames}')
   addrs = transport.addresses({}, run_dir=run_dir)
-  with _Running(config):
+  with _Running(config), _reader(config, run_dir) as reader:
     stats = _wait(lambda: _stats(run_dir, 'source'), 60, 'the source node')
     pid = stats['pid']
     with pynng.Req0(dial=addrs['frames']) as req:
       req.send(b'not a request')  # counted, never answered
     with transport.FrameClient(addrs['frames']) as client:
-      frame = messages.decode(_wait(lambda: client.request(1.0), 10, 'a frame'), 'frame')
-      assert frame.rgb.shape == (240, 320, 3)
+      buf = _wait(lambda: client.request(1.0), 10, 'a frame')
+      assert messages.identify(buf) == {'ring': 'frame_ref', 'inline': 'frame'}[frames]
+      frame = reader.decode(buf)
+      assert frame.rgb.shape == (240, 320, 3) and frame.depth.shape == (240, 320)
 
       def rss_kb():
         with open(f'/proc/{pid}/status') as f:
@@ -271,18 +282,20 @@ def test_source_node_plays_an_opensign_recording_and_ends_the_run(tmp_path):
   config['controller'] = dict(config['controller'], robot='simulated')
   addrs = transport.addresses({}, run_dir=run_dir)
   got = {}
-  with transport.FrameClient(addrs['frames']) as client:
+  with transport.FrameClient(addrs['frames']) as client, _reader(config, run_dir) as reader:
     running = _Running(config)
     with running:
       deadline = time.monotonic() + 60
       while len(got) < 3 and time.monotonic() < deadline:
         buf = client.request(0.5)
         if buf is not None:
-          frame = messages.decode(buf, 'frame')
+          frame = reader.decode(buf)
           got[frame.seq] = (np.array(frame.rgb), np.array(frame.depth))
       running.thread.join(30)  # the source ends its stream: the run ends by itself
     assert running.result['stopped_by'] == 'end of stream'
   assert sorted(got) == [0, 1, 2]
+  assert reader.stats['ring'] == 3  # through the ring ('auto'), which is gone with the run
+  assert not glob.glob(f'/dev/shm/gesture_jax-{frame_ring.run_key(str(run_dir))}-*')
   for seq, (rgb, depth) in got.items():
     want_rgb, want_mm = opensign_io.read_bin(recording / f'frame{seq}.bin')
     np.testing.assert_array_equal(rgb, want_rgb)

@@ -236,3 +236,46 @@ def test_open_source_builds_each_kind(video, recording):
 def test_open_source_errors(config, problem):
   with pytest.raises(ValueError, match=problem):
     sources.open_source(config)
+
+
+# ----------------------------------------------------------------------------
+# Reading into the frame ring's slots
+# ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize('kind', ['video', 'opensign'])
+def test_read_into_the_frame_ring_equals_a_plain_read(video, recording, tmp_path, kind):
+  """read(alloc=writer.alloc) converts straight into the next slot; the frames are the same."""
+  from gesture_jax.runtime import frame_ring
+  ring_dir = tmp_path / 'ring'
+  ring_dir.mkdir()
+
+  def open_it():
+    return (sources.VideoFileSource(video)
+            if kind == 'video' else sources.OpenSignSource(recording[0]))
+
+  with open_it() as plain, open_it() as into, \
+       frame_ring.FrameWriter('ring', ring_dir=str(ring_dir), slots=2) as writer, \
+       frame_ring.FrameReader(ring_dir=str(ring_dir)) as reader:
+    seq = 0
+    while (want := plain.read()) is not None:
+      got = into.read(alloc=writer.alloc)
+      slot = writer.claimed
+      assert np.shares_memory(got.rgb, slot.rgb)  # written in the slot, not copied there
+      assert (got.depth is None) == (want.depth is None) == (kind == 'video')
+      frame = reader.decode(writer.publish(seq, 0.5))
+      np.testing.assert_array_equal(frame.rgb, want.rgb)
+      if want.depth is not None:
+        assert np.shares_memory(got.depth, slot.depth)
+        np.testing.assert_array_equal(frame.depth, want.depth)  # NaN where invalid, in both
+      assert got.timestamp == want.timestamp
+      seq += 1
+    assert into.read(alloc=writer.alloc) is None
+    assert seq == (VIDEO_FRAMES if kind == 'video' else 3) and reader.stats['ring'] == seq
+
+
+def test_depth_to_metres_into_an_array():
+  depth_mm = np.array([[0.0, 1500.0, np.nan, 2.0]], np.float32)
+  out = np.full((1, 4), 7.0, np.float32)
+  assert sources.depth_to_metres(depth_mm, out) is out
+  np.testing.assert_array_equal(out, sources.depth_to_metres(depth_mm))
