@@ -115,29 +115,47 @@ def test_skeleton_node_rejects_bad_frames_and_keeps_serving(tmp_path):
   run_dir = tmp_path / 'run'
   config = _config(run_dir, ['skeleton'], '--config.skeleton.truth_wait_s=0.0')
   addrs = transport.addresses({}, run_dir=run_dir)
-  frame = messages.encode(
-      messages.FrameMessage(3, time.time(), np.zeros((24, 32, 3), np.uint8),
-                            np.full((24, 32), 1.5, np.float32)))
+  rgb, depth = np.zeros((24, 32, 3), np.uint8), np.full((24, 32), 1.5, np.float32)
+  frame = messages.encode(messages.FrameMessage(3, time.time(), rgb, depth))
+  ref = messages.FrameRefMessage(4, time.time(), 32, 24, True, 'gesture_jax-x', 1, 0, 1)
   replies = [
       bytes(frame)[:-5],
-      bytes(messages.encode(messages.GestureMessage(1, 0.0, 'L', 0.5))), b'\x00' * 3,
-      bytes(frame)
+      bytes(messages.encode(messages.GestureMessage(1, 0.0, 'L', 0.5))),
+      b'\x00' * 3,
+      # References the reader must refuse: another run's ring, a ring that is not there.
+      bytes(messages.encode(ref._replace(ring='gesture_jax-0123456789-1-0-aa'))),
+      bytes(
+          messages.encode(
+              ref._replace(ring=f'gesture_jax-{frame_ring.run_key(str(run_dir))}-1-0-aa'))),
+      None,  # a frame in this run's ring (made once the node runs: up() clears old rings)
+      bytes(frame),
   ]
+  tc = transport.TransportConfig.from_mapping(config['transport'])
   with pynng.Rep0(listen=addrs['frames'], recv_timeout=30_000) as rep, \
-       transport.Subscriber(addrs['skeleton'], ('skeleton',)) as sub, _Running(config):
+       transport.Subscriber(addrs['skeleton'], ('skeleton',)) as sub, _Running(config), \
+       frame_ring.FrameWriter.for_run(tc, str(run_dir)) as writer:
+    seqs = []
     for reply in replies:  # the node asks again after each rejected reply
       rep.recv_msg()
       assert sub.wait_for_peers(1, 10)  # its publisher is up: nothing published is lost
-      rep.send(reply)
-    skeleton = messages.decode(_wait(lambda: sub.recv(0.5), 10, 'a skeleton'), 'skeleton')
-    assert skeleton.seq == 3 and not skeleton.body.any()  # nobody in a black frame
+      rep.send(reply or bytes(writer.encode(messages.FrameMessage(4, time.time(), rgb, depth))))
+      if reply is None or reply == bytes(frame):
+        skeleton = messages.decode(_wait(lambda: sub.recv(0.5), 10, 'a skeleton'), 'skeleton')
+        seqs.append(skeleton.seq)
+        assert not skeleton.body.any()  # nobody in a black frame
+        np.testing.assert_array_equal(skeleton.joint_depth, np.full(25, np.nan, np.float32))
+    assert seqs == [4, 3]  # the ring's frame, then the inline one
 
     def counted():
-      stats = (_stats(run_dir, 'skeleton') or {}).get('client', {})
-      return stats if sum(stats.get(r, 0) for r in transport.REJECT_REASONS) == 3 else None
+      stats = _stats(run_dir, 'skeleton') or {}
+      client, reader = stats.get('client', {}), stats.get('reader', {})
+      rejected = sum(client.get(r, 0) for r in transport.REJECT_REASONS)
+      return stats if rejected == 3 and reader.get('bad_ref') == 2 else None
 
     stats = _wait(counted, 5, 'the rejected frames in nodes/skeleton.json')
-  assert stats['truncated'] == 2 and stats['wrong_schema'] == 1 and stats['delivered'] >= 1
+  client, reader = stats['client'], stats['reader']
+  assert client['truncated'] == 2 and client['wrong_schema'] == 1 and client['delivered'] >= 4
+  assert reader['ring'] >= 1 and reader['inline'] >= 1
 
 
 def _reader(config, run_dir):
