@@ -71,7 +71,9 @@ def format_result(summary: dict) -> str:
 def run_train(args, overrides=()) -> dict:
   from gesture_jax import config as config_lib
   from gesture_jax.tasks import dynamic_gestures
+  from gesture_jax.train import distributed
   config = config_lib.load_config(args.config, overrides)
+  distributed.initialize(config)  # several processes: before any device is touched
   dynamic_gestures.validate(config, args.workdir)
   summary = dynamic_gestures.train_dynamic(config, args.workdir)
   print(format_result(summary))

@@ -53,7 +53,9 @@ def print_result(summary: dict) -> None:
 def run_train(args, overrides=()) -> dict:
   from gesture_jax import config as config_lib
   from gesture_jax.tasks import static_gestures
+  from gesture_jax.train import distributed
   config = config_lib.load_config(args.config, overrides)
+  distributed.initialize(config)  # several processes: before any device is touched
   static_gestures.validate(config, args.workdir)
   summary = static_gestures.train_static(config, args.workdir)
   print_result(summary)

@@ -114,12 +114,16 @@ def num_batches(num_examples: int, batch_size: int, drop_remainder: bool = True)
 
 
 def iterate_batches(source, batch_size: int, *, seed: int = 0, epoch: int = 0, start_batch: int = 0,
-                    shuffle: bool = True, drop_remainder: bool = True,
-                    prefetch: int = 2) -> Iterator[dict[str, np.ndarray]]:
+                    shuffle: bool = True, drop_remainder: bool = True, prefetch: int = 2,
+                    rows: slice | None = None) -> Iterator[dict[str, np.ndarray]]:
   """Yields the batches of one epoch from `start_batch` on, prefetched in a thread.
 
   With ``drop_remainder=False`` the last batch is padded to `batch_size` by
   repeating index 0 and carries a ``'valid'`` bool mask (all batches do).
+  ``rows`` keeps those rows of each batch, and only they are read from
+  ``source`` (one process's part of a global batch:
+  ``train.distributed.local_rows``); the batches are still chosen from the
+  whole set, so every process agrees on them.
   """
   n = len(source)
   if n == 0:
@@ -133,6 +137,8 @@ def iterate_batches(source, batch_size: int, *, seed: int = 0, epoch: int = 0, s
     if len(idx) < batch_size:
       valid[len(idx):] = False
       idx = np.concatenate([idx, np.zeros(batch_size - len(idx), idx.dtype)])
+    if rows is not None:
+      idx, valid = idx[rows], valid[rows]
     batch = source[idx]
     if not drop_remainder:
       batch['valid'] = valid

@@ -76,7 +76,7 @@ from gesture_jax.data import dynamic_records as records_lib
 from gesture_jax.data import sequences
 from gesture_jax.models import cnn_lstm, common
 from gesture_jax.pose import features
-from gesture_jax.train import early_stopping, freeze, loop, steps
+from gesture_jax.train import distributed, early_stopping, freeze, loop, steps
 from gesture_jax.train import metrics as metrics_lib
 
 log = logging.getLogger(__name__)
@@ -944,7 +944,8 @@ def predict_split(config: ml_collections.ConfigDict, task: loop.Task, state,
   replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
   data_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec('data'))
   eval_fn = jax.jit(steps.make_eval_step(task.model.apply, task.preprocess),
-                    in_shardings=(replicated, replicated, data_sharding, replicated))
+                    in_shardings=(replicated, replicated, data_sharding, replicated),
+                    out_shardings=replicated)
   state = jax.device_put(state, replicated)
   batch_size = config.train.get('eval_batch_size', config.train.batch_size)
   return loop.evaluate(eval_fn, state['params'],
@@ -1093,6 +1094,7 @@ def base_config() -> ml_collections.ConfigDict:
   set_phases(c, (10, 10, 10, 10))
   # every_epochs: the latest checkpoint at every N-th epoch end and each phase end.
   c.checkpoint = ml_collections.ConfigDict(dict(keep=2, best_metric='val/accuracy', every_epochs=1))
+  c.distributed = ml_collections.ConfigDict(distributed.CONFIG)
   return c
 
 

@@ -30,7 +30,7 @@ from gesture_jax import config as config_lib
 from gesture_jax import files, precision
 from gesture_jax.data import augment, background_photos, opensign, pipeline
 from gesture_jax.models import classifier, preprocessing
-from gesture_jax.train import early_stopping, loop
+from gesture_jax.train import distributed, early_stopping, loop
 
 log = logging.getLogger(__name__)
 
@@ -284,4 +284,5 @@ def base_config() -> ml_collections.ConfigDict:
   })
   # every_epochs: the latest checkpoint at every N-th epoch end and each phase end.
   c.checkpoint = ml_collections.ConfigDict(dict(keep=3, best_metric='val/accuracy', every_epochs=1))
+  c.distributed = ml_collections.ConfigDict(distributed.CONFIG)
   return c

@@ -84,14 +84,23 @@ class Checkpointer:
     self.best_metric, self.best_mode = best_metric, best_mode
     self._best_value = None  # The kept best step's metric (None: not known yet).
     self._closed = False
-    self.latest = _manager(os.path.join(workdir, 'checkpoints'),
-                           ocp.CheckpointManagerOptions(max_to_keep=keep, create=True))
+    # Both series can save the same step; on several hosts each needs barriers
+    # of its own (orbax names them by step).
+    self.latest = _manager(
+        os.path.join(workdir, 'checkpoints'),
+        ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True,
+            multiprocessing_options=ocp.options.MultiprocessingOptions(
+                barrier_sync_key_prefix='latest')))
     self.best = None
     if best_metric:
       self.best = _manager(
           os.path.join(workdir, 'best'),
-          ocp.CheckpointManagerOptions(max_to_keep=1, create=True, best_fn=lambda m: m[best_metric],
-                                       best_mode=best_mode, keep_checkpoints_without_metrics=False))
+          ocp.CheckpointManagerOptions(
+              max_to_keep=1, create=True, best_fn=lambda m: m[best_metric], best_mode=best_mode,
+              keep_checkpoints_without_metrics=False,
+              multiprocessing_options=ocp.options.MultiprocessingOptions(
+                  barrier_sync_key_prefix='best')))
 
   @staticmethod
   def _args(state, meta):

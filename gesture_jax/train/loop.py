@@ -58,6 +58,7 @@ from tqdm.auto import tqdm
 from gesture_jax import config as config_lib
 from gesture_jax import files, plots
 from gesture_jax.data import pipeline
+from gesture_jax.train import distributed
 from gesture_jax.train import checkpoint as ckpt_lib
 from gesture_jax.train import early_stopping, freeze
 from gesture_jax.train import metrics as metrics_lib
@@ -327,14 +328,23 @@ def read_back(
 
 def evaluate(eval_fn, params, batch_stats, source, batch_size: int, consts, batch_sharding,
              desc: str = 'eval') -> dict[str, np.ndarray]:
-  """Runs eval over a whole source; returns per-example labels, preds, probs, loss."""
+  """Runs eval over a whole source; returns per-example labels, preds, probs, loss.
+
+  ``eval_fn``'s outputs must be replicated (every process gets the whole
+  batch's); each process reads only its rows of each batch.
+  """
   labels, logits, losses = [], [], []
-  total = pipeline.num_batches(len(source), batch_size, drop_remainder=False)
-  for batch in tqdm(
-      pipeline.iterate_batches(source, batch_size, shuffle=False, drop_remainder=False),
-      total=total, desc=desc, leave=False, disable=total < 2):
-    valid = batch.pop('valid')
-    out = eval_fn(params, batch_stats, jax.device_put(batch, batch_sharding), consts)
+  n = len(source)
+  total = pipeline.num_batches(n, batch_size, drop_remainder=False)
+  rows = distributed.local_rows(batch_size) if jax.process_count() > 1 else None
+  batches = pipeline.iterate_batches(source, batch_size, shuffle=False, drop_remainder=False,
+                                     rows=rows)
+  for b, batch in enumerate(
+      tqdm(batches, total=total, desc=desc, leave=False, disable=total < 2 or
+           not distributed.is_main())):
+    batch.pop('valid')
+    valid = b * batch_size + np.arange(batch_size) < n  # the global batch's (padding at the end)
+    out = eval_fn(params, batch_stats, _put(batch, batch_sharding), consts)
     out = jax.device_get(out)
     labels.append(out['labels'][valid])
     logits.append(out['logits'][valid])
@@ -346,6 +356,13 @@ def evaluate(eval_fn, params, batch_stats, source, batch_size: int, consts, batc
       'labels': np.concatenate(labels), 'logits': logits, 'preds': preds,
       'loss': np.concatenate(losses)
   }
+
+
+def _put(batch, sharding):
+  """A batch onto the mesh: one process's whole batch, or this process's rows of the global one."""
+  if jax.process_count() > 1:
+    return distributed.global_array(sharding, batch)
+  return jax.device_put(batch, sharding)
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Task, *,
@@ -376,6 +393,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
   """
   # ---------------------------------------------------------------- setup --
   devices = list(devices or jax.devices())
+  multi = jax.process_count() > 1
+  if multi and len(devices) != jax.device_count():
+    raise ValueError(f'with {jax.process_count()} processes the mesh takes every device '
+                     f'({jax.device_count()}), not {len(devices)}')
+  main = distributed.is_main()
   train_src, val_src = task.splits['train'], task.splits['validation']
   validate_config(config, num_train_examples=len(train_src), num_devices=len(devices))
   clash = sorted(set(task.summary) & set(SUMMARY_KEYS))
@@ -387,6 +409,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
   data_sharding = NamedSharding(mesh, P('data'))
   batch_size = config.train.batch_size
   eval_batch_size = config.train.get('eval_batch_size', batch_size)
+  rows = distributed.local_rows(batch_size) if multi else None  # this process's rows
   log_every = config.train.log_every_steps
   checkpoint_every = config.train.get('checkpoint_every_steps', 0)
   eval_every = config.train.get('eval_every_epochs', 1)
@@ -450,10 +473,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
       state = restored.state
       log.info('resumed from step %d (phase %s)', start_step, phase_names[state_phase])
     # Written only now: a folder that holds another model keeps its own config.
-    with files.atomic_write(os.path.join(workdir, 'config.json')) as f:
-      f.write(config.to_json_best_effort(indent=2))
+    if main:
+      with files.atomic_write(os.path.join(workdir, 'config.json')) as f:
+        f.write(config.to_json_best_effort(indent=2))
+      writer = metrics_lib.MetricWriter(workdir, resume_step=start_step if restored else None)
     state = jax.device_put(state, replicated)
-    writer = metrics_lib.MetricWriter(workdir, resume_step=start_step if restored else None)
+
+    def log_metrics(step, scalars):  # (process 0 writes the run's metrics)
+      if writer is not None:
+        writer.write(step, scalars)
+
     base_meta = {'class_names': list(task.class_names), **dict(task.meta)}
 
     def save(step, phase, metrics=None, latest=True):
@@ -461,7 +490,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
       ckpt.save(step, state, meta=meta, metrics=metrics, latest=latest)
 
     eval_fn = jax.jit(steps.make_eval_step(task.model.apply, task.preprocess, task.loss_fn),
-                      in_shardings=(replicated, replicated, data_sharding, replicated))
+                      in_shardings=(replicated, replicated, data_sharding, replicated),
+                      out_shardings=replicated)
 
     # ------------------------------------------------------------- phases --
     step = start_step
@@ -487,15 +517,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
           out_shardings=(replicated, replicated), donate_argnums=0)
       bar = tqdm(total=phase_end - schedule.phase_starts[p],
                  initial=step - schedule.phase_starts[p],
-                 desc=f'phase {p + 1}/{len(phase_names)} {phase}', unit='step')
+                 desc=f'phase {p + 1}/{len(phase_names)} {phase}', unit='step', disable=not main)
       synced = None  # (time, step) of the last read-back; None until the step is compiled.
       pending = []  # Device measurements of the steps since the last read-back.
       while step < phase_end and stopping['stopped_at'] is None:
         epoch = step // steps_per_epoch
         start_batch = step - epoch * steps_per_epoch
         for batch in pipeline.iterate_batches(train_src, batch_size, seed=seed, epoch=epoch,
-                                              start_batch=start_batch):
-          state, m = train_fn(state, jax.device_put(batch, data_sharding), consts)
+                                              start_batch=start_batch, rows=rows):
+          state, m = train_fn(state, _put(batch, data_sharding), consts)
           pending.append(m)
           step += 1
           bar.update(1)
@@ -523,14 +553,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
           if log_now:
             # The logged step's own measurements (as big_vision), so a resumed
             # run writes exactly the records an uninterrupted one writes.
-            writer.write(step, {**{f'train/{k}': v for k, v in last.items()}, 'train/phase': p})
+            log_metrics(step, {**{f'train/{k}': v for k, v in last.items()}, 'train/phase': p})
           if validate_now:
             res = evaluate(eval_fn, state['params'], state['batch_stats'], val_src, eval_batch_size,
                            consts, data_sharding, desc='validation')
             val = {'val/loss': float(res['loss'].mean())}
             if task.loss_fn is None:
               val['val/accuracy'] = float(np.mean(res['preds'] == res['labels']))
-            writer.write(step, val)
+            log_metrics(step, val)
             stopping = early_stopping.update(stopper, stopping, val, phase, step)
             if stopping['stopped_at'] is not None:
               log.info(
@@ -549,7 +579,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
             break
       bar.close()
     ckpt.wait()
-    writer.close()
+    if writer is not None:
+      writer.close()
 
     # --------------------------------------------------- final evaluation --
     best = ckpt.restore_best(abstract_for)
@@ -569,9 +600,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
   }
   summary.update(evaluate_splits(config, workdir, task, final, devices=devices))
   summary.update(task.summary)
-  plots.save_curves_png(metrics_lib.read_metrics(writer.path), os.path.join(workdir, 'curves.png'),
-                        schedule.phase_starts)
-  files.write_json(os.path.join(workdir, 'summary.json'), summary)
+  if main:
+    plots.save_curves_png(metrics_lib.read_metrics(writer.path),
+                          os.path.join(workdir, 'curves.png'), schedule.phase_starts)
+    files.write_json(os.path.join(workdir, 'summary.json'), summary)
   return summary
 
 
@@ -587,7 +619,8 @@ def evaluate_splits(config: ml_collections.ConfigDict, workdir: str, task: Task,
   mesh = jax.sharding.Mesh(np.asarray(devices), ('data',))
   replicated, data_sharding = NamedSharding(mesh, P()), NamedSharding(mesh, P('data'))
   eval_fn = jax.jit(steps.make_eval_step(task.model.apply, task.preprocess, task.loss_fn),
-                    in_shardings=(replicated, replicated, data_sharding, replicated))
+                    in_shardings=(replicated, replicated, data_sharding, replicated),
+                    out_shardings=replicated)
   state = jax.device_put(state, replicated)
   consts = jax.device_put(task.consts, replicated)
   batch_size = config.train.get('eval_batch_size', config.train.batch_size)
@@ -607,9 +640,10 @@ def evaluate_splits(config: ml_collections.ConfigDict, workdir: str, task: Task,
         'loss': float(res['loss'].mean()), 'per_class': report['per_class'],
         'confusion_matrix': cm.tolist()
     }
-    plots.save_confusion_png(cm, task.class_names,
-                             os.path.join(workdir, f'confusion_matrix_{split}.png'),
-                             title=f'Normalized confusion matrix ({split})')
+    if distributed.is_main():
+      plots.save_confusion_png(cm, task.class_names,
+                               os.path.join(workdir, f'confusion_matrix_{split}.png'),
+                               title=f'Normalized confusion matrix ({split})')
   return out
 
 
