@@ -141,7 +141,7 @@ AUGMENT_KEYS = dict(
     time_warp=0.0,
 )
 TOP_LEVEL_KEYS = ('seed', 'data', 'model', 'curriculum', 'augment', 'train', 'optim', 'phase_order',
-                  'phases', 'checkpoint')
+                  'phases', 'checkpoint', 'distributed')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -196,6 +196,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
   _check_keys(config.curriculum, ('top_k', 'pretrain'), 'config.curriculum')
   _check_keys(config.curriculum.get('pretrain', {}), PRETRAIN_KEYS, 'config.curriculum.pretrain')
   _check_augment(config.get('augment', {}))
+  distributed.settings(config, environ={})  # its keys and values (the environment: at start)
   cache = config.data.get('cache_gib', DATA_KEYS['cache_gib'])
   if isinstance(cache, bool) or not isinstance(cache, (int, float)) or not cache >= 0:
     raise config_lib.ConfigError(f'config.data.cache_gib={cache!r} must be a number >= 0')

@@ -139,6 +139,7 @@ def validate(config: ml_collections.ConfigDict, workdir: str, check_data: bool =
   validate_data(config, check_data=False)
   precision.compute_dtype(config.model.get('dtype', 'float32'), key='model.dtype')
   augment_config(config)
+  distributed.settings(config, environ={})  # its keys and values (the environment: at start)
   weights = config.model.get('keras_weights')
   if weights and not os.path.isfile(weights):
     raise FileNotFoundError(f'config.model.keras_weights={weights}: no such file')

@@ -112,7 +112,8 @@ class Task:
 
 # The keys of summary.json that the loop writes itself.
 SUMMARY_KEYS = ('workdir', 'final_step', 'best_step', 'classes', 'num_devices', 'phase_starts',
-                'phases', 'train_steps_per_s', 'early_stopped_at', 'validation', 'test')
+                'input_wait', 'phases', 'train_steps_per_s', 'early_stopped_at', 'validation',
+                'test')
 
 
 def make_optimizer(config: ml_collections.ConfigDict,
@@ -496,6 +497,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
     # ------------------------------------------------------------- phases --
     step = start_step
     timed_steps, timed_s = 0, 0.0  # Training throughput, compile and evaluation left out.
+    input_wait_s = 0.0  # Of timed_s: the host waiting for input batches.
     for p, phase in enumerate(phase_names):
       phase_end = schedule.phase_starts[p] + schedule.phase_epochs[p] * steps_per_epoch
       if stopping['stopped_at'] is not None:
@@ -523,8 +525,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
       while step < phase_end and stopping['stopped_at'] is None:
         epoch = step // steps_per_epoch
         start_batch = step - epoch * steps_per_epoch
-        for batch in pipeline.iterate_batches(train_src, batch_size, seed=seed, epoch=epoch,
-                                              start_batch=start_batch, rows=rows):
+        batches = pipeline.iterate_batches(train_src, batch_size, seed=seed, epoch=epoch,
+                                           start_batch=start_batch, rows=rows)
+        while True:
+          # How long the host waits for the input (the answer to "is training
+          # input-bound?"): counted in the timed windows, as the step time.
+          waited = time.perf_counter()
+          batch = next(batches, None)
+          if batch is None:
+            break
+          if synced is not None:
+            input_wait_s += time.perf_counter() - waited
           state, m = train_fn(state, _put(batch, data_sharding), consts)
           pending.append(m)
           step += 1
@@ -548,7 +559,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
             if log_now:
               shown = {k: f'{last[k]:.3f}' for k in ('loss', 'accuracy') if k in last}
               bar.set_postfix(**shown,
-                              ex_per_s=f'{timed_steps * batch_size / max(timed_s, 1e-9):.0f}')
+                              ex_per_s=f'{timed_steps * batch_size / max(timed_s, 1e-9):.0f}',
+                              input_wait=f'{input_wait_s / max(timed_s, 1e-9):.0%}')
           synced = (now, step)
           if log_now:
             # The logged step's own measurements (as big_vision), so a resumed
@@ -592,10 +604,20 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
     if bar is not None:
       bar.close()
   summary = {
-      'workdir': os.path.abspath(workdir), 'final_step': step,
-      'best_step': None if best is None else best.step, 'classes': list(task.class_names),
-      'num_devices': len(devices), 'phase_starts': list(schedule.phase_starts),
-      'phases': list(phase_names), 'train_steps_per_s': timed_steps / timed_s if timed_s else None,
+      'workdir': os.path.abspath(workdir),
+      'final_step': step,
+      'best_step': None if best is None else best.step,
+      'classes': list(task.class_names),
+      'num_devices': len(devices),
+      'phase_starts': list(schedule.phase_starts),
+      'phases': list(phase_names),
+      'train_steps_per_s': timed_steps / timed_s if timed_s else None,
+      # Input-bound when the host waits for batches for much of the step time.
+      'input_wait': {
+          'seconds': input_wait_s, 'train_seconds': timed_s,
+          'fraction': input_wait_s / timed_s if timed_s else None,
+          'ms_per_step': 1e3 * input_wait_s / timed_steps if timed_steps else None
+      },
       'early_stopped_at': stopping['stopped_at']
   }
   summary.update(evaluate_splits(config, workdir, task, final, devices=devices))

@@ -249,3 +249,36 @@ def test_unknown_schedule_and_missing_length_are_errors():
     _learning_rates(dict(learning_rate=1.0, schedule='step'), num_steps=10, count=1)
   with pytest.raises(ValueError, match='needs the phase length'):
     _learning_rates(dict(learning_rate=1.0, schedule='cosine'), num_steps=None, count=1)
+
+
+class _Slow:
+  """A data source that takes `delay_s` per read: an input pipeline that cannot keep up."""
+
+  def __init__(self, source, delay_s):
+    self.source, self.delay_s = source, delay_s
+
+  def __len__(self):
+    return len(self.source)
+
+  def __getitem__(self, indices):
+    import time
+    time.sleep(self.delay_s)
+    return self.source[indices]
+
+
+def test_the_summary_says_whether_training_waits_for_input(tmp_path):
+  fast = loop.train_and_evaluate(toy.config(), str(tmp_path / 'fast'), toy.task())
+  task = toy.task()
+  task.splits['train'] = _Slow(task.splits['train'], 0.2)
+  slow = loop.train_and_evaluate(toy.config(), str(tmp_path / 'slow'), task)
+  for summary in (fast, slow):
+    wait = summary['input_wait']
+    assert 0 <= wait['seconds'] <= wait['train_seconds']
+    assert wait['fraction'] == pytest.approx(wait['seconds'] / wait['train_seconds'])
+  # 200 ms a batch against a step of milliseconds: the slow run waits most of the time
+  # (not all: the prefetch thread reads ahead while the loop validates and saves).
+  assert slow['input_wait']['fraction'] > 0.5 and slow['input_wait']['ms_per_step'] > 100
+  assert fast['input_wait']['fraction'] < slow['input_wait']['fraction']
+  assert fast['input_wait']['ms_per_step'] < 100
+  with open(tmp_path / 'slow' / 'summary.json') as f:
+    assert json.load(f)['input_wait']['fraction'] == slow['input_wait']['fraction']
