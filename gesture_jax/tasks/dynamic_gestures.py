@@ -892,7 +892,7 @@ def run_pretraining(config: ml_collections.ConfigDict, workdir: str, prepared: P
     if saved.get('classes') != mapping['classes']:
       raise ValueError(f'{map_path}: this run pretrained on classes {saved.get("classes")}, the '
                        f'data now give {mapping["classes"]}; use another --workdir')
-  else:
+  elif distributed.is_main():
     files.write_json(map_path, mapping)
   pre_config = pretrain_config(config)
   task = build_task(pre_config, prepared, sources, indexes, classes=classes)
@@ -1034,8 +1034,9 @@ def train_dynamic(config: ml_collections.ConfigDict, workdir: str, **kwargs) -> 
                                                                    {}).get('num_examples', 0),
       'curriculum': curriculum, 'prepared_dir': os.path.abspath(prepared.folder)
   })
-  save_curriculum_curves(workdir, curriculum.get('pretrain_dir'), summary['phase_starts'])
-  files.write_json(os.path.join(workdir, 'summary.json'), summary)
+  if distributed.is_main():  # (one writer when several processes train)
+    save_curriculum_curves(workdir, curriculum.get('pretrain_dir'), summary['phase_starts'])
+    files.write_json(os.path.join(workdir, 'summary.json'), summary)
   return summary
 
 

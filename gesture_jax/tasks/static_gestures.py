@@ -168,11 +168,13 @@ def prepare_dataset(config: ml_collections.ConfigDict):
   once; larger ones `pipeline.TfdsSource`s that decode every batch.
   """
   data = config.data
-  builder = opensign.prepare(
-      {
-          'config': builder_config(config), 'data_dir': data.data_dir or None,
-          'file_format': 'array_record'
-      }, data.manual_dir)
+  # Several processes: the first builds the set, the others then open it.
+  with distributed.main_first('static data set built'):
+    builder = opensign.prepare(
+        {
+            'config': builder_config(config), 'data_dir': data.data_dir or None,
+            'file_format': 'array_record'
+        }, data.manual_dir)
   report = opensign.bad_sample_report(builder)
   if report['total']:
     log.warning('OpenSign: %d bad frames were skipped while preparing (%s)', report['total'],

@@ -36,9 +36,10 @@ host's address)::
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from typing import NamedTuple
 
 import jax
@@ -151,3 +152,20 @@ def global_array(sharding, local_tree):
   """Joins every process's rows (``local_tree``) into arrays sharded by ``sharding``."""
   return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)),
                       local_tree)
+
+
+@contextlib.contextmanager
+def main_first(name: str) -> Iterator[None]:
+  """Process 0 runs the block first, then the others (e.g. build a data set once, then open it).
+
+  A barrier of every process (``name`` identifies it); one process: just the block.
+  """
+  if jax.process_count() == 1:
+    yield
+    return
+  from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
+  if not is_main():
+    multihost_utils.sync_global_devices(name)
+  yield
+  if is_main():
+    multihost_utils.sync_global_devices(name)

@@ -22,8 +22,11 @@ TIMEOUT_S = 300
 
 def _env(**extra):
   env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get('PYTHONPATH', ''))
-  for key in ('JAX_COORDINATOR_ADDRESS', 'JAX_NUM_PROCESSES', 'JAX_PROCESS_ID', 'XLA_FLAGS'):
+  for key in ('JAX_COORDINATOR_ADDRESS', 'JAX_NUM_PROCESSES', 'JAX_PROCESS_ID'):
     env.pop(key, None)
+  # The suite's XLA flags (tests/conftest.py) are kept; the device count is the script's.
+  env['XLA_FLAGS'] = ' '.join(f for f in env.get('XLA_FLAGS', '').split()
+                              if 'xla_force_host_platform_device_count' not in f)
   env.update(extra)
   return env
 
@@ -75,19 +78,12 @@ def _assert_same_run(got, want):
       assert abs(a[key] - b[key]) < 1e-4, (a['step'], key, a[key], b[key])
 
 
-def test_two_processes_train_as_one_with_all_the_devices(tmp_path):
-  want = _single(tmp_path)
-  procs, logs = _pair(tmp_path, 'pair')
-  for proc, log in zip(procs, logs):
-    assert proc.wait(TIMEOUT_S) == 0, log.read_text()[-3000:]
-  got = _result(logs[0])
-  assert got['processes'] == 2 and want['processes'] == 1
-  _assert_same_run(got, want)
-  # One writer: process 0 wrote the metrics, and process 1 printed none.
-  assert 'RESULT ' not in logs[1].read_text()
-
-
 def test_a_killed_process_resumes_from_the_last_checkpoint(tmp_path):
+  """The toy task (Adam, BatchNorm, two phases) as 2 processes of 4 devices, one killed mid-run.
+
+  Started again, the job resumes from the last checkpoint and ends as one
+  uninterrupted process with the 8 devices does.
+  """
   want = _single(tmp_path)
   procs, logs = _pair(tmp_path, 'run')
   checkpoints = tmp_path / 'run' / 'checkpoints'
@@ -108,5 +104,73 @@ def test_a_killed_process_resumes_from_the_last_checkpoint(tmp_path):
   procs, logs = _pair(tmp_path, 'run')  # the same job again, same folder
   for proc, log in zip(procs, logs):
     assert proc.wait(TIMEOUT_S) == 0, log.read_text()[-3000:]
-  assert f'resumed from step {saved[-1]}' in logs[0].read_text() or saved[-1] == 0
-  _assert_same_run(_result(logs[0]), want)
+  assert f'resumed from step {saved[-1]}' in logs[0].read_text()
+  got = _result(logs[0])
+  assert got['processes'] == 2 and want['processes'] == 1
+  _assert_same_run(got, want)  # (the same run as one process with the 8 devices)
+  assert 'RESULT ' not in logs[1].read_text()  # one writer: process 0
+
+
+@pytest.fixture(scope='module')
+def static_raw(tmp_path_factory):
+  from gesture_jax.data.synthetic import static_hands
+  raw = tmp_path_factory.mktemp('static_raw')
+  static_hands.generate_static_dataset(str(raw), subjects=5, frames_per_class=2, seed=0, width=160,
+                                       height=120, focal_px=168.0, progress=False)
+  return raw
+
+
+def _train_static(raw, tfds, workdir, log_path, **env):
+  """`gesture-jax train` of the tiny static experiment (SGD: see the test)."""
+  args = [
+      sys.executable, '-c', 'import sys; from gesture_jax.cli import main; sys.exit(main())',
+      'train', '--config', 'static_synthetic:tiny', f'--config.data.manual_dir={raw}',
+      f'--config.data.data_dir={tfds}', '--config.model.dtype=float32', '--config.optim.name=sgd',
+      '--config.optim.learning_rate=0.01', '--config.optim.warmup_steps=0', '--workdir',
+      str(workdir)
+  ]
+  log = open(log_path, 'w')
+  return subprocess.Popen(args, cwd=ROOT, env=_env(**env), stdout=log, stderr=subprocess.STDOUT)
+
+
+def test_the_static_experiment_on_two_processes_matches_one(tmp_path, static_raw):
+  """`gesture-jax train` as two processes of 4 devices vs one of 8: the same run.
+
+  With SGD. Under Adam the two agree to 1e-6 for the first steps and then
+  drift apart by ~1e-3 in the loss over 20 steps (measured): the
+  processes' gradient all-reduce (gloo) adds in another order than the
+  in-process one, and Adam's normalized update turns last-bit differences of
+  near-zero gradients into whole steps. SGD keeps them at rounding size.
+  """
+  log = tmp_path / 'single.log'
+  proc = _train_static(static_raw, tmp_path / 'tfds_single', tmp_path / 'single', log,
+                       XLA_FLAGS=_env()['XLA_FLAGS'] + ' --xla_force_host_platform_device_count=8')
+  assert proc.wait(TIMEOUT_S) == 0, log.read_text()[-3000:]
+  port = str(_port())
+  procs, logs = [], []
+  for i in range(2):  # a fresh TFDS folder: process 0 builds it, process 1 waits, then opens it
+    logs.append(tmp_path / f'pair{i}.log')
+    procs.append(
+        _train_static(static_raw, tmp_path / 'tfds_pair', tmp_path / 'pair', logs[i],
+                      XLA_FLAGS=_env()['XLA_FLAGS'] + ' --xla_force_host_platform_device_count=4',
+                      JAX_COORDINATOR_ADDRESS=f'localhost:{port}', JAX_NUM_PROCESSES='2',
+                      JAX_PROCESS_ID=str(i)))
+  for proc, log in zip(procs, logs):
+    assert proc.wait(TIMEOUT_S) == 0, log.read_text()[-3000:]
+
+  def read(run):
+    with open(tmp_path / run / 'summary.json') as f:
+      summary = json.load(f)
+    with open(tmp_path / run / 'metrics.jsonl') as f:
+      return summary, [json.loads(line) for line in f]
+
+  (want, want_metrics), (got, got_metrics) = read('single'), read('pair')
+  assert want['num_devices'] == got['num_devices'] == 8
+  assert [r['step'] for r in got_metrics] == [r['step'] for r in want_metrics]
+  for a, b in zip(got_metrics, want_metrics):
+    for key in a:
+      assert a[key] == pytest.approx(b[key], rel=1e-4, abs=1e-6), (a['step'], key)
+  for split in ('validation', 'test'):
+    assert got[split]['accuracy'] == want[split]['accuracy']
+    assert got[split]['loss'] == pytest.approx(want[split]['loss'], rel=1e-4)
+    assert got[split]['confusion_matrix'] == want[split]['confusion_matrix']
