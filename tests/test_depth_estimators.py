@@ -499,3 +499,23 @@ def test_confidence_thresholds_are_validated_before_any_work(tmp_path):
   with pytest.raises(config_lib.ConfigError, match=r'config.data.confidence.hand must be in'):
     de.validate(config, str(tmp_path / 'run'))
   assert not os.path.exists(tmp_path / 'run')  # nothing was started
+
+
+def test_the_depth_estimators_compute_in_the_configured_dtype(tmp_path):
+  """model.dtype: bfloat16 matmuls, float32 parameters; a bad value names the key."""
+  config = config_lib.load_config(EXPERIMENT + ':tiny', ['--config.model.dtype=bfloat16'])
+  model = de.build_model(config)
+  x = jnp.ones((4, 12), jnp.float32)
+  variables = model.init(jax.random.PRNGKey(0), x)
+  assert {leaf.dtype for leaf in jax.tree.leaves(variables)} == {jnp.dtype(jnp.float32)}
+  y16 = np.asarray(model.apply(variables, x)[0])
+  f32 = de.build_model(config_lib.load_config(EXPERIMENT + ':tiny'))
+  y32 = np.asarray(f32.apply(variables, x)[0])
+  assert y16.dtype == y32.dtype == np.float32  # the output in float32, either way
+  # ...computed in bfloat16: its values are bfloat16 numbers, near but not equal float32's.
+  np.testing.assert_array_equal(y16, y16.astype(jnp.bfloat16).astype(np.float32))
+  assert not np.array_equal(y16, y32)
+  np.testing.assert_allclose(y16, y32, rtol=0.05, atol=0.02)
+  bad = config_lib.load_config(EXPERIMENT + ':tiny', ['--config.model.dtype=float16'])
+  with pytest.raises(config_lib.ConfigError, match='model.dtype'):
+    de.validate(bad, str(tmp_path / 'run'))

@@ -74,6 +74,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gesture_jax import precision
 from gesture_jax.pose import features as pose_features
 
 STREAMS = ('pose', 'left', 'right')
@@ -595,8 +596,8 @@ def from_config(model_config: Mapping, num_classes: int, pose_dim: int = POSE_DI
         value = float(value)
       elif key in ('batch_norm', 'use_mask'):
         value = bool(value)
-      elif key == 'dtype':
-        value = jnp.dtype(value)
+      elif key == 'dtype':  # 'auto': bfloat16 where it is fast (gesture_jax.precision)
+        value = precision.compute_dtype(value) if value == 'auto' else jnp.dtype(value)
     except (TypeError, ValueError) as e:
       raise ValueError(f'model config {key}={value!r}: {e}') from None
     kwargs[key] = value

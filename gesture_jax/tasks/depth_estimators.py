@@ -55,7 +55,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from gesture_jax import batching, files
+from gesture_jax import batching, files, precision
 from gesture_jax import plots as plots_lib
 from gesture_jax.data import frame_tables, pipeline, scalers
 from gesture_jax.models import depth_mlp
@@ -163,7 +163,8 @@ def make_preprocess(name: str, target_transform: str, scale: float = 0.0, jitter
 
 def build_model(config: ml_collections.ConfigDict) -> depth_mlp.DepthMLP:
   return depth_mlp.DepthMLP(widths=tuple(int(w) for w in config.model.widths),
-                            dropout_rate=float(config.model.dropout_rate))
+                            dropout_rate=float(config.model.dropout_rate),
+                            dtype=precision.compute_dtype(config.model.get('dtype', 'float32')))
 
 
 def build_task(
@@ -434,6 +435,7 @@ def validate(config: ml_collections.ConfigDict, run_dir: str) -> None:
   if config.data.source not in SOURCES:
     raise config_lib.ConfigError(f'config.data.source must be one of {SOURCES}, got '
                                  f'{config.data.source!r}')
+  precision.compute_dtype(config.model.get('dtype', 'float32'), key='model.dtype')
   if config.model.target_transform not in scalers.TARGET_TRANSFORMS:
     raise config_lib.ConfigError(f'config.model.target_transform must be one of '
                                  f'{scalers.TARGET_TRANSFORMS}, got '
@@ -519,8 +521,11 @@ def base_config() -> ml_collections.ConfigDict:
                   subjects=20, classes=12, videos_per_class=2, seed=0, num_workers=1)),
       ))
   c.model = ml_collections.ConfigDict(
-      dict(widths=depth_mlp.DEFAULT_WIDTHS, dropout_rate=0.0,
-           target_transform='log_depth'))  # 'depth' | 'log_depth' (scalers.TargetScaler).
+      dict(
+          widths=depth_mlp.DEFAULT_WIDTHS,
+          dropout_rate=0.0,
+          target_transform='log_depth',  # 'depth' | 'log_depth' (scalers.TargetScaler).
+          dtype='float32'))  # compute dtype: 'auto' | 'float32' | 'bfloat16' (params: float32)
   c.augment = ml_collections.ConfigDict(
       dict(
           scale=0.25,  # Apparent size x log-uniform [1/1.25, 1.25], depth / s.

@@ -71,7 +71,7 @@ import ml_collections
 import numpy as np
 
 from gesture_jax import config as config_lib
-from gesture_jax import files, plots
+from gesture_jax import files, plots, precision
 from gesture_jax.data import dynamic_records as records_lib
 from gesture_jax.data import sequences
 from gesture_jax.models import cnn_lstm, common
@@ -210,11 +210,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
                                  f'{cnn_lstm.STREAMS}, in that order, got {streams}')
   if not tuple(config.model.get('lstm_widths', MODEL_KEYS['lstm_widths'])):
     raise config_lib.ConfigError('config.model.lstm_widths is empty; at least one LSTM is needed')
-  try:
-    jnp.dtype(config.model.get('dtype', 'float32'))
-  except TypeError:
-    raise config_lib.ConfigError(f'config.model.dtype={config.model.dtype!r} is not a dtype '
-                                 "(e.g. 'float32', 'bfloat16')") from None
+  precision.compute_dtype(config.model.get('dtype', 'float32'), key='model.dtype')
   top_k = config.curriculum.get('top_k', 0)
   if isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 0 or top_k == 1:
     raise config_lib.ConfigError(f'config.curriculum.top_k={top_k!r} must be 0 (no pretraining) '
