@@ -261,6 +261,7 @@ def base_config() -> ml_collections.ConfigDict:
           checkpoint_every_steps=200,
           eval_every_epochs=1,  # Validation (and the best checkpoint) every N epochs.
           label_smoothing=0.0,
+          prefetch_to_device=loop.DEVICE_PREFETCH,  # Batches on the devices ahead of the step.
           # Off (patience 0); see gesture_jax.train.early_stopping.
           early_stopping=ml_collections.ConfigDict(early_stopping.DEFAULTS)))
   c.optim = ml_collections.ConfigDict(

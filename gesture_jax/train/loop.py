@@ -6,7 +6,8 @@
 
 Config keys read here (see `gesture_jax/configs/static_synthetic.py`): ``seed``,
 ``train.{batch_size, eval_batch_size, log_every_steps, checkpoint_every_steps,
-eval_every_epochs, label_smoothing}``, ``optim.{name, learning_rate, decay, momentum,
+eval_every_epochs, label_smoothing, prefetch_to_device}`` (batches put on the devices
+that many steps ahead, default 2), ``optim.{name, learning_rate, decay, momentum,
 grad_clip_norm}``, ``phase_order`` and ``phases.<name>.{epochs, rules}``,
 ``checkpoint.{keep, best_metric, best_mode, every_epochs}`` (best_mode 'max'
 by default, 'min' for a loss; every_epochs 1 by default), optionally ``train.early_stopping``
@@ -40,6 +41,7 @@ measurements and the restore trees are steps of that loop used nowhere else.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import os
@@ -111,6 +113,8 @@ class Task:
 
 
 # The keys of summary.json that the loop writes itself.
+# Training batches put on the devices ahead of their step (train.prefetch_to_device).
+DEVICE_PREFETCH = 2
 SUMMARY_KEYS = ('workdir', 'final_step', 'best_step', 'classes', 'num_devices', 'phase_starts',
                 'input_wait', 'phases', 'train_steps_per_s', 'early_stopped_at', 'validation',
                 'test')
@@ -220,6 +224,7 @@ def validate_config(config: ml_collections.ConfigDict, num_train_examples: int |
   _int_at_least(config, 'train.log_every_steps', 1)
   _int_at_least(config, 'train.checkpoint_every_steps', 0, default=0)
   _int_at_least(config, 'train.eval_every_epochs', 1, default=1)
+  _int_at_least(config, 'train.prefetch_to_device', 0, default=DEVICE_PREFETCH)
   smoothing = _value(config, 'train.label_smoothing', default=0.0)
   if not isinstance(smoothing, (int, float)) or not 0.0 <= smoothing < 1.0:
     raise config_lib.ConfigError(f'config.train.label_smoothing={smoothing!r} must be in [0, 1)')
@@ -366,6 +371,16 @@ def _put(batch, sharding):
   return jax.device_put(batch, sharding)
 
 
+def _ahead(items, n: int):
+  """``items``, each produced ``n`` items before it is taken (batches on the device early)."""
+  queue = collections.deque()
+  for item in items:
+    queue.append(item)
+    if len(queue) > n:
+      yield queue.popleft()
+  yield from queue
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Task, *,
                        devices: Sequence[jax.Device] | None = None,
                        interrupt_at_step: int | None = None, sync_every_step: bool = False) -> dict:
@@ -411,6 +426,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
   batch_size = config.train.batch_size
   eval_batch_size = config.train.get('eval_batch_size', batch_size)
   rows = distributed.local_rows(batch_size) if multi else None  # this process's rows
+  device_ahead = config.train.get('prefetch_to_device', DEVICE_PREFETCH)
   log_every = config.train.log_every_steps
   checkpoint_every = config.train.get('checkpoint_every_steps', 0)
   eval_every = config.train.get('eval_every_epochs', 1)
@@ -525,8 +541,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
       while step < phase_end and stopping['stopped_at'] is None:
         epoch = step // steps_per_epoch
         start_batch = step - epoch * steps_per_epoch
-        batches = pipeline.iterate_batches(train_src, batch_size, seed=seed, epoch=epoch,
-                                           start_batch=start_batch, rows=rows)
+        batches = _ahead((_put(b, data_sharding) for b in pipeline.iterate_batches(
+            train_src, batch_size, seed=seed, epoch=epoch, start_batch=start_batch, rows=rows)),
+                         device_ahead)
         while True:
           # How long the host waits for the input (the answer to "is training
           # input-bound?"): counted in the timed windows, as the step time.
@@ -536,7 +553,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
             break
           if synced is not None:
             input_wait_s += time.perf_counter() - waited
-          state, m = train_fn(state, _put(batch, data_sharding), consts)
+          state, m = train_fn(state, batch, consts)
           pending.append(m)
           step += 1
           bar.update(1)

@@ -282,3 +282,15 @@ def test_the_summary_says_whether_training_waits_for_input(tmp_path):
   assert fast['input_wait']['ms_per_step'] < 100
   with open(tmp_path / 'slow' / 'summary.json') as f:
     assert json.load(f)['input_wait']['fraction'] == slow['input_wait']['fraction']
+
+
+def test_batches_put_on_the_devices_ahead_change_nothing(tmp_path):
+  ahead = loop.train_and_evaluate(toy.config(), str(tmp_path / 'ahead'), toy.task())
+  off = loop.train_and_evaluate(toy.config(**{'train.prefetch_to_device': 0}),
+                                str(tmp_path / 'off'), toy.task())
+  assert off['test'] == ahead['test'] and off['final_step'] == ahead['final_step']
+  with open(tmp_path / 'ahead' / 'metrics.jsonl') as a, open(tmp_path / 'off' /
+                                                             'metrics.jsonl') as b:
+    assert a.read() == b.read()
+  with pytest.raises(loop.config_lib.ConfigError, match='train.prefetch_to_device'):
+    loop.validate_config(toy.config(**{'train.prefetch_to_device': -1}))
