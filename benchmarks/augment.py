@@ -14,7 +14,11 @@ thesis used, for the geometric part alone.
 
 Usage::
 
-    PYTHONPATH=. python benchmarks/augment.py --batch 100 --sizes 64 224 [--keras]
+    PYTHONPATH=. python benchmarks/augment.py --batch 100 --sizes 64 224 [--keras] [--json PATH]
+
+``--json PATH`` also writes the table (``benchmarks/table.py``): per size,
+each strategy's images/s against the NumPy/OpenCV loop's (Keras' figure,
+geometric part only, is in the details).
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ import jax
 import numpy as np
 
 from gesture_jax.data import augment as A
+
+import table
 
 
 def make_batch(rng, n, size, pool=16):
@@ -130,6 +136,7 @@ def main():
   parser.add_argument("--repeats", type=int, default=3)
   parser.add_argument("--keras", action="store_true",
                       help="also time Keras ImageDataGenerator (geometric part)")
+  parser.add_argument("--json", default="", help="also write the table (and details) here")
   args = parser.parse_args()
 
   config = A.AugmentConfig()
@@ -157,6 +164,8 @@ def main():
   if gen is not None:
     header += f" {'keras(geom) img/s':>18}"
   print(header)
+  machine = table.machine()
+  rows, measured = [], []
   for size in args.sizes:
     images, depth, wrist, backgrounds = make_batch(rng, args.batch, size)
     dev = [jax.device_put(a) for a in (images, depth, wrist, backgrounds)]
@@ -176,6 +185,23 @@ def main():
       t_k = timeit(lambda: keras_geometric(gen, images), max(1, args.repeats - 2))
       line += f" {args.batch / t_k:>18.1f}"
     print(line)
+    for strategy, t_jax in (("per_image_loop=True (lax.map)", t_loop),
+                            ("per_image_loop=False (vmap)", t_vmap)):
+      rows.append(
+          table.row(f"augment_batch, {strategy}, batch {args.batch}, {size}x{size} uint8 images",
+                    f"{args.batch / t_jax:.1f} img/s",
+                    f"NumPy/OpenCV per-image loop {args.batch / t_np:.1f} img/s",
+                    f"{t_np / t_jax:.2f}x", machine))
+    measured.append({
+        "size": size, "jax_loop_s": t_loop, "jax_vmap_s": t_vmap, "numpy_cv2_s": t_np,
+        "keras_geometric_s": t_k if gen is not None else None
+    })
+  if args.json:
+    details = {
+        "args": vars(args), "device": f"{device.device_kind} ({jax.default_backend()})",
+        "best_seconds_per_batch": measured
+    }
+    table.write_json(args.json, rows, details)
 
 
 if __name__ == "__main__":

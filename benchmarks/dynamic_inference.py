@@ -4,6 +4,7 @@
     PYTHONPATH=. python benchmarks/dynamic_inference.py --quick          # batch 8, 5 repeats
     PYTHONPATH=. python benchmarks/dynamic_inference.py --dtype bfloat16 # bf16 matmuls (AMX)
     PYTHONPATH=. python benchmarks/dynamic_inference.py --mirror-average # video + mirror image
+    PYTHONPATH=. python benchmarks/dynamic_inference.py --json t.json    # also write the table
 
 The model is the thesis's (ch. 4.5.3, the author's script): 129-d pose ->
 Dense(256), two 1024-d hand embeddings -> Dense(1024) each, 3 x 1024 LSTMs,
@@ -20,6 +21,8 @@ forward of the same weights (per-frame loop, input projections hoisted like
 ours) for batch 1, batch 1 for the batched figure, and one whole-sequence
 call for 40 streaming steps. Prints numbers, never fails on them; the 2-core
 development machine is shared, so quote the load average printed with them.
+``--json PATH`` also writes the ratios as a table (``benchmarks/table.py``),
+with the thesis's and the goal's columns as rows of their own.
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ import time
 import numpy as np
 
 from gesture_jax import precision
+
+import table
 
 THESIS_MS_PER_VIDEO = 57.17  # ch. 4.7, GTX 1080, excluding pre-processing.
 GOAL_MS_PER_VIDEO = 2.0
@@ -61,6 +66,7 @@ def parse_args(argv=None):
       help='mirror-averaged inference (model.mirror_average): also times the plain '
       'model at batch 1 as its baseline')
   p.add_argument('--quick', action='store_true', help='batch 8, 5 repeats (~30 s on 2 busy cores)')
+  p.add_argument('--json', default='', help='also write the table (and details) here')
   args = p.parse_args(argv)
   if args.quick:
     args.batch, args.repeats = min(args.batch, 8), min(args.repeats, 5)
@@ -251,6 +257,55 @@ def main(argv=None):
   print(f'ratio {args.frames} streaming steps / one batch-1 call: '
         f'{args.frames * step_ms / one_ms:.2f}x the time')
   print(f'load average at the end: {os.getloadavg()[0]:.1f}')
+  if args.json:
+    details = {
+        'args': vars(args), 'num_params': num_params, 'host_init_s': init_s, 'compile_s': compile_s,
+        'gflop_per_video': gflop,
+        'median_best_ms': {name: (med, best) for name, med, best, _ in rows},
+        'load_average_end': os.getloadavg()[0]
+    }
+    plain = plain_ms if args.mirror_average else None
+    perf = table_rows(args, one_ms, per_video, step_ms, np_ms, plain, table.machine())
+    table.write_json(args.json, perf, details)
+
+
+def table_rows(args, one_ms, per_video, step_ms, np_ms, plain_ms, machine) -> list[dict]:
+  """The printed ratios as table rows (ms medians; ``plain_ms``: None without mirror averaging)."""
+  row = functools.partial(table.row, machine=machine)
+  setting = f'{args.dtype}, T = {args.frames}, {args.classes} classes'
+  sizes = (args.pose_widths, args.hand_widths, args.lstm_widths, args.head_width)
+  if sizes != ((256,), (1024,), (1024, 1024, 1024), 1024):
+    setting += (f', pose {args.pose_widths}, hands {args.hand_widths}, LSTMs '
+                f'{args.lstm_widths}, fc {args.head_width}')
+  if args.unroll != 1:
+    setting += f', unroll {args.unroll}'
+  if args.use_mask:
+    setting += ', masked'
+  if args.mirror_average:
+    setting += ', mirror-averaged'
+  one = f'CNN-LSTM batch-1 latency, jitted ({setting})'
+  many = f'CNN-LSTM batch-{args.batch} throughput, jitted ({setting})'
+  many_ours = f'{per_video:.2f} ms/video ({1e3 / per_video:.0f} videos/s)'
+  thesis = f'thesis {THESIS_MS_PER_VIDEO} ms/video (GTX 1080)'
+  goal = f'goal {GOAL_MS_PER_VIDEO} ms/video'
+  rows = [
+      row(one, f'{one_ms:.2f} ms/video', f'NumPy float32 forward, batch 1 {np_ms:.2f} ms/video',
+          f'{np_ms / one_ms:.1f}x faster'),
+      row(one, f'{one_ms:.2f} ms/video', thesis, f'{THESIS_MS_PER_VIDEO / one_ms:.1f}x faster'),
+      row(one, f'{one_ms:.2f} ms/video', goal, f'{GOAL_MS_PER_VIDEO / one_ms:.2f}x faster'),
+      row(many, many_ours, f'batch 1 {one_ms:.2f} ms/video', f'{one_ms / per_video:.1f}x faster'),
+      row(many, many_ours, thesis, f'{THESIS_MS_PER_VIDEO / per_video:.1f}x faster'),
+      row(many, many_ours, goal, f'{GOAL_MS_PER_VIDEO / per_video:.2f}x faster'),
+  ]
+  if plain_ms is not None:
+    rows.append(
+        row(one, f'{one_ms:.2f} ms/video', f'plain (no mirror), batch 1 {plain_ms:.2f} ms/video',
+            f'{one_ms / plain_ms:.2f}x the time'))
+  rows.append(
+      row(f'CNN-LSTM streaming, {args.frames} steps at batch 1, jitted ({setting})',
+          f'{args.frames * step_ms:.2f} ms ({step_ms:.2f} ms/frame)',
+          f'one batch-1 call {one_ms:.2f} ms', f'{args.frames * step_ms / one_ms:.2f}x the time'))
+  return rows
 
 
 if __name__ == '__main__':

@@ -28,7 +28,12 @@ every coordinate and 5 % of the keypoints dropped (confidence 0):
 
 Usage::
 
-    PYTHONPATH=. python benchmarks/pose3d_fit.py [--num 1000] [--scipy-num 100]
+    PYTHONPATH=. python benchmarks/pose3d_fit.py [--num 1000] [--scipy-num 100] [--json PATH]
+
+``--json PATH`` also writes the printed ratios as a table
+(``benchmarks/table.py``): ours (LM) against SciPy, and the scaled-bone
+subjects' fits against the fixed and the true bones; the per-row figures
+of the first section are in the details.
 """
 
 from __future__ import annotations
@@ -47,6 +52,8 @@ import scipy.optimize
 from gesture_jax.kinematics import body, camera, fit, fk, normalize, objective
 from gesture_jax.kinematics import bones as bones_lib
 from gesture_jax.pose import skeleton
+
+import table
 
 SECTIONS = ('frames', 'scipy', 'sequences', 'bones')
 NOISE_PX = 2.0
@@ -295,6 +302,7 @@ def main():
   parser.add_argument('--subjects', type=int, default=4,
                       help='scaled-bone subjects of the "bones" section')
   parser.add_argument('--bones-len', type=int, default=120, help='frames per subject clip')
+  parser.add_argument('--json', default='', help='also write the table (and details) here')
   args = parser.parse_args()
 
   load = os.getloadavg()[0] if hasattr(os, 'getloadavg') else float('nan')
@@ -368,15 +376,25 @@ def main():
     print(f'  {mode:6s} rows meeting all three: {", ".join(met) if met else "none"}')
 
   # ----------------------------------------------------- SciPy baseline --
+  perf = []  # the table's rows
   if 'scipy' in args.sections and rows:
-    scipy_section(args, kp, clean, gt3d, rows)
+    perf += scipy_section(args, kp, clean, gt3d, rows)
   if 'sequences' in args.sections:
     sequence_section(args, rng)
   if 'bones' in args.sections:
-    bones_section(args)
+    perf += bones_section(args)
+  if args.json:
+    frames = {
+        f'{mode} {name}':
+            dict({k: float(v) for k, v in m.items()}, batched_ms_per_frame=1e3 * per_frame,
+                 single_frame_ms=1e3 * lat) for (mode, name), (m, per_frame, lat) in rows.items()
+    }
+    table.write_json(args.json, perf, {'args': vars(args), 'frames': frames})
 
 
 def scipy_section(args, kp, clean, gt3d, rows):
+  """Prints SciPy against ours per mode; returns the speed-ups as table rows."""
+  perf, machine = [], table.machine()
   print(f'\nSciPy L-BFGS-B (NumPy float64 objective, finite-difference gradient, Table 5.1 '
         f'bounds, same closed-form start) on the first {args.scipy_num} frames:')
   sub = slice(0, args.scipy_num)
@@ -398,6 +416,18 @@ def scipy_section(args, kp, clean, gt3d, rows):
           f'{m_sp["mpjpe"]:.0f} mm | ours (lm) RMSE {m_us["rmse_med"]:.2f} px (<=1.5sd '
           f'{m_us["within"]:.0%}) | speed-up {sp_s / latency:.0f}x single-frame, '
           f'{sp_s / per_frame_batched:.0f}x batched')
+    baseline = (f'SciPy L-BFGS-B (NumPy float64 objective, finite-difference gradient; '
+                f'{args.scipy_num} frames) {1e3 * sp_s:.1f} ms/frame')
+    perf += [
+        table.row(f'3D pose fit ({mode}), LM (20 iterations, no restarts), single frame',
+                  f'{1e3 * latency:.2f} ms/frame', baseline, f'{sp_s / latency:.0f}x faster',
+                  machine),
+        table.row(
+            f'3D pose fit ({mode}), LM (20 iterations, no restarts), batched '
+            f'({args.num} frames)', f'{1e3 * per_frame_batched:.3f} ms/frame', baseline,
+            f'{sp_s / per_frame_batched:.0f}x faster', machine),
+    ]
+  return perf
 
 
 def sequence_section(args, rng):
@@ -454,7 +484,12 @@ def arm_shown(gt, rotation):
 
 
 def bones_section(args):
-  """fit_sequence on subjects whose segments are not Winter's: fixed vs estimated bones."""
+  """fit_sequence on subjects whose segments are not Winter's: fixed vs estimated bones.
+
+  Returns the printed ratios as table rows.
+  """
+  perf, machine = [], table.machine()
+  subjects = f'{args.subjects} scaled-bone clips of {args.bones_len} frames'
   rng = np.random.default_rng(args.seed + 1)
   free = [n for n in body.Bones._fields if n not in bones_lib.FIXED_SEGMENTS]
   print(f'\nScaled-bone subjects: {args.subjects} clips of {args.bones_len} frames (smooth motion, '
@@ -510,18 +545,37 @@ def bones_section(args):
                        np.mean(errs) if errs else np.nan)
       per_clip[name] = np.array(pa)
     base = results['fixed']
+    fixed = f'fixed body.DEFAULT_BONES {base[0]:.2f} px, {base[1]:.0f} mm, {base[2]:.2f} ms'
+    true_pa = f'true bones {results["true"][1]:.0f} mm'
     for name in ('fixed', 'estimated', 'true'):
       r, p, ms, e = results[name]
       err = f'{e:8.1%}' if np.isfinite(e) else f'{"-":>8s}'
       print(f'  {mode:6s} {name:26s} {r:10.2f} {p:7.0f}mm {ms:9.2f} {err:>9s}   '
             f'{r / base[0]:.2f}x, {p / base[1]:.2f}x, {ms / base[2]:.2f}x; '
             f'{p / results["true"][1]:.2f}x')
+      if name == 'fixed':
+        continue  # (the baseline)
+      figure = f'fit_sequence ({mode}), {name} bones, {subjects}'
+      perf.append(
+          table.row(f'{figure}: 2D RMSE, PA-MPJPE, time per frame',
+                    f'{r:.2f} px, {p:.0f} mm, {ms:.2f} ms', fixed,
+                    f'{r / base[0]:.2f}x, {p / base[1]:.2f}x, {ms / base[2]:.2f}x', machine))
+      if name == 'estimated':
+        perf.append(
+            table.row(f'{figure}: PA-MPJPE', f'{p:.0f} mm', true_pa,
+                      f'{p / results["true"][1]:.2f}x', machine))
     # The information limit: an arm segment's length is seen only as a lower
     # bound (`bones.REACH_SEGMENTS`), tight only in clips whose motion brings
     # it near the image plane.
     full_view = np.array([min(s) >= SHOWN for s in shown])
     if full_view.any():
-      ratio = per_clip['estimated'][full_view].mean() / per_clip['true'][full_view].mean()
+      estimated, true = per_clip['estimated'][full_view].mean(), per_clip['true'][full_view].mean()
+      ratio = estimated / true
+      perf.append(
+          table.row(
+              f'fit_sequence ({mode}), estimated bones, PA-MPJPE over the {full_view.sum()} of '
+              f'{subjects} that show both arm segments at >= {SHOWN:.0%} of their length',
+              f'{estimated:.0f} mm', f'true bones {true:.0f} mm', f'{ratio:.2f}x', machine))
       print(f'  {mode:6s} PA-MPJPE estimated / true {ratio:.2f}x over the {full_view.sum()} of '
             f'{len(clips)} clips that show both arm segments at >= {SHOWN:.0%} of their length '
             f'(largest in-plane fraction per clip, upper arm / forearm: '
@@ -530,9 +584,18 @@ def bones_section(args):
     r, p = np.mean([m['rmse_med'] for m in fed]), np.mean([m['pa_mpjpe'] for m in fed])
     print(f'  {mode:6s} {"fit_pose_3d, estimated bones":26s} {r:10.2f} {p:7.0f}mm {"":9s} '
           f'{"":9s}   {r / base[0]:.2f}x, {p / base[1]:.2f}x; {p / results["true"][1]:.2f}x')
+    figure = f'fit_pose_3d ({mode}, default setting), the estimated bones fed back, {subjects}'
+    perf += [
+        table.row(f'{figure}: 2D RMSE, PA-MPJPE', f'{r:.2f} px, {p:.0f} mm',
+                  f'fit_sequence, fixed body.DEFAULT_BONES {base[0]:.2f} px, {base[1]:.0f} mm',
+                  f'{r / base[0]:.2f}x, {p / base[1]:.2f}x', machine),
+        table.row(f'{figure}: PA-MPJPE', f'{p:.0f} mm', f'fit_sequence, {true_pa}',
+                  f'{p / results["true"][1]:.2f}x', machine),
+    ]
   print('  2D RMSE / PA-MPJPE: mean over clips of the per-clip medians. bone err: mean |relative '
         'error| of the estimated segment / trunk ratios the mode sees (head depth excluded). '
         'Issue 12.5 asks PA-MPJPE estimated / true <= 1.10x.')
+  return perf
 
 
 if __name__ == '__main__':

@@ -23,6 +23,8 @@ Usage::
 
     PYTHONPATH=. python benchmarks/pose_features.py [--videos 256 --frames 40 --ref-videos 4]
     PYTHONPATH=. python benchmarks/pose_features.py --mixed-lengths 96
+
+``--json PATH`` also writes the printed ratio as a table (``benchmarks/table.py``).
 """
 
 from __future__ import annotations
@@ -233,9 +235,14 @@ def main():
   parser.add_argument('--repeats', type=int, default=5)
   parser.add_argument('--mixed-lengths', type=int, default=0, metavar='N',
                       help='time the filtering of N videos of 40-80 frames instead')
+  parser.add_argument('--json', default='', help='also write the table (and details) here')
   args = parser.parse_args()
+  # (Imported here: the tests load this file by path, for its reference functions.)
+  import table
   if args.mixed_lengths:
-    mixed_lengths(args.mixed_lengths)
+    rows, details = mixed_lengths(args.mixed_lengths)
+    if args.json:
+      table.write_json(args.json, rows, dict(details, args=vars(args)))
     return
 
   import jax
@@ -285,11 +292,27 @@ def main():
   scale = float(np.max(np.abs(ref)))
   print(f'max |jax - numpy| on the reference videos: {err:.2e} (largest |value| {scale:.2e}; '
         f'relative {err / scale:.1e}: float32 vs float64 rounding)')
+  if args.json:
+    row = table.row(
+        f'skeleton filter + scale + 129 features, jitted, batched ({args.videos} videos x '
+        f'{args.frames} frames x 25 joints, best of {args.repeats})', f'{jax_fps:,.0f} frames/s',
+        f'NumPy per-frame loop ({n_ref} videos) {ref_fps:,.0f} frames/s',
+        f'{jax_fps / ref_fps:,.0f}x', table.machine())
+    details = {
+        'args': vars(args), 'jax_s': jax_s, 'compile_s': compile_s, 'numpy_s': ref_s,
+        'max_abs_difference': err, 'largest_abs_value': scale
+    }
+    table.write_json(args.json, [row], details)
 
 
-def mixed_lengths(n: int) -> None:
-  """Cold-start filtering of n videos of 40-80 frames: one padded call vs one call per length."""
+def mixed_lengths(n: int) -> tuple[list[dict], dict]:
+  """Cold-start filtering of n videos of 40-80 frames: one padded call vs one call per length.
+
+  Returns the table's row and the details.
+  """
   import jax
+
+  import table
   from gesture_jax import batching
   from gesture_jax.pose import filtering
   rng = np.random.default_rng(1)
@@ -317,6 +340,12 @@ def mixed_lengths(n: int) -> None:
   print(f'filter_padded, one call on [{size}, {t_pad}, 25, 3]: {padded_s:7.2f} s')
   print(f'filter_sequence per distinct length (baseline): {grouped_s:7.2f} s')
   print(f'ratio baseline / padded: {grouped_s / padded_s:.1f}x;  max |difference| {err:.1e}')
+  row = table.row(
+      f'cold-start filtering (compilation included) of {n} videos of 40-80 frames: '
+      f'filter_padded, one call on [{size}, {t_pad}, 25, 3]', f'{padded_s:.2f} s',
+      f'filter_sequence per distinct length ({len(np.unique(lengths))} lengths) {grouped_s:.2f} s',
+      f'{grouped_s / padded_s:.1f}x faster', table.machine())
+  return [row], {'padded_s': padded_s, 'per_length_s': grouped_s, 'max_abs_difference': err}
 
 
 if __name__ == '__main__':

@@ -2,6 +2,7 @@
 
     python benchmarks/prepare_throughput.py --quick       # smoke run: 4 tiny videos
     python benchmarks/prepare_throughput.py --videos 24   # IsoGD-sized: 320 x 240, 40-80 frames
+    python benchmarks/prepare_throughput.py --json t.json # also write the table
 
 Generates synthetic IsoGD-sized videos (``data.synthetic.upper_body``), then
 prepares them in this process (workers = 1) twice: pose only (the baseline)
@@ -13,7 +14,9 @@ untimed): decoding, crops and the CNN. Prints the CPU model, videos/s of
 each, their ratios, a per-stage split of one pass (keypoint reading, video
 decoding, filtering + features, CNN), and the projected time for all of
 IsoGD (47,933 videos) on this machine with one worker and with
-``--workers`` processes (assuming linear scaling).
+``--workers`` processes (assuming linear scaling). ``--json PATH`` also
+writes the two ratios as a table (``benchmarks/table.py``) and the rest as
+details.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ import tempfile
 import time
 
 from gesture_jax import precision
+
+import table
 
 ISOGD_VIDEOS = 47933
 
@@ -66,6 +71,7 @@ def main():
   parser.add_argument('--videos', type=int, default=24, help='about this many videos')
   parser.add_argument('--workers', type=int, default=os.cpu_count() or 1,
                       help='for the projection only')
+  parser.add_argument('--json', default='', help='also write the table (and details) here')
   args = parser.parse_args()
   import jax
   import jax.numpy as jnp
@@ -119,6 +125,26 @@ def main():
   total = sum(stages.values())
   print('  stages of one pass with the CNN (s): ' +
         ', '.join(f'{k} {v:.2f}' for k, v in stages.items()) + f' (sum {total:.2f})')
+  if args.json:
+    rate, machine = {name: n / seconds for name, seconds in results.items()}, table.machine()
+    setting = (f"{n} videos of {size['width']} x {size['height']}, {size['frames'][0]}-"
+               f"{size['frames'][1]} frames, 1 worker")
+    rows = [
+        table.row(f'dynamic preparation with SmallCNN hand embeddings ({setting})',
+                  f"{rate['with CNN']:.2f} videos/s", f"pose only {rate['pose only']:.2f} videos/s",
+                  f"{results['with CNN'] / results['pose only']:.2f}x the time", machine),
+        table.row(f'dynamic preparation, CNN pass after prepare_poses ({setting})',
+                  f"{rate['CNN after prepare_poses']:.2f} videos/s",
+                  f"with CNN (one pass) {rate['with CNN']:.2f} videos/s",
+                  f"{results['CNN after prepare_poses'] / results['with CNN']:.2f}x the time",
+                  machine),
+    ]
+    details = {
+        'args': vars(args), 'videos': n, 'size': size, 'seconds': results, 'videos_per_s': rate,
+        'isogd_hours_one_worker': {name: ISOGD_VIDEOS / r / 3600 for name, r in rate.items()},
+        'stage_seconds': stages
+    }
+    table.write_json(args.json, rows, details)
 
 
 if __name__ == '__main__':

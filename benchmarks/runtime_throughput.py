@@ -66,7 +66,7 @@ cores, so quote the core count and load printed with them.
 from __future__ import annotations
 
 import argparse
-import json
+import functools
 import math
 import multiprocessing
 import os
@@ -78,7 +78,7 @@ import time
 
 import numpy as np
 
-from gesture_jax import precision
+import table
 
 THESIS_FPS = 20.0  # ch. 3.5: hand-gesture detection at 20 Hz
 FRAME_BUDGET_MS = 1000.0 / THESIS_FPS
@@ -111,9 +111,6 @@ def parse_args(argv=None):
   if args.quick:
     args.frames, args.seconds, args.steps = 30, 1.5, 5
   return args
-
-
-cpu_model = precision.cpu_model
 
 
 def free_port() -> int:
@@ -510,8 +507,6 @@ def codec_vs_copy(repeats: int) -> dict:
 
 def gesture_node(steps: int) -> dict:
   """``FramePredictor.step`` with the demo's SmallCNN (random init) on 640 x 480 frames."""
-  import functools
-
   import jax
   import jax.numpy as jnp
 
@@ -558,12 +553,7 @@ def gesture_node(steps: int) -> dict:
 
 
 def table_rows(runs: list[dict], raws: dict, codec: dict, node: dict, machine: str) -> list[dict]:
-
-  def row(figure, ours, baseline, ratio):
-    return {
-        'figure': figure, 'ours': ours, 'baseline': baseline, 'ratio': ratio, 'machine': machine
-    }
-
+  row = functools.partial(table.row, machine=machine)
   budget = f'{FRAME_BUDGET_MS:.0f} ms frame budget (20 fps)'
   rows = []
   for run in runs:
@@ -642,13 +632,6 @@ def table_rows(runs: list[dict], raws: dict, codec: dict, node: dict, machine: s
   return rows
 
 
-def markdown(rows: list[dict]) -> str:
-  columns = ('figure', 'ours', 'baseline', 'ratio', 'machine')
-  lines = ['| ' + ' | '.join(columns) + ' |', '|' + '---|' * len(columns)]
-  lines += ['| ' + ' | '.join(str(r[c]) for c in columns) + ' |' for r in rows]
-  return '\n'.join(lines)
-
-
 def goal_lines(runs: list[dict], raws: dict) -> list[str]:
   """Frames/s of the max-rate run, overhead of the 20 fps run (nothing waits there).
 
@@ -682,9 +665,8 @@ def main(argv=None):
     import sys
     from gesture_jax.runtime import supervisor
     os.execve(sys.executable, [sys.executable] + sys.argv, supervisor.node_environment())
-  machine = f'{cpu_model()} ({os.cpu_count()} cores)'
   print(
-      f'CPU: {machine}, load average {os.getloadavg()[0]:.1f}; {args.frames} frames or '
+      f'CPU: {table.cpu()}, load average {os.getloadavg()[0]:.1f}; {args.frames} frames or '
       f'{args.seconds} s per run, {WIDTH}x{HEIGHT} RGB uint8 + float32 depth; malloc '
       f"{'glibc defaults' if args.default_malloc else 'as the nodes (supervisor.NODE_ENV)'}",
       flush=True)
@@ -709,9 +691,9 @@ def main(argv=None):
   codec = codec_vs_copy(10 if args.quick else 50)
   node = gesture_node(args.steps)
   print(f"  gesture node: first call (compile) {node['first_call_s']:.1f} s", flush=True)
-  rows = table_rows(runs, raws, codec, node, machine)
+  rows = table_rows(runs, raws, codec, node, table.machine())
   print()
-  print(markdown(rows))
+  print(table.markdown(rows))
   print()
   for line in goal_lines(runs, raws):
     print(line)
@@ -722,8 +704,7 @@ def main(argv=None):
         'runs': runs, 'raw_pynng': raws, 'codec_ms': codec, 'gesture_node': node,
         'args': vars(args), 'malloc': {k: os.environ.get(k) for k in NODE_ENV_KEYS}
     }
-    with open(args.json, 'w') as f:
-      json.dump({'rows': rows, 'details': details}, f, indent=2, default=str)
+    table.write_json(args.json, rows, details)
 
 
 if __name__ == '__main__':

@@ -25,6 +25,7 @@ CPU model and the load.
     PYTHONPATH=. python benchmarks/static_train_step.py --model small_cnn [--augment]
     PYTHONPATH=. python benchmarks/static_train_step.py                   # 224, batch 8, f32
     PYTHONPATH=. python benchmarks/static_train_step.py --dtype bfloat16  # bf16 compute (AMX)
+    PYTHONPATH=. python benchmarks/static_train_step.py --json t.json     # also write the table
 
 Not a test: prints numbers, never fails on them.
 """
@@ -66,6 +67,7 @@ def parse_args(argv=None):
       '--tf-python', default=sys.executable,
       help='Python with tensorflow + keras for the Keras-TF contestant (default: '
       'this one); lets TensorFlow live in its own virtualenv')
+  p.add_argument('--json', default='', help='also write the table (and details) here')
   p.add_argument('--only-keras', action='store_true', help=argparse.SUPPRESS)
   args = p.parse_args(argv)
   small = args.model == 'small_cnn'
@@ -319,6 +321,8 @@ def main(argv=None):
     raise SystemExit('run with KERAS_BACKEND=jax (or unset); TF runs in a subprocess')
   import jax
 
+  # (Imported here, like gesture_jax: the Keras-TF child may run in a Python without them.)
+  import table
   from gesture_jax import precision
   cpuinfo = precision.read_cpuinfo()
   flags = precision.parse_cpu_flags(cpuinfo)
@@ -357,16 +361,32 @@ def main(argv=None):
   if tf_result is None and args.model == 'inception_v3':
     print(f'{"Keras tensorflow":46s} {tf_note}')
   ref = results[0]
+  setting = (f'{args.model} train step ({optimizer}{", with augmentation" if args.augment else ""}'
+             f'), batch {args.batch}, {args.size}x{args.size}, {args.classes} classes')
+  rows = []
   for r in results[1:]:
     print(f'ratio {ref["name"]} / {r["name"]}: '
           f'{ref["best_img_s"] / r["best_img_s"]:.2f}x best, '
           f'{ref["median_img_s"] / r["median_img_s"]:.2f}x median')
+    rows.append(
+        table.row(
+            f'{setting}: {ref["name"]}, best / median',
+            f'{ref["best_img_s"]:.2f} / {ref["median_img_s"]:.2f} img/s',
+            f'{r["name"]} {r["best_img_s"]:.2f} / {r["median_img_s"]:.2f} img/s',
+            f'{ref["best_img_s"] / r["best_img_s"]:.2f}x best, '
+            f'{ref["median_img_s"] / r["median_img_s"]:.2f}x median', table.machine()))
   note = ''
   if before and after:
     busy, steal = after[0] - before[0], after[1] - before[1]
     note = f', hypervisor steal {100 * steal / max(busy + steal, 1):.0f}% of CPU time'
   print(f'load average at the end: {os.getloadavg()[0]:.1f}{note} '
         '(load and steal slow both contestants alike)')
+  if args.json:
+    details = {
+        'args': vars(args), 'auto_dtype': auto.name, 'auto_reason': reason, 'results': results,
+        'keras_tensorflow': tf_note or 'ran', 'steal_note': note.lstrip(', ')
+    }
+    table.write_json(args.json, rows, details)
 
 
 if __name__ == '__main__':

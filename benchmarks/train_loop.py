@@ -11,6 +11,7 @@ checkpoint saves out.
 
     PYTHONPATH=. python benchmarks/train_loop.py                    # toy model, 4 x 64 steps
     PYTHONPATH=. python benchmarks/train_loop.py --model small_cnn  # the demo's SmallCNN, 64x64
+    PYTHONPATH=. python benchmarks/train_loop.py --json t.json      # also write the table
 
 Models: ``toy`` is the test suite's two-block MLP (tests/train/toy.py), where
 the step is so short that the host's per-step round trip shows most;
@@ -30,6 +31,8 @@ import tempfile
 
 import numpy as np
 
+import table
+
 
 def parse_args(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
@@ -38,6 +41,7 @@ def parse_args(argv=None):
   p.add_argument('--epochs', type=int, default=4)
   p.add_argument('--log-every', type=int, default=10, help='config.train.log_every_steps')
   p.add_argument('--rounds', type=int, default=3, help='alternating rounds per mode')
+  p.add_argument('--json', default='', help='also write the table (and details) here')
   return p.parse_args(argv)
 
 
@@ -113,6 +117,14 @@ def main(argv=None):
           f'{statistics.median(values):8.1f} steps/s')
   ratio = statistics.median(rates['logging steps']) / statistics.median(rates['every step'])
   print(f'  ratio (logging steps / every step, medians): {ratio:.2f}x')
+  if args.json:
+    row = table.row(
+        f'training loop ({args.model}, {args.steps_per_epoch * args.epochs} steps per run, log '
+        f'every {args.log_every}, {args.rounds} rounds): read-back on logging steps only, median',
+        f"{statistics.median(rates['logging steps']):.1f} steps/s",
+        f"read-back every step {statistics.median(rates['every step']):.1f} steps/s",
+        f'{ratio:.2f}x', table.machine())
+    table.write_json(args.json, [row], {'args': vars(args), 'steps_per_s': rates})
 
 
 if __name__ == '__main__':
