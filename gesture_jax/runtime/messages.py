@@ -330,12 +330,17 @@ def _floats(table, name: str, shape: tuple[int, ...], optional: bool) -> np.ndar
   return values.reshape(shape)
 
 
-def _decode_frame(view: memoryview) -> FrameMessage:
-  table = frame_fb.Frame.GetRootAs(view, 4)
-  seq, timestamp = _common(table)
+def _image_size(table) -> tuple[int, int]:
   width, height = table.Width(), table.Height()
   if width == 0 or height == 0:
     raise InvalidBuffer(f'image size {width} x {height} is empty')
+  return width, height
+
+
+def _decode_frame(view: memoryview) -> FrameMessage:
+  table = frame_fb.Frame.GetRootAs(view, 4)
+  seq, timestamp = _common(table)
+  width, height = _image_size(table)
   if table.RgbIsNone():
     raise InvalidBuffer('field rgb is missing')
   rgb = table.RgbAsNumpy()
@@ -348,9 +353,7 @@ def _decode_frame(view: memoryview) -> FrameMessage:
 def _decode_frame_ref(view: memoryview) -> FrameRefMessage:
   table = frame_ref_fb.FrameRef.GetRootAs(view, 4)
   seq, timestamp = _common(table)
-  width, height = table.Width(), table.Height()
-  if width == 0 or height == 0:
-    raise InvalidBuffer(f'image size {width} x {height} is empty')
+  width, height = _image_size(table)
   ring = _text(table.Ring(), 'ring')
   if not RING_NAME.fullmatch(ring):
     raise InvalidBuffer(f'ring name {ring[:80]!r} is not a ring file name ({RING_NAME.pattern})')
