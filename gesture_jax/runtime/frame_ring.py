@@ -208,7 +208,20 @@ class Ring:
       pass
 
 
-class FrameWriter:
+class _Closing:
+  """A context manager that calls ``close`` on exit."""
+
+  def close(self) -> None:
+    raise NotImplementedError
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc_info) -> None:
+    self.close()
+
+
+class FrameWriter(_Closing):
   """Encodes the source's frames: into its ring (a ``FrameRef`` message) or inline (``Frame``).
 
   Args:
@@ -320,12 +333,6 @@ class FrameWriter:
       self.ring.close()
       self.ring = None
 
-  def __enter__(self):
-    return self
-
-  def __exit__(self, *exc_info) -> None:
-    self.close()
-
 
 class _Mapped:
   """A reader's read-only mapping of a ring, checked against its header."""
@@ -389,7 +396,7 @@ class _Mapped:
       pass
 
 
-class FrameReader:
+class FrameReader(_Closing):
   """Decodes frame buffers, ``Frame`` (inline) or ``FrameRef`` (read from the ring).
 
   Args:
@@ -511,12 +518,6 @@ class FrameReader:
     if self._mapped is not None:
       self._mapped.close()
       self._mapped = None
-
-  def __enter__(self):
-    return self
-
-  def __exit__(self, *exc_info) -> None:
-    self.close()
 
 
 def check_settings(mapping: Mapping) -> None:

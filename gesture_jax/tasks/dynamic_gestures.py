@@ -76,7 +76,7 @@ from gesture_jax.data import dynamic_records as records_lib
 from gesture_jax.data import sequences
 from gesture_jax.models import cnn_lstm, common
 from gesture_jax.pose import features
-from gesture_jax.train import distributed, early_stopping, freeze, loop, steps
+from gesture_jax.train import distributed, early_stopping, freeze, loop
 from gesture_jax.train import metrics as metrics_lib
 
 log = logging.getLogger(__name__)
@@ -936,13 +936,7 @@ def top_k_accuracy(logits, labels, k: int = TOP5) -> float:
 def predict_split(config: ml_collections.ConfigDict, task: loop.Task, state,
                   split: str) -> dict[str, np.ndarray]:
   """{'labels', 'logits', ...} of `state` on ``task.splits[split]`` (the engine's eval step)."""
-  devices = jax.devices()
-  mesh = jax.sharding.Mesh(np.asarray(devices), ('data',))
-  replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-  data_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec('data'))
-  eval_fn = jax.jit(steps.make_eval_step(task.model.apply, task.preprocess),
-                    in_shardings=(replicated, replicated, data_sharding, replicated),
-                    out_shardings=replicated)
+  eval_fn, replicated, data_sharding = loop.eval_setup(task)
   state = jax.device_put(state, replicated)
   batch_size = config.train.get('eval_batch_size', config.train.batch_size)
   return loop.evaluate(eval_fn, state['params'],

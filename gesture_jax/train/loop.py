@@ -364,6 +364,21 @@ def evaluate(eval_fn, params, batch_stats, source, batch_size: int, consts, batc
   }
 
 
+def eval_setup(task: Task, devices: Sequence[jax.Device] | None = None):
+  """The jitted eval step of `task` over a data-parallel mesh, and its shardings.
+
+  Returns:
+    (eval_fn, replicated, data_sharding). The outputs are replicated, so that
+    every process has the whole batch's (``evaluate``).
+  """
+  mesh = jax.sharding.Mesh(np.asarray(list(devices or jax.devices())), ('data',))
+  replicated, data_sharding = NamedSharding(mesh, P()), NamedSharding(mesh, P('data'))
+  eval_fn = jax.jit(steps.make_eval_step(task.model.apply, task.preprocess, task.loss_fn),
+                    in_shardings=(replicated, replicated, data_sharding, replicated),
+                    out_shardings=replicated)
+  return eval_fn, replicated, data_sharding
+
+
 def _put(batch, sharding):
   """A batch onto the mesh: one process's whole batch, or this process's rows of the global one."""
   if jax.process_count() > 1:
@@ -506,9 +521,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
       meta = {**base_meta, 'step': step, 'phase': phase, 'early_stopping': stopping}
       ckpt.save(step, state, meta=meta, metrics=metrics, latest=latest)
 
-    eval_fn = jax.jit(steps.make_eval_step(task.model.apply, task.preprocess, task.loss_fn),
-                      in_shardings=(replicated, replicated, data_sharding, replicated),
-                      out_shardings=replicated)
+    eval_fn, _, _ = eval_setup(task, devices)
 
     # ------------------------------------------------------------- phases --
     step = start_step
@@ -654,12 +667,7 @@ def evaluate_splits(config: ml_collections.ConfigDict, workdir: str, task: Task,
   With ``task.loss_fn`` set (not a classifier) only the mean loss and the
   number of examples per split.
   """
-  devices = list(devices or jax.devices())
-  mesh = jax.sharding.Mesh(np.asarray(devices), ('data',))
-  replicated, data_sharding = NamedSharding(mesh, P()), NamedSharding(mesh, P('data'))
-  eval_fn = jax.jit(steps.make_eval_step(task.model.apply, task.preprocess, task.loss_fn),
-                    in_shardings=(replicated, replicated, data_sharding, replicated),
-                    out_shardings=replicated)
+  eval_fn, replicated, data_sharding = eval_setup(task, devices)
   state = jax.device_put(state, replicated)
   consts = jax.device_put(task.consts, replicated)
   batch_size = config.train.get('eval_batch_size', config.train.batch_size)
