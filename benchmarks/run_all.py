@@ -33,6 +33,7 @@ augment                      a per-image NumPy/OpenCV loop
 dynamic_inference            a NumPy float32 forward (batch 1); batch 1 (for the batched
                              figure); one whole-video call (for 40 streaming steps); the
                              thesis's 57.17 ms per video; the goal's 2 ms
+input_pipeline               one prefetch thread (``train.input_workers=0``)
 pose3d_fit                   SciPy L-BFGS-B (finite-difference gradient); fit_sequence
                              with the fixed and with the true bones
 pose_features                a per-frame NumPy loop
@@ -59,6 +60,7 @@ name                         ``--quick`` arguments                              
 ===========================  ===========================================================  ===
 augment                      --batch 16 --sizes 64 --repeats 1                            9
 dynamic_inference            --quick                                                      35
+input_pipeline               --quick                                                      30
 pose3d_fit                   --num 64 --scipy-num 8 --bfgs-num 16 --modes upper           130
                              --multi-start 0 --sections frames scipy
 pose_features                --videos 32 --ref-videos 1 --repeats 2                       4
@@ -107,6 +109,7 @@ class Benchmark:
 BENCHMARKS = (
     Benchmark('augment', 'augment', (), ('--batch', '16', '--sizes', '64', '--repeats', '1')),
     Benchmark('dynamic_inference', 'dynamic_inference', (), ('--quick',)),
+    Benchmark('input_pipeline', 'input_pipeline', (), ('--quick',)),
     Benchmark('pose3d_fit', 'pose3d_fit', (),
               ('--num', '64', '--scipy-num', '8', '--bfgs-num', '16', '--modes', 'upper',
                '--multi-start', '0', '--sections', 'frames', 'scipy')),

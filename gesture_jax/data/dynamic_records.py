@@ -8,6 +8,7 @@
     >>> source = dr.RecordSource(out, 'train')      # random access, for data.pipeline's batching
     >>> len(source), source[[5, 0, 7]]['pose'].shape                     # N, [3, 40, 129]
     >>> index = source.scan()                       # every label, valid-step count, bad records
+    >>> pickle.loads(pickle.dumps(source))          # reopens the shards (grain workers)
 
 One folder per prepared data set:
 
@@ -149,6 +150,7 @@ def write_shard(path: str | os.PathLike, records: Sequence[Mapping],
   """Writes records to one ArrayRecord shard under a temporary name, then renames it."""
   from array_record.python import array_record_module
   payloads = [encode_record(r, emb_dtype) for r in records]
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   with files.atomic_path(path) as tmp:
     writer = array_record_module.ArrayRecordWriter(tmp, 'group_size:1')
     try:
@@ -351,6 +353,7 @@ class RecordSource:
       length = int(manifest.get('length', 40)) if length is None else length
       emb_dim = int(manifest.get('embedding_dim', 0)) if emb_dim is None else emb_dim
     self.length, self.emb_dim = int(length), int(emb_dim)
+    self._cache_bytes = int(cache_bytes)
     self._readers, counts = [], []
     for shard in self.shards:
       try:
@@ -453,6 +456,15 @@ class RecordSource:
         labels[i] = int(record['label'])
         valid_steps += int(np.sum(record['mask']))
     return SplitIndex(labels, valid_steps, tuple(sorted(bad)))
+
+  def __getstate__(self):  # For worker processes (data.pipeline): each opens its own readers.
+    return {
+        'folder': self.folder, 'split': self.split, 'fields': self.fields, 'length': self.length,
+        'emb_dim': self.emb_dim, 'cache_bytes': self._cache_bytes
+    }
+
+  def __setstate__(self, state):
+    self.__init__(**state)
 
   def close(self) -> None:
     for reader in getattr(self, '_readers', ()):

@@ -12,6 +12,17 @@ step can be recomputed after a restart without replaying the run:
     >>> cached = load_into_memory(TfdsSource(split, keys), max_bytes=512 << 20)
 
 `load_into_memory` decodes a small source once (None if it would not fit).
+
+Training reads the batches of a range of global steps, across epochs, with
+`iterate_steps`: prepared by one thread of the training process, or by
+``workers`` grain worker processes (``grain.MapDataset(...).mp_prefetch``)
+when decoding on the host (PNG images, ArrayRecord records) would make the
+step wait. Both give the same batches in the same order, because a batch is
+a pure function of (source, seed, step); a source given to workers must be
+picklable (each worker opens its own readers)::
+
+    >>> for batch in iterate_steps(source, 32, seed=0, start=120, stop=480, workers=4):
+    ...   ...
 """
 
 from __future__ import annotations
@@ -58,6 +69,20 @@ class TfdsSource:
 
   def __len__(self) -> int:
     return len(self.data_source)
+
+  def __getstate__(self):
+    # For worker processes: the prepared folder and split, reopened there with
+    # ``tfds.builder_from_directory`` (pickling the data source itself would
+    # re-create its builder, and TFDS refuses a second custom config of a name).
+    return {
+        'data_dir': self.data_source.dataset_info.data_dir, 'split': str(self.data_source.split),
+        'keys': self.keys, 'transform': self.transform
+    }
+
+  def __setstate__(self, state):
+    import tensorflow_datasets as tfds
+    builder = tfds.builder_from_directory(state['data_dir'])
+    self.__init__(builder.as_data_source(split=state['split']), state['keys'], state['transform'])
 
   def __getitem__(self, indices) -> dict[str, np.ndarray]:
     examples = self.data_source.__getitems__([int(i) for i in np.asarray(indices)])
@@ -144,9 +169,95 @@ def iterate_batches(source, batch_size: int, *, seed: int = 0, epoch: int = 0, s
       batch['valid'] = valid
     return batch
 
+  return _prefetched(make, range(start_batch, count), prefetch)
+
+
+class StepBatches:
+  """The training batch of a global step: ``StepBatches(...)(step) -> dict``.
+
+  Step ``s`` is batch ``s % steps_per_epoch`` of epoch ``s // steps_per_epoch``
+  in `epoch_order` (the last partial batch of an epoch is dropped), so it is
+  the batch that `iterate_batches` yields there. A picklable callable, for
+  grain's worker processes; each keeps the order of its current epoch.
+  """
+
+  def __init__(self, source, batch_size: int, seed: int, shuffle: bool = True,
+               rows: slice | None = None):
+    self.source, self.batch_size, self.seed = source, int(batch_size), int(seed)
+    self.shuffle, self.rows = shuffle, rows
+    self.steps_per_epoch = num_batches(len(source), batch_size)
+    if self.steps_per_epoch == 0:
+      raise ValueError(f'batch_size={batch_size} is larger than the data source '
+                       f'({len(source)} examples)')
+    self._order = (-1, None)
+
+  def __call__(self, step) -> dict[str, np.ndarray]:
+    epoch, b = divmod(int(step), self.steps_per_epoch)
+    if self._order[0] != epoch:
+      self._order = (epoch, epoch_order(len(self.source), self.seed, epoch, self.shuffle))
+    idx = self._order[1][b * self.batch_size:(b + 1) * self.batch_size]
+    return self.source[idx if self.rows is None else idx[self.rows]]
+
+  def __getstate__(self):
+    return dict(self.__dict__, _order=(-1, None))  # The order is recomputed, not shipped.
+
+
+def iterate_steps(source, batch_size: int, *, seed: int = 0, start: int = 0, stop: int,
+                  shuffle: bool = True, rows: slice | None = None, prefetch: int = 2,
+                  workers: int = 0) -> Iterator[dict[str, np.ndarray]]:
+  """Yields the training batches of global steps ``start .. stop - 1``, across epochs.
+
+  Args:
+    source: ``len(source)`` and ``source[indices] -> dict of stacked arrays``.
+    batch_size: rows per batch (this process's rows with `rows`).
+    seed, shuffle: the epochs' orders (`epoch_order`).
+    start, stop: the global steps (``StepBatches``).
+    rows: this process's rows of each global batch (see `iterate_batches`).
+    prefetch: batches prepared ahead (per worker, with workers).
+    workers: 0 = one thread of this process prepares them; N > 0 = N grain
+      worker processes (``source`` must be picklable), for sources that
+      decode on read. The batches are the same either way.
+
+  Raises:
+    ValueError: an empty source, a batch larger than it, or workers < 0.
+  """
+  if len(source) == 0:
+    raise ValueError('cannot iterate over an empty data source')
+  if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 0:
+    raise ValueError(f'workers must be an integer >= 0, got {workers!r}')
+  make = StepBatches(source, batch_size, seed, shuffle, rows)
+  if workers == 0 or stop <= start:
+    return _prefetched(make, range(start, stop), prefetch)
+  import grain  # Only the worker-process path needs it.
+  # One thread a worker (grain's default is 16, reading 500 elements ahead):
+  # the parallelism is the processes, and a batch is already many examples.
+  read = grain.ReadOptions(num_threads=1, prefetch_buffer_size=max(1, prefetch))
+  dataset = grain.MapDataset.range(start, stop).map(make).to_iter_dataset(read).mp_prefetch(
+      grain.MultiprocessingOptions(num_workers=int(workers),
+                                   per_worker_buffer_size=max(1, prefetch)))
+  return _from_workers(iter(dataset))
+
+
+def _from_workers(iterator) -> Iterator[dict[str, np.ndarray]]:
+  """grain's batches as plain arrays; the workers stop when the consumer does.
+
+  grain hands each array over in a shared-memory block that it frees when
+  the array is collected; a copy (milliseconds for a batch) makes the
+  batch's lifetime the caller's alone.
+  """
+  try:
+    for batch in iterator:
+      yield {k: np.array(v) for k, v in batch.items()}
+  finally:
+    iterator.close()
+
+
+def _prefetched(make: Callable[[int], dict], indices: range,
+                prefetch: int) -> Iterator[dict[str, np.ndarray]]:
+  """``make(i)`` for each of `indices`, computed `prefetch` ahead in a thread (0: inline)."""
   if prefetch <= 0:
-    for b in range(start_batch, count):
-      yield make(b)
+    for i in indices:
+      yield make(i)
     return
 
   q: queue.Queue = queue.Queue(maxsize=prefetch)
@@ -155,10 +266,10 @@ def iterate_batches(source, batch_size: int, *, seed: int = 0, epoch: int = 0, s
 
   def worker():
     try:
-      for b in range(start_batch, count):
+      for i in indices:
         if stop.is_set():
           return
-        q.put(make(b))
+        q.put(make(i))
       q.put(sentinel)
     except BaseException as e:  # Re-raised in the consumer with its traceback.
       q.put(e)

@@ -533,7 +533,8 @@ def base_config() -> ml_collections.ConfigDict:
           mirror=True))  # Train on mirrored frames too (other arm for f_l / f_r).
   c.train = ml_collections.ConfigDict(
       dict(batch_size=256, eval_batch_size=1024, log_every_steps=100, checkpoint_every_steps=0,
-           eval_every_epochs=1, label_smoothing=0.0, prefetch_to_device=loop.DEVICE_PREFETCH))
+           eval_every_epochs=1, label_smoothing=0.0, prefetch_to_device=loop.DEVICE_PREFETCH,
+           input_workers=0))
   c.optim = ml_collections.ConfigDict(
       dict(name='adam', learning_rate=1e-3, schedule='cosine', decay=0.0, warmup_steps=100,
            final_lr_fraction=0.01, momentum=0.9, grad_clip_norm=1.0))

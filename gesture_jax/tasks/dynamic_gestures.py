@@ -1077,9 +1077,16 @@ def base_config() -> ml_collections.ConfigDict:
       dict(top_k=47, pretrain=ml_collections.ConfigDict(PRETRAIN_KEYS)))
   c.augment = ml_collections.ConfigDict(AUGMENT_KEYS)
   c.train = ml_collections.ConfigDict(
-      dict(batch_size=100, eval_batch_size=200, log_every_steps=50, checkpoint_every_steps=0,
-           eval_every_epochs=1, label_smoothing=0.0, prefetch_to_device=loop.DEVICE_PREFETCH,
-           early_stopping=ml_collections.ConfigDict(early_stopping.DEFAULTS)))
+      dict(
+          batch_size=100,
+          eval_batch_size=200,
+          log_every_steps=50,
+          checkpoint_every_steps=0,
+          eval_every_epochs=1,
+          label_smoothing=0.0,
+          prefetch_to_device=loop.DEVICE_PREFETCH,
+          input_workers=0,  # grain worker processes for the batches (0: a thread)
+          early_stopping=ml_collections.ConfigDict(early_stopping.DEFAULTS)))
   c.optim = ml_collections.ConfigDict(
       dict(name='adam', learning_rate=1e-3, schedule='inverse_time', decay=1e-3, warmup_steps=0,
            final_lr_fraction=0.0, momentum=0.9, grad_clip_norm=0.0))

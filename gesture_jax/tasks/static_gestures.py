@@ -262,6 +262,10 @@ def base_config() -> ml_collections.ConfigDict:
           eval_every_epochs=1,  # Validation (and the best checkpoint) every N epochs.
           label_smoothing=0.0,
           prefetch_to_device=loop.DEVICE_PREFETCH,  # Batches on the devices ahead of the step.
+          # Batches decoded by that many grain worker processes (0: one thread of
+          # this process). For splits too large for memory, decoded from PNG every
+          # batch: see README, "Is training input-bound?".
+          input_workers=0,
           # Off (patience 0); see gesture_jax.train.early_stopping.
           early_stopping=ml_collections.ConfigDict(early_stopping.DEFAULTS)))
   c.optim = ml_collections.ConfigDict(

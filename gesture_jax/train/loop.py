@@ -6,8 +6,9 @@
 
 Config keys read here (see `gesture_jax/configs/static_synthetic.py`): ``seed``,
 ``train.{batch_size, eval_batch_size, log_every_steps, checkpoint_every_steps,
-eval_every_epochs, label_smoothing, prefetch_to_device}`` (batches put on the devices
-that many steps ahead, default 2), ``optim.{name, learning_rate, decay, momentum,
+eval_every_epochs, label_smoothing, prefetch_to_device, input_workers}`` (batches put
+on the devices that many steps ahead, default 2; training batches prepared by that many
+grain worker processes, default 0: by a thread of this process), ``optim.{name, learning_rate, decay, momentum,
 grad_clip_norm}``, ``phase_order`` and ``phases.<name>.{epochs, rules}``,
 ``checkpoint.{keep, best_metric, best_mode, every_epochs}`` (best_mode 'max'
 by default, 'min' for a loss; every_epochs 1 by default), optionally ``train.early_stopping``
@@ -225,6 +226,7 @@ def validate_config(config: ml_collections.ConfigDict, num_train_examples: int |
   _int_at_least(config, 'train.checkpoint_every_steps', 0, default=0)
   _int_at_least(config, 'train.eval_every_epochs', 1, default=1)
   _int_at_least(config, 'train.prefetch_to_device', 0, default=DEVICE_PREFETCH)
+  _int_at_least(config, 'train.input_workers', 0, default=0)
   smoothing = _value(config, 'train.label_smoothing', default=0.0)
   if not isinstance(smoothing, (int, float)) or not 0.0 <= smoothing < 1.0:
     raise config_lib.ConfigError(f'config.train.label_smoothing={smoothing!r} must be in [0, 1)')
@@ -442,6 +444,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
   eval_batch_size = config.train.get('eval_batch_size', batch_size)
   rows = distributed.local_rows(batch_size) if multi else None  # this process's rows
   device_ahead = config.train.get('prefetch_to_device', DEVICE_PREFETCH)
+  input_workers = config.train.get('input_workers', 0)
   log_every = config.train.log_every_steps
   checkpoint_every = config.train.get('checkpoint_every_steps', 0)
   eval_every = config.train.get('eval_every_epochs', 1)
@@ -474,11 +477,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
     tx = freeze.masked_optimizer(make_optimizer(config.optim, phase_steps), mask)
     return mask, tx
 
-  def batch_at(index):  # The input batch of 0-based step `index`, recomputed.
-    epoch, b = divmod(index, steps_per_epoch)
-    return next(
-        pipeline.iterate_batches(train_src, batch_size, seed=seed, epoch=epoch, start_batch=b,
-                                 prefetch=0))
+  batch_at = pipeline.StepBatches(train_src, batch_size, seed)  # step index -> its input batch
 
   def abstract_for(meta):  # The checkpoint's own phase fixes its optimizer state's tree.
     return abstract_state(config, params, batch_stats, int(meta['phase']))
@@ -552,11 +551,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: Ta
       synced = None  # (time, step) of the last read-back; None until the step is compiled.
       pending = []  # Device measurements of the steps since the last read-back.
       while step < phase_end and stopping['stopped_at'] is None:
-        epoch = step // steps_per_epoch
-        start_batch = step - epoch * steps_per_epoch
-        batches = _ahead((_put(b, data_sharding) for b in pipeline.iterate_batches(
-            train_src, batch_size, seed=seed, epoch=epoch, start_batch=start_batch, rows=rows)),
-                         device_ahead)
+        batches = _ahead(
+            (_put(b, data_sharding)
+             for b in pipeline.iterate_steps(train_src, batch_size, seed=seed, start=step,
+                                             stop=phase_end, rows=rows, workers=input_workers)),
+            device_ahead)
         while True:
           # How long the host waits for the input (the answer to "is training
           # input-bound?"): counted in the timed windows, as the step time.

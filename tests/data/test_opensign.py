@@ -297,3 +297,22 @@ def test_changing_the_background_photos_rebuilds_a_thesis_set(tmp_path, caplog):
   opensign.prepare(kwargs, str(tmp_path / 'manual'))
   (warning,) = _warnings(caplog)
   assert '1 files added (e.g. <background_dir>/b.jpg)' in warning
+
+
+def test_the_data_source_goes_to_worker_processes(built):
+  # Pickling TFDS's own data source would re-create the builder; ours reopens the
+  # prepared folder, and grain's workers read what the training process reads.
+  import pickle
+
+  from gesture_jax.data import pipeline
+  source = pipeline.TfdsSource(built.as_data_source('train'), ('image', 'depth', 'label'))
+  copy = pickle.loads(pickle.dumps(source))
+  assert len(copy) == len(source) > 4
+  a, b = source[[3, 0, 1]], copy[[3, 0, 1]]
+  for key in ('image', 'depth', 'label'):
+    np.testing.assert_array_equal(a[key], b[key])
+  threaded = list(pipeline.iterate_steps(source, 2, seed=4, stop=5))
+  workers = list(pipeline.iterate_steps(source, 2, seed=4, stop=5, workers=2))
+  for x, y in zip(threaded, workers, strict=True):
+    for key in x:
+      np.testing.assert_array_equal(x[key], y[key])

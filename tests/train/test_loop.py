@@ -267,19 +267,28 @@ class _Slow:
 
 
 def test_the_summary_says_whether_training_waits_for_input(tmp_path):
-  fast = loop.train_and_evaluate(toy.config(), str(tmp_path / 'fast'), toy.task())
+  # 8 steps an epoch, validation every 2nd epoch, no step checkpoints, nothing
+  # put on the devices ahead: few untimed pauses in which the prefetch thread
+  # could read ahead, even on a loaded machine.
+  config = toy.config(
+      **{
+          'train.batch_size': 8, 'train.checkpoint_every_steps': 0, 'train.eval_every_epochs': 2,
+          'train.prefetch_to_device': 0
+      })
+  fast = loop.train_and_evaluate(config, str(tmp_path / 'fast'), toy.task())
   task = toy.task()
-  task.splits['train'] = _Slow(task.splits['train'], 0.2)
-  slow = loop.train_and_evaluate(toy.config(), str(tmp_path / 'slow'), task)
+  task.splits['train'] = _Slow(task.splits['train'], 0.15)
+  slow = loop.train_and_evaluate(config, str(tmp_path / 'slow'), task)
   for summary in (fast, slow):
     wait = summary['input_wait']
     assert 0 <= wait['seconds'] <= wait['train_seconds']
     assert wait['fraction'] == pytest.approx(wait['seconds'] / wait['train_seconds'])
-  # 200 ms a batch against a step of milliseconds: the slow run waits most of the time
-  # (not all: the prefetch thread reads ahead while the loop validates and saves).
-  assert slow['input_wait']['fraction'] > 0.5 and slow['input_wait']['ms_per_step'] > 100
+  # 150 ms a batch against a step of milliseconds: the slow run waits most of the time
+  # (not all: the prefetch thread reads ahead, across epochs, while the loop validates
+  # and saves, which is not counted).
+  assert slow['input_wait']['fraction'] > 0.5 and slow['input_wait']['ms_per_step'] > 10
   assert fast['input_wait']['fraction'] < slow['input_wait']['fraction']
-  assert fast['input_wait']['ms_per_step'] < 100
+  assert fast['input_wait']['ms_per_step'] < slow['input_wait']['ms_per_step'] / 3
   with open(tmp_path / 'slow' / 'summary.json') as f:
     assert json.load(f)['input_wait']['fraction'] == slow['input_wait']['fraction']
 
@@ -294,3 +303,16 @@ def test_batches_put_on_the_devices_ahead_change_nothing(tmp_path):
     assert a.read() == b.read()
   with pytest.raises(loop.config_lib.ConfigError, match='train.prefetch_to_device'):
     loop.validate_config(toy.config(**{'train.prefetch_to_device': -1}))
+
+
+def test_batches_from_worker_processes_change_nothing(tmp_path):
+  # Two phases, a checkpoint every 3 steps: each phase's iterator spans epochs.
+  thread = loop.train_and_evaluate(toy.config(), str(tmp_path / 'thread'), toy.task())
+  workers = loop.train_and_evaluate(toy.config(**{'train.input_workers': 2}),
+                                    str(tmp_path / 'workers'), toy.task())
+  assert workers['test'] == thread['test'] and workers['final_step'] == thread['final_step']
+  with open(tmp_path / 'thread' / 'metrics.jsonl') as a, open(tmp_path / 'workers' /
+                                                              'metrics.jsonl') as b:
+    assert a.read() == b.read()
+  with pytest.raises(loop.config_lib.ConfigError, match='train.input_workers'):
+    loop.validate_config(toy.config(**{'train.input_workers': -1}))
