@@ -3,6 +3,8 @@
     gesture-jax sweep experiments/ablation_dynamic.py --out runs/ablation
     gesture-jax sweep experiments/ablation_dynamic.py --out runs/ablation --seeds 0 \\
         --only pose+hands pose --static-run checkpoints/demo/static
+    gesture-jax sweep experiments/ablation_dynamic.py --out runs/precision \\
+        --only pose+hands bfloat16      # bfloat16 against float32 compute, 3 seeds
 
 `get_config(arg)` is the base of every setting: ``dynamic_synthetic:quick``
 (the CNN-LSTM with the top-K curriculum) plus two blocks the sweep reads
@@ -55,6 +57,13 @@ SWEEP = [
     {
         'name': 'no_mask', 'description': 'pose + hands, padded steps fed to the LSTMs',
         'overrides': {'model.use_mask': False}, 'prepare': {}
+    },
+    {
+        # Mixed precision parity (SPEC 8): `--only pose+hands bfloat16`.
+        'name': 'bfloat16',
+        'description': 'pose + hands, bfloat16 compute, float32 parameters',
+        'overrides': {'model.dtype': 'bfloat16'},
+        'prepare': {}
     },
 ]
 

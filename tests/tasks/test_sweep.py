@@ -319,10 +319,13 @@ def test_ablation_experiment_declares_the_issue_settings():
   path = os.path.join(os.path.dirname(__file__), '..', '..', 'experiments', 'ablation_dynamic.py')
   plan = sweep.plan_sweep(path, '/nonexistent/out')
   names = [s.name for s in plan.settings]
-  assert names == ['pose+hands', 'pose', 'hands', 'no_filter', 'no_scale_norm', 'no_mask']
-  assert plan.seeds == (0, 1, 2) and len(plan.runs) == 18
+  assert names == [
+      'pose+hands', 'pose', 'hands', 'no_filter', 'no_scale_norm', 'no_mask', 'bfloat16'
+  ]
+  assert plan.seeds == (0, 1, 2) and len(plan.runs) == 21
   by = {r.setting: r.config for r in plan.runs if r.seed == 0}
   assert tuple(by['hands'].model.streams) == ('left', 'right')
+  assert by['pose+hands'].model.dtype == 'float32' and by['bfloat16'].model.dtype == 'bfloat16'
   assert by['no_mask'].model.use_mask is False and by['pose+hands'].model.use_mask is True
   options = {os.path.basename(k): v for k, v in plan.prepared.items()}
   assert options == {

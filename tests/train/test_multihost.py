@@ -174,3 +174,62 @@ def test_the_static_experiment_on_two_processes_matches_one(tmp_path, static_raw
     assert got[split]['accuracy'] == want[split]['accuracy']
     assert got[split]['loss'] == pytest.approx(want[split]['loss'], rel=1e-4)
     assert got[split]['confusion_matrix'] == want[split]['confusion_matrix']
+
+
+@pytest.fixture(scope='module')
+def prepared(tmp_path_factory):
+  """A prepared dynamic folder in the real format (ArrayRecord shards, manifest, stats)."""
+  from tests.tasks.test_dynamic_gestures import COUNTS, write_prepared
+  return write_prepared(tmp_path_factory.mktemp('prepared'), COUNTS)
+
+
+def _train_dynamic(folder, workdir, log_path, devices, **env):
+  """`gesture-jax train-dynamic` of the tiny experiment: top-K pretraining, head swap, 4 phases."""
+  args = [
+      sys.executable, '-c', 'import sys; from gesture_jax.cli import main; sys.exit(main())',
+      'train-dynamic', '--config', 'dynamic_synthetic:tiny', f'--config.data.prepared_dir={folder}',
+      '--config.model.dtype=float32', '--config.optim.name=sgd',
+      '--config.optim.learning_rate=0.05', '--config.curriculum.pretrain.learning_rate=0.05',
+      '--workdir',
+      str(workdir)
+  ]
+  env['XLA_FLAGS'] = _env()['XLA_FLAGS'] + f' --xla_force_host_platform_device_count={devices}'
+  log = open(log_path, 'w')
+  return subprocess.Popen(args, cwd=ROOT, env=_env(**env), stdout=log, stderr=subprocess.STDOUT)
+
+
+def test_the_dynamic_experiment_on_two_processes_matches_one(tmp_path, prepared):
+  """The CNN-LSTM curriculum as two processes of 4 devices vs one of 8 (SGD, as above)."""
+  log = tmp_path / 'single.log'
+  proc = _train_dynamic(prepared, tmp_path / 'single', log, 8)
+  assert proc.wait(TIMEOUT_S) == 0, log.read_text()[-3000:]
+  port = str(_port())
+  procs, logs = [], []
+  for i in range(2):
+    logs.append(tmp_path / f'pair{i}.log')
+    procs.append(
+        _train_dynamic(prepared, tmp_path / 'pair', logs[i], 4,
+                       JAX_COORDINATOR_ADDRESS=f'localhost:{port}', JAX_NUM_PROCESSES='2',
+                       JAX_PROCESS_ID=str(i)))
+  for proc, log in zip(procs, logs):
+    assert proc.wait(TIMEOUT_S) == 0, log.read_text()[-3000:]
+
+  def read(folder):
+    with open(folder / 'summary.json') as f:
+      summary = json.load(f)
+    with open(folder / 'metrics.jsonl') as f:
+      return summary, [json.loads(line) for line in f]
+
+  for run in ('pretrain_top2', ''):  # the top-K pretraining (a sub-folder), then the main run
+    want_dir, got_dir = tmp_path / 'single' / run, tmp_path / 'pair' / run
+    (want, want_metrics), (got, got_metrics) = read(want_dir), read(got_dir)
+    assert want['num_devices'] == got['num_devices'] == 8
+    assert [r['step'] for r in got_metrics] == [r['step'] for r in want_metrics] != []
+    for a, b in zip(got_metrics, want_metrics):
+      assert a.keys() == b.keys()
+      for key in a:
+        assert a[key] == pytest.approx(b[key], rel=1e-4, abs=1e-6), (run, a['step'], key)
+    for split in ('validation', 'test'):
+      assert got[split]['accuracy'] == want[split]['accuracy'], (run, split)
+      assert got[split]['loss'] == pytest.approx(want[split]['loss'], rel=1e-4), (run, split)
+  assert got['test']['top5_accuracy'] == want['test']['top5_accuracy']
