@@ -30,6 +30,7 @@ figures of the thesis and of the goals):
 name                         baselines
 ===========================  ===========================================================
 augment                      a per-image NumPy/OpenCV loop
+cnn_lstm_train               the same train step in the other dtype; batch 1
 dynamic_inference            a NumPy float32 forward (batch 1); batch 1 (for the batched
                              figure); one whole-video call (for 40 streaming steps); the
                              thesis's 57.17 ms per video; the goal's 2 ms
@@ -49,7 +50,11 @@ train_loop_small_cnn         the same, with the demo's SmallCNN
 ===========================  ===========================================================
 
 The full run gives each script its defaults, except ``--mixed-lengths 96``
-(pose_features_mixed_lengths) and ``--model small_cnn`` (the two *_small_cnn).
+(pose_features_mixed_lengths), ``--model small_cnn`` (the two *_small_cnn),
+``--batch 16`` (cnn_lstm_train: the thesis's batch of 100 takes ~10 min here)
+and ``--modes upper full --scipy-num 30`` (pose3d_fit: its defaults, which
+add the lower mode and 100 SciPy frames, took over 15 minutes on the 2-core
+machine; run it alone for those).
 ``--quick`` gives each its own smoke settings, or small sizes where it has
 none (quick figures show that everything runs; they are not to be quoted).
 Seconds: one quick run on the 2-core development machine (AMD EPYC) while
@@ -59,6 +64,7 @@ another job kept it busy (load average 6-8):
 name                         ``--quick`` arguments                                        s
 ===========================  ===========================================================  ===
 augment                      --batch 16 --sizes 64 --repeats 1                            9
+cnn_lstm_train               --batch 4 --baseline-batch 1 --frames 8 (small widths)       26
 dynamic_inference            --quick                                                      35
 input_pipeline               --quick                                                      30
 pose3d_fit                   --num 64 --scipy-num 8 --bfgs-num 16 --modes upper           130
@@ -108,9 +114,13 @@ class Benchmark:
 
 BENCHMARKS = (
     Benchmark('augment', 'augment', (), ('--batch', '16', '--sizes', '64', '--repeats', '1')),
+    Benchmark('cnn_lstm_train', 'cnn_lstm_train', ('--batch', '16'),
+              ('--batch', '4', '--baseline-batch', '1', '--frames', '8', '--pose-widths', '32',
+               '--hand-widths', '64', '--lstm-widths', '64,64', '--head-width', '64', '--classes',
+               '10', '--steps', '1', '--rounds', '1')),
     Benchmark('dynamic_inference', 'dynamic_inference', (), ('--quick',)),
     Benchmark('input_pipeline', 'input_pipeline', (), ('--quick',)),
-    Benchmark('pose3d_fit', 'pose3d_fit', (),
+    Benchmark('pose3d_fit', 'pose3d_fit', ('--modes', 'upper', 'full', '--scipy-num', '30'),
               ('--num', '64', '--scipy-num', '8', '--bfgs-num', '16', '--modes', 'upper',
                '--multi-start', '0', '--sections', 'frames', 'scipy')),
     Benchmark('pose_features', 'pose_features', (),

@@ -1,4 +1,4 @@
-"""Static-gesture train-step throughput: SmallCNN dtypes and conv paths; Inception V3 vs Keras.
+"""Static-gesture train-step throughput and MFU: SmallCNN dtypes and conv paths; Inception V3.
 
 ``--model small_cnn`` (the demo's model, `gesture_jax/configs/static_synthetic.py`
 'quick': 64x64, batch 64, two convs per block, Adam) times, side by side in
@@ -18,13 +18,28 @@ and of Keras 3's ``keras.applications.InceptionV3`` with the same head (GAP
 resolution and optimizer, and prints images/s and the ratio. Keras with the
 TensorFlow backend is run in a subprocess when tensorflow is installed.
 
+``--dtypes bfloat16,float32`` times our InceptionV3 in each of these compute
+dtypes side by side (the first is the figure, the others its baselines; with
+``--skip-keras`` the only ones), e.g. on a GPU, where Keras is not installed.
+
 Rounds alternate between the contestants so that load from other processes
 hits them alike; the best and median step of each are reported, with the
 CPU model and the load.
 
+MFU (model FLOP utilization) of our contestants: the FLOPs of one step from
+XLA's cost analysis of the compiled train step (``compiled.cost_analysis()``;
+where that counts under half of what the cost analysis of the lowered,
+unoptimized program does -- e.g. convolutions that became library calls --
+the lowered count), divided by the median step time and by the device's
+dense peak FLOP/s for the compute dtype (`PEAK_TFLOPS`: bf16 tensor cores,
+float32 without them, TF32 beside it: XLA may run float32 convolutions on
+TF32 tensor cores at JAX's default precision, so float32 MFU can pass 100%
+of the float32 peak). 'n/a' where the device has no entry (CPUs).
+
     PYTHONPATH=. python benchmarks/static_train_step.py --model small_cnn [--augment]
     PYTHONPATH=. python benchmarks/static_train_step.py                   # 224, batch 8, f32
     PYTHONPATH=. python benchmarks/static_train_step.py --dtype bfloat16  # bf16 compute (AMX)
+    PYTHONPATH=. python benchmarks/static_train_step.py --dtypes bfloat16,float32 --skip-keras
     PYTHONPATH=. python benchmarks/static_train_step.py --json t.json     # also write the table
 
 Not a test: prints numbers, never fails on them.
@@ -42,6 +57,102 @@ import statistics
 import subprocess
 import sys
 import time
+from typing import Callable, NamedTuple
+
+DTYPES = ('float32', 'bfloat16')
+
+# Dense peak FLOP/s (TFLOP/s, no sparsity) by `jax.Device.device_kind`: the
+# first entry whose name is in the device kind. bf16: tensor cores; float32:
+# the CUDA cores (no tensor cores); tf32: the tensor cores' TF32 (what XLA
+# may use for float32 convolutions and matmuls at JAX's default precision).
+# NVIDIA's data sheets; the H200 is the H100's chip with more memory.
+PEAK_TFLOPS = (
+    ('H100 PCIe', {'bfloat16': 756.0, 'float32': 51.2, 'tf32': 378.0}),
+    ('H100 NVL', {'bfloat16': 835.0, 'float32': 60.0, 'tf32': 418.0}),
+    ('H100', {'bfloat16': 989.4, 'float32': 66.9, 'tf32': 494.7}),  # SXM, '... 80GB HBM3'
+    ('H200', {'bfloat16': 989.4, 'float32': 66.9, 'tf32': 494.7}),  # (GH200 too)
+    ('A100', {'bfloat16': 312.0, 'float32': 19.5, 'tf32': 156.0}),
+)
+
+
+class Contestant(NamedTuple):
+  """One timed train step: ``run()`` does a step and blocks."""
+  name: str
+  run: Callable[[], None]
+  flops: float | None = None  # per step (None: not counted, e.g. Keras)
+  dtype: str | None = None  # the compute dtype, for the peak FLOP/s (None: no MFU)
+  flops_source: str = ''
+
+
+def peak_flops(device_kind: str, dtype: str) -> float | None:
+  """Dense peak FLOP/s of `device_kind` for `dtype` ('bfloat16', 'float32', 'tf32'), or None."""
+  for name, peaks in PEAK_TFLOPS:
+    if name.lower() in device_kind.lower():
+      return 1e12 * peaks[dtype] if dtype in peaks else None
+  return None
+
+
+def cost_flops(cost) -> float | None:
+  """The 'flops' of a ``cost_analysis()`` result (a dict, or a list of dicts; None if absent)."""
+  if isinstance(cost, (list, tuple)):
+    cost = cost[0] if cost else None
+  try:
+    flops = float(cost['flops'])
+  except (TypeError, KeyError, ValueError):
+    return None
+  return flops if flops > 0 else None
+
+
+def step_flops(lowered, compiled) -> tuple[float | None, str]:
+  """(FLOPs of one step, where they come from) by XLA's cost analysis.
+
+  The compiled program's count, unless it is under half of the lowered
+  (unoptimized) program's -- a backend whose library calls (cuDNN
+  convolutions, cuBLAS matmuls) its cost analysis does not count -- then the
+  lowered count. A while loop's body counts once (unroll loops to count them).
+  """
+  counts = {}
+  for name, stage in (('compiled', compiled), ('lowered', lowered)):
+    try:
+      counts[name] = cost_flops(stage.cost_analysis())
+    except Exception as e:  # pylint: disable=broad-except  (a backend without cost analysis)
+      print(f'  cost analysis of the {name} step failed: {type(e).__name__}: {e}', flush=True)
+      counts[name] = None
+  got, low = counts['compiled'], counts['lowered']
+  if got and (not low or got >= 0.5 * low):
+    return got, f'XLA cost analysis of the compiled step; lowered: {low or 0:.4g}'
+  if low:
+    return low, f'XLA cost analysis of the lowered step; compiled: {got or 0:.4g}'
+  return None, 'no cost analysis'
+
+
+def device_kind() -> str:
+  import jax
+  return jax.devices()[0].device_kind
+
+
+def mfu(flops: float | None, seconds: float, dtype: str, kind: str | None = None) -> float | None:
+  """Achieved FLOP/s (``flops / seconds``) over the device's peak for `dtype`; None if unknown."""
+  peak = peak_flops(kind or device_kind(), dtype)
+  if not flops or not peak or not seconds > 0:
+    return None
+  return flops / seconds / peak
+
+
+def mfu_text(flops: float | None, seconds: float, dtype: str, kind: str | None = None) -> str:
+  """'MFU 41.3% of bf16 peak 989 TFLOP/s' (float32: also of TF32), or 'MFU n/a (...)'."""
+  kind = kind or device_kind()
+  if not flops:
+    return 'MFU n/a (no FLOP count)'
+  peak = peak_flops(kind, dtype)
+  if not peak:
+    return f'MFU n/a (no peak FLOP/s for {kind})'
+  short = {'bfloat16': 'bf16', 'float32': 'f32'}[dtype]
+  text = f'MFU {100 * flops / seconds / peak:.1f}% of {short} peak {peak / 1e12:.0f} TFLOP/s'
+  tf32 = peak_flops(kind, 'tf32') if dtype == 'float32' else None
+  if tf32:
+    text += f' ({100 * flops / seconds / tf32:.1f}% of tf32 {tf32 / 1e12:.0f})'
+  return text
 
 
 def parse_args(argv=None):
@@ -58,8 +169,11 @@ def parse_args(argv=None):
   p.add_argument('--classes', type=int, default=10)
   p.add_argument('--steps', type=int, default=4, help='timed steps per round')
   p.add_argument('--rounds', type=int, default=3, help='alternating rounds per contestant')
-  p.add_argument('--dtype', choices=('float32', 'bfloat16'), default='float32',
+  p.add_argument('--dtype', choices=DTYPES, default='float32',
                  help='compute dtype of our model (params stay float32)')
+  p.add_argument(
+      '--dtypes', default='', help='inception_v3: comma-separated compute dtypes of our model, '
+      'timed side by side (the first is the figure, the others its baselines); default: --dtype')
   p.add_argument('--keras-policy', default='float32',
                  help="Keras dtype policy, e.g. 'float32' or 'mixed_bfloat16'")
   p.add_argument('--skip-keras', action='store_true')
@@ -73,6 +187,11 @@ def parse_args(argv=None):
   small = args.model == 'small_cnn'
   args.batch = args.batch or (64 if small else 8)
   args.size = args.size or (64 if small else 224)
+  args.dtypes = [d.strip() for d in args.dtypes.split(',') if d.strip()] or [args.dtype]
+  unknown = sorted(set(args.dtypes) - set(DTYPES))
+  if unknown or len(set(args.dtypes)) != len(args.dtypes):
+    p.error(f'--dtypes: distinct names from {DTYPES}, got {",".join(args.dtypes)}')
+  args.dtype = args.dtypes[0]
   return args
 
 
@@ -101,8 +220,11 @@ def conv_path(f32_method):
     layers.cpu_conv.conv2d = original
 
 
+_INIT = {}  # (classes, size) -> our InceptionV3's initial variables, shared by the contestants
+
+
 def ours(args, f32_method='xla_chunked_wgrad'):
-  """Returns (step_fn() -> None (blocks), description)."""
+  """Our InceptionV3 train step in ``args.dtype``, compiled: a `Contestant`."""
   import jax
   import jax.numpy as jnp
   import optax
@@ -114,7 +236,9 @@ def ours(args, f32_method='xla_chunked_wgrad'):
   tx = optax.sgd(0.01, momentum=0.9)
   x_np, y_np = make_batch(args)
   x, y = jnp.asarray(x_np), jnp.asarray(y_np)
-  variables = jax.jit(model.init)(jax.random.key(0), x[:1])
+  if (args.classes, args.size) not in _INIT:  # (the tree and values do not depend on the dtype)
+    _INIT[args.classes, args.size] = jax.jit(model.init)(jax.random.key(0), x[:1])
+  variables = jax.tree.map(jnp.copy, _INIT[args.classes, args.size])  # (own buffers: donated)
   state = (variables['params'], variables['batch_stats'], tx.init(variables['params']))
 
   def train_step(params, batch_stats, opt_state, x, y, key):
@@ -130,8 +254,11 @@ def ours(args, f32_method='xla_chunked_wgrad'):
     return optax.apply_updates(params, updates), batch_stats, opt_state, loss
 
   key = jax.random.key(1)
+  start = time.perf_counter()
   with conv_path(f32_method):  # The convolution path is fixed when the step is traced.
-    step = jax.jit(train_step, donate_argnums=(0, 1, 2)).lower(*state, x, y, key).compile()
+    lowered = jax.jit(train_step, donate_argnums=(0, 1, 2)).lower(*state, x, y, key)
+    step = lowered.compile()
+  flops, source = step_flops(lowered, step)
   holder = {'state': state}
 
   def run():
@@ -140,7 +267,11 @@ def ours(args, f32_method='xla_chunked_wgrad'):
     holder['state'] = tuple(new_state)
 
   former = ', former convs' if f32_method == 'im2col' and args.dtype == 'float32' else ''
-  return run, f'gesture_jax InceptionV3 ({args.dtype}{former})'
+  name = f'gesture_jax InceptionV3 ({args.dtype}{former})'
+  print(
+      f'  {name}: compiled in {time.perf_counter() - start:.1f} s, '
+      f'{flops / 1e9 if flops else float("nan"):.1f} GFLOP per step ({source})', flush=True)
+  return Contestant(name, run, flops, args.dtype, source)
 
 
 # ----------------------------------------------------------------------------
@@ -149,7 +280,7 @@ def ours(args, f32_method='xla_chunked_wgrad'):
 
 
 def small_cnn_step(args, dtype_name, f32_method):
-  """Returns (step_fn() -> None (blocks), description) for the demo's SmallCNN."""
+  """The demo's SmallCNN train step, compiled: a `Contestant`."""
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -193,7 +324,8 @@ def small_cnn_step(args, dtype_name, f32_method):
   params = jax.jit(model.init)(jax.random.key(0), images[:1].astype(jnp.float32))['params']
   state = (params, tx.init(params))
   with conv_path(f32_method):  # The convolution path is fixed when the step is traced.
-    step = jax.jit(train_step, donate_argnums=(0, 1)).lower(*state, jax.random.key(1)).compile()
+    lowered = jax.jit(train_step, donate_argnums=(0, 1)).lower(*state, jax.random.key(1))
+    step = lowered.compile()
     if args.dump_hlo:  # The optimized HLO, to map profiler op names to layers.
       with open(f'{args.dump_hlo}.{dtype_name}.{f32_method}.txt', 'w') as f:
         f.write(step.as_text())
@@ -208,15 +340,17 @@ def small_cnn_step(args, dtype_name, f32_method):
   convs = 'im2col matmuls' if model.dtype == jnp.bfloat16 else {
       'im2col': 'former convs (im2col)', 'xla_chunked_wgrad': 'XLA conv + chunked wgrad'
   }[f32_method]
-  return run, f'SmallCNN {jnp.dtype(model.dtype).name}, {convs}'
+  flops, source = step_flops(lowered, step)
+  return Contestant(f'SmallCNN {jnp.dtype(model.dtype).name}, {convs}', run, flops,
+                    jnp.dtype(model.dtype).name, source)
 
 
 def small_cnn_contestants(args):
-  """[(name, run)]: float32 now, float32 former path (the baseline), bfloat16."""
+  """[Contestant]: float32 now, float32 former path (the baseline), bfloat16."""
   return [
-      small_cnn_step(args, 'float32', 'xla_chunked_wgrad')[::-1],
-      small_cnn_step(args, 'float32', 'im2col')[::-1],
-      small_cnn_step(args, 'bfloat16', 'xla_chunked_wgrad')[::-1],
+      small_cnn_step(args, 'float32', 'xla_chunked_wgrad'),
+      small_cnn_step(args, 'float32', 'im2col'),
+      small_cnn_step(args, 'bfloat16', 'xla_chunked_wgrad'),
   ]
 
 
@@ -226,7 +360,7 @@ def small_cnn_contestants(args):
 
 
 def keras_model(args):
-  """Returns (step_fn, description) for Keras 3 with the configured backend."""
+  """Keras 3's InceptionV3 train step with the configured backend: a `Contestant`."""
   import keras
 
   keras.config.set_dtype_policy(args.keras_policy)
@@ -243,7 +377,8 @@ def keras_model(args):
   def run():
     model.train_on_batch(x, y)  # returns host floats: blocks until done.
 
-  return run, f'Keras {keras.__version__} {keras.backend.backend()} ({args.keras_policy})'
+  return Contestant(f'Keras {keras.__version__} {keras.backend.backend()} ({args.keras_policy})',
+                    run)
 
 
 # ----------------------------------------------------------------------------
@@ -252,16 +387,21 @@ def keras_model(args):
 
 
 def time_contestants(contestants, args):
-  """Warm up each, then alternate rounds; returns {name: [seconds per step]}."""
+  """Warm up each, then alternate rounds; returns {name: [seconds per step]}.
+
+  Args:
+    contestants: (name, run) pairs (`Contestant` is one).
+    args: with ``steps`` (timed steps per round) and ``rounds``.
+  """
   times = {}
-  for name, run in contestants:
+  for name, run, *_ in contestants:
     t = time.perf_counter()
     run()  # compile
     run()
     print(f'  {name}: warm-up (compile + 1 step) {time.perf_counter() - t:.1f} s', flush=True)
     times[name] = []
   for _ in range(args.rounds):
-    for name, run in contestants:
+    for name, run, *_ in contestants:
       for _ in range(args.steps):
         t = time.perf_counter()
         run()
@@ -281,12 +421,22 @@ def cpu_times():
   return sum(fields[:8]) - idle - steal, steal
 
 
-def summary(name, seconds, batch):
+def summary(name, seconds, batch, contestant=None):
+  """Best and median images/s and ms; with a `Contestant`, its FLOPs and MFU (median step)."""
   best, median = min(seconds), statistics.median(seconds)
-  return {
+  out = {
       'name': name, 'best_img_s': batch / best, 'median_img_s': batch / median,
       'best_ms': 1e3 * best, 'median_ms': 1e3 * median
   }
+  if contestant is not None and contestant.dtype:
+    flops, dtype = contestant.flops, contestant.dtype
+    out.update({
+        'dtype': dtype, 'gflop_per_step': flops / 1e9 if flops else None,
+        'flops_source': contestant.flops_source, 'device_kind': device_kind(),
+        'achieved_tflop_s': flops / median / 1e12 if flops else None,
+        'mfu': mfu(flops, median, dtype), 'mfu_text': mfu_text(flops, median, dtype)
+    })
+  return out
 
 
 def keras_tf_subprocess(args):
@@ -312,9 +462,9 @@ def keras_tf_subprocess(args):
 def main(argv=None):
   args = parse_args(argv)
   if args.only_keras:  # Child process: one Keras backend, machine-readable result.
-    run, name = keras_model(args)
-    times = time_contestants([(name, run)], args)
-    print('RESULT ' + json.dumps(summary(name, times[name], args.batch)))
+    keras_step = keras_model(args)
+    times = time_contestants([keras_step], args)
+    print('RESULT ' + json.dumps(summary(keras_step.name, times[keras_step.name], args.batch)))
     return
   os.environ.setdefault('KERAS_BACKEND', 'jax')
   if os.environ['KERAS_BACKEND'] != 'jax':
@@ -341,40 +491,51 @@ def main(argv=None):
     contestants = small_cnn_contestants(args)
     args.skip_keras = True
   else:
-    contestants = [ours(args)[::-1]]
-    if args.former_convs and args.dtype == 'float32':
-      contestants.append(ours(args, 'im2col')[::-1])
+    contestants = []
+    for dtype in args.dtypes:
+      contestants.append(ours(argparse.Namespace(**dict(vars(args), dtype=dtype))))
+      if args.former_convs and dtype == 'float32':
+        contestants.append(ours(argparse.Namespace(**dict(vars(args), dtype=dtype)), 'im2col'))
     if not args.skip_keras:
-      contestants.append(keras_model(args)[::-1])
+      contestants.append(keras_model(args))
   before = cpu_times()
-  times = time_contestants([(n, r) for n, r in contestants], args)
+  times = time_contestants(contestants, args)
   after = cpu_times()
-  results = [summary(name, times[name], args.batch) for name, _ in contestants]
+  results = [summary(c.name, times[c.name], args.batch, c) for c in contestants]
   tf_result, tf_note = (None, 'skipped (--skip-keras)') if args.skip_keras else \
       keras_tf_subprocess(args)
   if tf_result:
     results.append(tf_result)
-  print(f'\n{"model":46s} {"best img/s":>10s} {"median img/s":>12s} {"best ms":>9s}')
+  print(f'\n{"model":46s} {"best img/s":>10s} {"median img/s":>12s} {"best ms":>9s} '
+        f'{"GFLOP/step":>10s}  MFU (median step)')
   for r in results:
+    gflop = f'{r["gflop_per_step"]:10.1f}' if r.get('gflop_per_step') else f'{"-":>10s}'
     print(f'{r["name"]:46s} {r["best_img_s"]:10.2f} {r["median_img_s"]:12.2f} '
-          f'{r["best_ms"]:9.0f}')
+          f'{r["best_ms"]:9.0f} {gflop}  {r.get("mfu_text", "n/a (not counted)")}')
   if tf_result is None and args.model == 'inception_v3':
     print(f'{"Keras tensorflow":46s} {tf_note}')
   ref = results[0]
   setting = (f'{args.model} train step ({optimizer}{", with augmentation" if args.augment else ""}'
              f'), batch {args.batch}, {args.size}x{args.size}, {args.classes} classes')
   rows = []
+
+  def figures(r):  # img/s, with the MFU where counted
+    mfu_part = f'; {r["mfu_text"]}' if 'mfu_text' in r else ''
+    return f'{r["best_img_s"]:.2f} / {r["median_img_s"]:.2f} img/s{mfu_part}'
+
   for r in results[1:]:
     print(f'ratio {ref["name"]} / {r["name"]}: '
           f'{ref["best_img_s"] / r["best_img_s"]:.2f}x best, '
           f'{ref["median_img_s"] / r["median_img_s"]:.2f}x median')
     rows.append(
         table.row(
-            f'{setting}: {ref["name"]}, best / median',
-            f'{ref["best_img_s"]:.2f} / {ref["median_img_s"]:.2f} img/s',
-            f'{r["name"]} {r["best_img_s"]:.2f} / {r["median_img_s"]:.2f} img/s',
+            f'{setting}: {ref["name"]}, best / median', figures(ref), f'{r["name"]} {figures(r)}',
             f'{ref["best_img_s"] / r["best_img_s"]:.2f}x best, '
             f'{ref["median_img_s"] / r["median_img_s"]:.2f}x median', table.machine()))
+  if len(results) == 1:  # (no baseline ran: the figure and its MFU alone)
+    rows.append(
+        table.row(f'{setting}: {ref["name"]}, best / median', figures(ref),
+                  'none (one dtype, --skip-keras)', 'n/a', table.machine()))
   note = ''
   if before and after:
     busy, steal = after[0] - before[0], after[1] - before[1]
