@@ -98,7 +98,6 @@ export GPU_SH_DEADLINE=$DEADLINE GPU_SH_SMOKE=$SMOKE GPU_SH_OUT=$OUT_DIR
 # The driver: run_all.py's run_one (own session, killed at its timeout) and table files.
 timeout -k 3 $((DEADLINE - $(date +%s) + 8)) "$PYTHON" - <<'EOF'
 import datetime
-import json
 import os
 import sys
 import time
@@ -165,18 +164,7 @@ for i, (name, script, gpu_args, smoke_args, cap) in enumerate(steps):
 
 result = {'machine': run_all.machine_of(rows), 'date': date, 'quick': SMOKE, 'rows': rows,
           'benchmarks': records, 'script': 'benchmarks/gpu.sh'}
-with open(os.path.join(OUT, 'perf_table.json'), 'w') as f:
-  json.dump(result, f, indent=2)
-text = run_all.markdown_file(result).replace(
-    'Made by `benchmarks/run_all.py`', 'Made by `benchmarks/gpu.sh` (with `benchmarks/run_all.py`)')
-with open(os.path.join(OUT, 'perf_table.md'), 'w') as f:
-  f.write(text)
-print()
-print(text, end='')
-failed = [name for name, record in records.items() if record['error']]
-print(f"\n{len(rows)} rows from {len(steps) - len(failed)} of {len(steps)} steps; written to "
-      f"{os.path.join(OUT, 'perf_table.md')} and perf_table.json"
-      f"{'; failed: ' + ', '.join(failed) if failed else ''}")
+failed = run_all.write_tables(OUT, result, '`benchmarks/gpu.sh` (with `benchmarks/run_all.py`)')
 sys.exit(1 if failed else 0)
 EOF
 status=$?

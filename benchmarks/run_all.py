@@ -229,11 +229,11 @@ def machine_of(rows: list[dict]) -> str:
   return '; '.join(machines) if machines else table.cpu()
 
 
-def markdown_file(result: dict) -> str:
+def markdown_file(result: dict, made_by: str = '`benchmarks/run_all.py`') -> str:
   lines = [
       '# Performance table', '', f"{result['machine']}, {result['date']}"
       f"{'; quick settings (smoke run: not figures to quote)' if result['quick'] else ''}. "
-      'Made by `benchmarks/run_all.py`; each benchmark\'s log and details are in `runs/`.', '',
+      f'Made by {made_by}; each benchmark\'s log and details are in `runs/`.', '',
       table.markdown(result['rows'])
   ]
   failed = {name: b for name, b in result['benchmarks'].items() if b['error']}
@@ -271,19 +271,25 @@ def main(argv=None):
       'machine': machine_of(rows), 'date': date, 'quick': args.quick, 'rows': rows,
       'benchmarks': records
   }
-  with open(os.path.join(args.out, 'perf_table.json'), 'w') as f:
+  if write_tables(args.out, result):
+    sys.exit(1)
+
+
+def write_tables(out: str, result: dict, made_by: str = '`benchmarks/run_all.py`') -> list[str]:
+  """Writes perf_table.json and perf_table.md into `out`, prints the table; returns the failed."""
+  with open(os.path.join(out, 'perf_table.json'), 'w') as f:
     json.dump(result, f, indent=2)
-  text = markdown_file(result)
-  with open(os.path.join(args.out, 'perf_table.md'), 'w') as f:
+  text = markdown_file(result, made_by)
+  with open(os.path.join(out, 'perf_table.md'), 'w') as f:
     f.write(text)
   print()
   print(text, end='')
+  records = result['benchmarks']
   failed = [name for name, record in records.items() if record['error']]
-  print(f"\n{len(rows)} rows from {total - len(failed)} of {total} benchmarks; written to "
-        f"{os.path.join(args.out, 'perf_table.md')} and perf_table.json"
+  print(f"\n{len(result['rows'])} rows from {len(records) - len(failed)} of {len(records)} "
+        f"benchmarks; written to {os.path.join(out, 'perf_table.md')} and perf_table.json"
         f"{'; failed: ' + ', '.join(failed) if failed else ''}")
-  if failed:
-    sys.exit(1)
+  return failed
 
 
 if __name__ == '__main__':
