@@ -93,6 +93,8 @@ def _check_args(args) -> None:
                        f'{getattr(args, name)}')
   if args.epochs is not None and args.epochs < 1:
     raise ValueError(f'--epochs must be >= 1, got {args.epochs}')
+  if args.classes < 2:
+    raise ValueError(f'--classes must be >= 2 (a classifier needs two), got {args.classes}')
 
 
 def _configs(args, out: str, overrides):
@@ -115,6 +117,12 @@ def _configs(args, out: str, overrides):
   dynamic = config_lib.load_config(
       DYNAMIC_CONFIG,
       [f'--config.data.prepared_dir={os.path.join(out, "prepared")}', f'--config.seed={args.seed}'])
+  # The curriculum pretrains on the top-K of the world's classes: with fewer
+  # classes than the config's K (6 of 12), on half of them (none below 4).
+  if dynamic.curriculum.top_k >= args.classes:
+    half = args.classes // 2
+    dynamic.curriculum.top_k = half if half >= 2 else 0
+    print(f'dynamic: curriculum.top_k={dynamic.curriculum.top_k} for --classes {args.classes}')
   dynamic_gestures.validate_config(dynamic)
   return raw, static, world, depth, dynamic
 

@@ -158,3 +158,23 @@ def test_generate_static_width_zero_then_retry(tmp_path, capsys):
   with open(out / 'camera.json') as f:
     assert json.load(f)['width'] == 160
   assert os.path.exists(out / 'ground_truth.jsonl')
+
+
+def test_demo_with_one_class_fails_before_any_data(tmp_path, capsys):
+  rc, err = _run(['demo', '--out', str(tmp_path / 'demo'), '--classes', '1'], capsys)
+  _one_line_error(rc, err, '--classes must be >= 2')
+  assert not (tmp_path / 'demo' / 'data').exists()
+
+
+@pytest.mark.parametrize('classes, top_k', [(12, 6), (7, 6), (6, 3), (5, 2), (4, 2), (3, 0)])
+def test_demo_with_few_classes_pretrains_on_half_of_them(tmp_path, classes, top_k):
+  # Found by running `demo --classes 3`: the curriculum's top-6 failed after the
+  # world, the depth estimators and the preparation had been made.
+  import argparse
+
+  from gesture_jax.cli import demo
+  args = argparse.Namespace(subjects=5, frames_per_class=4, epochs=1, dynamic_subjects=5,
+                            classes=classes, videos_per_class=1, seed=0)
+  dynamic = demo._configs(args, str(tmp_path / 'demo'), ())[-1]
+  assert dynamic.curriculum.top_k == top_k
+  assert not (tmp_path / 'demo' / 'data').exists()
