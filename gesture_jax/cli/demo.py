@@ -124,7 +124,25 @@ def _configs(args, out: str, overrides):
     dynamic.curriculum.top_k = half if half >= 2 else 0
     print(f'dynamic: curriculum.top_k={dynamic.curriculum.top_k} for --classes {args.classes}')
   dynamic_gestures.validate_config(dynamic)
+  _check_dynamic_batches(args, dynamic)
   return raw, static, world, depth, dynamic
+
+
+def _check_dynamic_batches(args, dynamic) -> None:
+  """The world's training videos (and its top-K share) must fill one batch of the dynamic stage."""
+  from gesture_jax.data import splits
+  per_class = args.videos_per_class * splits.split_sizes(args.dynamic_subjects)['train']
+  # The pretraining sees the top-K classes only (equal counts here: K of them).
+  smallest = per_class * (dynamic.curriculum.top_k or args.classes)
+  batch = int(dynamic.train.batch_size)
+  if smallest < batch:
+    classes = dynamic.curriculum.top_k or args.classes
+    need = -(-batch // (classes * splits.split_sizes(args.dynamic_subjects)['train']))
+    raise ValueError(
+        f'--classes {args.classes} --videos-per-class {args.videos_per_class} '
+        f'--dynamic-subjects {args.dynamic_subjects} give {per_class * args.classes} training '
+        f'videos ({smallest} in the top-{classes} pretraining), fewer than the dynamic stage\'s '
+        f'batch of {batch}: use --videos-per-class {need} or more')
 
 
 def _static_summary(result: dict, run: str) -> dict:

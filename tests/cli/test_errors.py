@@ -174,7 +174,19 @@ def test_demo_with_few_classes_pretrains_on_half_of_them(tmp_path, classes, top_
 
   from gesture_jax.cli import demo
   args = argparse.Namespace(subjects=5, frames_per_class=4, epochs=1, dynamic_subjects=5,
-                            classes=classes, videos_per_class=1, seed=0)
+                            classes=classes, videos_per_class=11, seed=0)
   dynamic = demo._configs(args, str(tmp_path / 'demo'), ())[-1]
   assert dynamic.curriculum.top_k == top_k
+  assert not (tmp_path / 'demo' / 'data').exists()
+
+
+def test_demo_too_few_videos_for_a_batch_fails_before_any_data(tmp_path, capsys):
+  # 4 classes x 1 video x 3 training subjects = 12 videos, 6 in the top-2
+  # pretraining: less than the batch of 32 (found after minutes of work before).
+  rc, err = _run([
+      'demo', '--out',
+      str(tmp_path / 'demo'), '--classes', '4', '--videos-per-class', '1', '--dynamic-subjects', '5'
+  ], capsys)
+  _one_line_error(rc, err, 'give 12 training videos (6 in the top-2 pretraining)', 'batch of 32',
+                  '--videos-per-class 6 or more')
   assert not (tmp_path / 'demo' / 'data').exists()
