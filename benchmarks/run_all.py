@@ -52,9 +52,10 @@ train_loop_small_cnn         the same, with the demo's SmallCNN
 The full run gives each script its defaults, except ``--mixed-lengths 96``
 (pose_features_mixed_lengths), ``--model small_cnn`` (the two *_small_cnn),
 ``--batch 16`` (cnn_lstm_train: the thesis's batch of 100 takes ~10 min here)
-and ``--modes upper full --scipy-num 30`` (pose3d_fit: its defaults, which
-add the lower mode and 100 SciPy frames, took over 15 minutes on the 2-core
-machine; run it alone for those).
+and ``--modes upper --multi-start 0 --sections frames scipy`` (pose3d_fit:
+its defaults, all three modes and the sequence and scaled-bone sections,
+took over 15 minutes on the 2-core machine, and so did upper + full with
+every section; run it alone for those).
 ``--quick`` gives each its own smoke settings, or small sizes where it has
 none (quick figures show that everything runs; they are not to be quoted).
 Seconds: one quick run on the 2-core development machine (AMD EPYC) while
@@ -120,7 +121,8 @@ BENCHMARKS = (
                '10', '--steps', '1', '--rounds', '1')),
     Benchmark('dynamic_inference', 'dynamic_inference', (), ('--quick',)),
     Benchmark('input_pipeline', 'input_pipeline', (), ('--quick',)),
-    Benchmark('pose3d_fit', 'pose3d_fit', ('--modes', 'upper', 'full', '--scipy-num', '30'),
+    Benchmark('pose3d_fit', 'pose3d_fit',
+              ('--modes', 'upper', '--multi-start', '0', '--sections', 'frames', 'scipy'),
               ('--num', '64', '--scipy-num', '8', '--bfgs-num', '16', '--modes', 'upper',
                '--multi-start', '0', '--sections', 'frames', 'scipy')),
     Benchmark('pose_features', 'pose_features', (),
