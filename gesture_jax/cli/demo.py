@@ -132,17 +132,17 @@ def _check_dynamic_batches(args, dynamic) -> None:
   """The world's training videos (and its top-K share) must fill one batch of the dynamic stage."""
   from gesture_jax.data import splits
   per_class = args.videos_per_class * splits.split_sizes(args.dynamic_subjects)['train']
+  top_k = dynamic.curriculum.top_k
   # The pretraining sees the top-K classes only (equal counts here: K of them).
-  smallest = per_class * (dynamic.curriculum.top_k or args.classes)
+  smallest = per_class * (top_k or args.classes)
   batch = int(dynamic.train.batch_size)
   if smallest < batch:
-    classes = dynamic.curriculum.top_k or args.classes
-    need = -(-batch // (classes * splits.split_sizes(args.dynamic_subjects)['train']))
+    share = f' ({smallest} in the top-{top_k} pretraining)' if top_k else ''
     raise ValueError(
         f'--classes {args.classes} --videos-per-class {args.videos_per_class} '
         f'--dynamic-subjects {args.dynamic_subjects} give {per_class * args.classes} training '
-        f'videos ({smallest} in the top-{classes} pretraining), fewer than the dynamic stage\'s '
-        f'batch of {batch}: use --videos-per-class {need} or more')
+        f'videos{share}, fewer than the dynamic stage\'s batch of {batch}: use '
+        f'--videos-per-class {-(-batch * args.videos_per_class // smallest)} or more')
 
 
 def _static_summary(result: dict, run: str) -> dict:
