@@ -8,7 +8,8 @@ Config keys read here (see `gesture_jax/configs/static_synthetic.py`): ``seed``,
 ``train.{batch_size, eval_batch_size, log_every_steps, checkpoint_every_steps,
 eval_every_epochs, label_smoothing, prefetch_to_device, input_workers}`` (batches put
 on the devices that many steps ahead, default 2; training batches prepared by that many
-grain worker processes, default 0: by a thread of this process), ``optim.{name, learning_rate, decay, momentum,
+grain worker processes, default 0: by a thread of this process),
+``optim.{name, learning_rate, decay, momentum,
 grad_clip_norm}``, ``phase_order`` and ``phases.<name>.{epochs, rules}``,
 ``checkpoint.{keep, best_metric, best_mode, every_epochs}`` (best_mode 'max'
 by default, 'min' for a loss; every_epochs 1 by default), optionally ``train.early_stopping``
