@@ -57,7 +57,13 @@ objective at the drifted pose is below the truth's in 81 % of the hip-less
 frames), but with the three angles of that family (Trunk Z, Neck X, Neck Y)
 held at the truth to 12.0 mm against 10.1 mm (1.19x), and with only the
 turn held to 16.2 against 11.4 mm (1.42x): the gap is that family, which
-2D body keypoints without the hips leave open, not the search.
+2D body keypoints without the hips leave open, not the search. On the
+model itself (no fit involved; tests/kinematics/test_upper_hipless.py::
+test_without_hips_the_image_leaves_a_direction_open): at the true poses, the
+hip-less Jacobian's second-smallest singular value is ~0.6 px/rad, and a
+0.3 rad step along its direction moves the image 0.85 px RMS, under the
+noise, and the upper joints 12 mm in 3D; with hips the same step moves the
+image 4.4 px.
 
 Which reference. `observe(keypoints)` (modes 'lower' and 'full', which need
 the hips) uses the hip reference; any detected hip counts. With

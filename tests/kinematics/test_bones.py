@@ -9,9 +9,9 @@ smooth motion; the fits compile once per configuration, shared by the tests
 import numpy as np
 import pytest
 
-from gesture_jax.kinematics import body, camera, fit, fk
+from gesture_jax.kinematics import body, camera, fit, fk, modes
 from gesture_jax.kinematics import bones as bones_lib
-from tests.kinematics.synthetic import pa_mpjpe_mm, synthetic_frames
+from tests.kinematics.synthetic import pa_mpjpe_mm, random_poses, synthetic_frames
 
 LO, HI = body.JOINT_LIMITS[:, 0], body.JOINT_LIMITS[:, 1]
 FRAMES = 64
@@ -149,3 +149,27 @@ def test_scaled_and_clipped_factors():
   b = bones_lib.scaled(REFERENCE, clipped)
   np.testing.assert_allclose(np.asarray(b), np.asarray(REFERENCE) * clipped, rtol=1e-6)
   np.testing.assert_allclose(bones_lib.factors_of(b, REFERENCE), clipped, rtol=1e-6)
+
+
+def test_the_image_bounds_the_arms_from_below_only():
+  """Why estimated arms stay short of the issue's 1.10x in 'upper'
+  (`bones`: What a clip cannot show). Noiseless frames of the default body:
+  with the upper arms and forearms 20 % too long the fit reproduces the
+  image as closely as with the true ones (median 0.11 against 0.09 px:
+  every arm angle has an image coordinate, and a longer arm turns into
+  depth), yet its 3D pose is far worse (64 against 2.2 mm); 10 % too short,
+  the arms no longer reach and the image says so (1.9 px)."""
+  truth = random_poses(64, seed=40)
+  kp = synthetic_frames(truth)
+  upper = list(modes.MODES['upper'].keypoints)  # the legs are not fitted
+  joints = np.asarray(fk.forward_kinematics(truth))[:, upper]
+  rmse, pa = {}, {}
+  for factor in (1.0, 0.9, 1.2):
+    arms = body.bone_lengths(scale={'upper_arm': factor, 'forearm': factor})
+    r = fit.fit_pose_3d(kp, mode='upper', bones=arms)
+    rmse[factor] = float(np.median(r.reprojection_rmse))
+    # Joints of the fitted angles on the true body: the pose, not the lengths.
+    pa[factor] = median_pa_mpjpe_mm(np.asarray(fk.forward_kinematics(r.angles))[:, upper], joints)
+  assert rmse[1.0] < 0.2 and rmse[1.2] < 1.5 * rmse[1.0], rmse
+  assert rmse[0.9] > 5 * rmse[1.0], rmse
+  assert pa[1.2] > 10 * pa[1.0], pa  # measured 64 against 2.2 mm

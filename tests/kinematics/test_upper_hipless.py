@@ -351,3 +351,63 @@ def test_fit_sequence_when_the_hips_leave_the_picture():
   assert np.median(np.delete(np.asarray(r.reprojection_rmse), 15)) < 2.5
   for leaf in r:
     assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+
+
+# ---------------------------------------------------- what the image shows --
+
+
+def _normalized_image(uv, keypoints, hips):
+  """uv [n, 14, 2] moved and scaled as `normalize` frames it (the hip
+  reference, or the upper-body one), in pixels of the first argument's scale."""
+  if hips:
+    anchor = 0.5 * (uv[:, K.RHIP] + uv[:, K.LHIP])
+    scale = np.linalg.norm(uv[:, K.NECK] - anchor, axis=-1)
+  else:
+    anchor = uv[:, K.NECK]
+    offsets = uv[:, list(normalize.UPPER_SCALE_KEYPOINTS)] - anchor[:, None]
+    scale = np.sqrt((offsets**2).sum(-1).mean(-1))
+  return ((uv - anchor[:, None]) / scale[:, None, None])[:, keypoints], scale
+
+
+def test_without_hips_the_image_leaves_a_direction_open():
+  """Why the hip-less fit stays above the issue's 1.2x (`normalize`: What the
+  hips carry), shown on the model with no fit involved. At the true poses of
+  noiseless hip-less frames, the objective's Jacobian over the 13 'upper'
+  angles has an exact null direction (the forward bend, which the shoulders
+  and the nod make up for) and a second one of gain ~0.6 px/rad (the
+  trunk's turn with the head's tilt and nod and the arms). A 0.3 rad step
+  along it moves the hip-less image by 0.85 px RMS (median; under the 2 px
+  noise the fit sees) but the upper joints by ~12 mm in 3D after Procrustes:
+  the size of the measured gap (41 against 31 mm). With hips the same step
+  moves the image 4.4 px, which the fit does see."""
+  n, step = 64, 0.3
+  spec = modes.MODES['upper']
+  truth = random_poses(n, seed=40)
+  obs = observe_upper(without_hips(synthetic_frames(truth)))
+  bones, cam = fit.bones_and_camera()
+  cams = objective.frame_cameras(cam, obs, bones, 'observed')
+  jac = jax.jit(
+      jax.vmap(lambda m, o, c: objective.residuals_and_jacobian(m, o, c, bones, spec.keypoints, spec
+                                                                .angles)[1]))
+  gains = np.asarray(jac(jnp.asarray(truth), obs, cams), np.float64) * np.asarray(
+      cams.focal, np.float64)[:, None, None]  # [n, 2K, 13] pixels per radian
+  _, s, vt = np.linalg.svd(gains)
+  assert np.median(s[:, -1]) < 1e-3  # the forward bend
+  assert np.median(s[:, -2]) < 1.0 < 4.0 < np.median(s[:, -3])
+  direction = vt[:, -2]
+  # The turn and the head carry a real part of it (the arms the rest).
+  assert np.median(np.linalg.norm(direction[:, [2, 3, 4]], axis=-1)) > 0.25
+  moved = truth.copy()
+  moved[:, list(spec.angles)] += step * direction.astype(np.float32)
+  moved = np.clip(moved, body.JOINT_LIMITS_F32[:, 0], body.JOINT_LIMITS_F32[:, 1])
+  seen, seen_moved = (
+      synthetic_frames(m)[:, body.BODY25_INDEX, :2].astype(np.float64) for m in (truth, moved))
+  shift = {}
+  for hips, keypoints in ((False, UPPER_JOINTS), (True, list(spec.keypoints))):
+    (a, scale), (b, _) = (_normalized_image(uv, keypoints, hips) for uv in (seen, seen_moved))
+    shift[hips] = np.sqrt(((b - a)**2).sum(-1).mean(-1)) * scale
+  moved_3d = pa_mpjpe_mm(
+      *(np.asarray(fk.forward_kinematics(m), np.float64)[:, UPPER_JOINTS] for m in (moved, truth)))
+  assert np.median(shift[False]) < 1.0  # under the noise
+  assert np.median(shift[True]) > 3.0
+  assert np.median(moved_3d) > 9.0  # yet the body moved
