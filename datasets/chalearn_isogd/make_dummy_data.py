@@ -20,13 +20,15 @@ import shutil
 import tempfile
 import zipfile
 
-from gesture_jax.data import isogd
+from gesture_jax.data import isogd, isogd_layout
 from gesture_jax.data.synthetic import upper_body
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 # Samples per split taken from the synthetic set (official folder names).
 TAKE = {'train': 2, 'validation': 1, 'test': 1}
-PHASE = {'train': isogd.PHASE_1, 'validation': isogd.PHASE_1, 'test': isogd.PHASE_2}
+PHASE = {
+    'train': isogd_layout.PHASE_1, 'validation': isogd_layout.PHASE_1, 'test': isogd_layout.PHASE_2
+}
 
 
 def _write_zip(path: str, members: dict[str, str]) -> None:
@@ -50,7 +52,7 @@ def make_dummy_data(out_dir: str, seed: int = 0) -> dict[str, list[isogd.ListEnt
     {split: [ListEntry]} as written (paths relative to the phase folder,
     1-based labels), splits as in `splits.SPLITS`.
   """
-  for name in (isogd.PHASE_1, isogd.PHASE_2, isogd.LABELS_ZIP):
+  for name in (isogd_layout.PHASE_1, isogd_layout.PHASE_2, isogd_layout.LABELS_ZIP):
     path = os.path.join(out_dir, name)
     if os.path.isdir(path):
       shutil.rmtree(path)
@@ -85,7 +87,7 @@ def make_dummy_data(out_dir: str, seed: int = 0) -> dict[str, list[isogd.ListEnt
         with open(list_file, 'w') as f:
           f.write(''.join(f'{e.rgb} {e.depth}\n' for e in entries))
         labels[f'{folder}_labels.txt'] = ''.join(isogd.format_list_line(e) + '\n' for e in entries)
-  _write_zip(os.path.join(out_dir, isogd.LABELS_ZIP), labels)
+  _write_zip(os.path.join(out_dir, isogd_layout.LABELS_ZIP), labels)
   return written
 
 

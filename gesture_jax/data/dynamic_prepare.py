@@ -80,7 +80,7 @@ import numpy as np
 
 from gesture_jax import files
 from gesture_jax.data import dynamic_records as records_lib
-from gesture_jax.data import isogd, sequences
+from gesture_jax.data import isogd, isogd_layout, sequences
 
 log = logging.getLogger(__name__)
 
@@ -283,18 +283,18 @@ def load_models(config: PrepareConfig, static_run: str | None, depth_run: str | 
 def read_jobs(manual_dir: str, pose_root: str | None = None, *, protocol: str = 'official',
               seed: int = 0, num_classes: int | None = None, with_ground_truth: bool = False,
               fps: float | None = None) -> tuple[dict[str, list[VideoJob]], list[dict]]:
-  """Jobs from an IsoGD-style data set (``isogd.read_samples``: either layout, either protocol).
+  """Jobs from an IsoGD-style data set (``isogd_layout.read_samples``: either layout and protocol).
 
   Args:
-    manual_dir: the data set root (``isogd.find_layout``).
+    manual_dir: the data set root (``isogd_layout.find_layout``).
     pose_root: root of the OpenPose JSON, ``<pose_root>/<video id>/`` (the
       video id is the list file's M_ path without extension,
       'train/001/M_00001'); None: ``<manual_dir>/openpose`` (the synthetic
       world's ``isogd.openpose_dir``).
-    protocol: 'official' or 'thesis' (``isogd.read_samples``; the thesis
+    protocol: 'official' or 'thesis' (``isogd_layout.read_samples``; the thesis
       re-shuffle logs that it leaks subjects).
     seed: the thesis protocol's shuffle.
-    num_classes: labels must lie in 1..num_classes (``isogd.read_samples``).
+    num_classes: labels must lie in 1..num_classes (``isogd_layout.read_samples``).
     with_ground_truth: point the jobs at the synthetic ground truth (depth).
     fps: the jobs' fps for containers without one.
 
@@ -302,8 +302,8 @@ def read_jobs(manual_dir: str, pose_root: str | None = None, *, protocol: str = 
     ({split: [VideoJob]}, skipped lines and missing / unreadable videos as
     [{'list_file', 'line', 'text', 'reason'}]).
   """
-  samples = isogd.read_samples(manual_dir, protocol, seed=seed, num_classes=num_classes,
-                               read_subjects=with_ground_truth)
+  samples = isogd_layout.read_samples(manual_dir, protocol, seed=seed, num_classes=num_classes,
+                                      read_subjects=with_ground_truth)
   report = samples.report
   bad = [{'list_file': p.path, 'line': p.line_number or None, 'text': '', 'reason': p.reason}
          for p in report.skipped_lines + report.missing_videos + report.unreadable_videos]

@@ -40,7 +40,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from gesture_jax.data import isogd
+from gesture_jax.data import isogd, isogd_layout
 from gesture_jax.pose import openpose
 from gesture_jax.pose import skeleton as skeleton_lib
 
@@ -197,9 +197,10 @@ def check_config(config: PraxisConfig) -> re.Pattern:
   if config.skeleton not in SKELETON_FORMATS:
     raise ValueError(f'Praxis config skeleton must be one of {SKELETON_FORMATS}, got '
                      f'{config.skeleton!r}')
-  if config.check_videos not in isogd.CHECK_VIDEOS[1:]:
-    raise ValueError(f'Praxis config check_videos must be one of {isogd.CHECK_VIDEOS[1:]}, got '
-                     f'{config.check_videos!r}')
+  if config.check_videos not in isogd_layout.CHECK_VIDEOS[1:]:
+    raise ValueError(
+        f'Praxis config check_videos must be one of {isogd_layout.CHECK_VIDEOS[1:]}, got '
+        f'{config.check_videos!r}')
   try:
     pattern = re.compile(config.path_regex)
   except (re.error, TypeError) as e:
@@ -270,12 +271,12 @@ class Report(NamedTuple):
   """What `read_praxis` left out.
 
   Attributes:
-    bad: `isogd.Problem`s (file and reason): missing or unreadable frames or
-      skeleton, an unknown correctness value.
+    bad: `isogd_layout.Problem`s (file and reason): missing or unreadable
+      frames or skeleton, an unknown correctness value.
     excluded: {reason: count} of paths that are not samples by the config
       (no regex match, rated incorrect, not a configured gesture).
   """
-  bad: list[isogd.Problem]
+  bad: list[isogd_layout.Problem]
   excluded: dict[str, int]
 
 
@@ -358,7 +359,7 @@ def read_praxis(config: PraxisConfig | Mapping[str, Any]) -> PraxisSamples:
         correct = False
       else:
         bad.append(
-            isogd.Problem(
+            isogd_layout.Problem(
                 path, 0, f'correctness {groups["correctness"]!r} is in neither '
                 f'correct_values {config.correct_values} nor incorrect_values '
                 f'{config.incorrect_values}'))
@@ -371,7 +372,7 @@ def read_praxis(config: PraxisConfig | Mapping[str, Any]) -> PraxisSamples:
       continue
     num_frames, problem = _check_frames(config, path)
     if problem:
-      bad.append(isogd.Problem(path, 0, problem))
+      bad.append(isogd_layout.Problem(path, 0, problem))
       continue
     skeleton_rel = ''
     if config.skeleton != 'none':
@@ -380,13 +381,13 @@ def read_praxis(config: PraxisConfig | Mapping[str, Any]) -> PraxisSamples:
       skeleton_rel = os.path.normpath(config.skeleton_path.format(**fields)).replace(os.sep, '/')
       skeleton_abs = os.path.join(root, skeleton_rel)
       if not os.path.exists(skeleton_abs):
-        bad.append(isogd.Problem(path, 0, f'skeleton {skeleton_abs} does not exist'))
+        bad.append(isogd_layout.Problem(path, 0, f'skeleton {skeleton_abs} does not exist'))
         continue
       if config.check_skeletons:
         try:
           _read_raw_skeleton(config, skeleton_abs)
         except (ValueError, OSError) as e:
-          bad.append(isogd.Problem(path, 0, f'unreadable skeleton: {e}'))
+          bad.append(isogd_layout.Problem(path, 0, f'unreadable skeleton: {e}'))
           continue
     found.append((rel, skeleton_rel, groups, correct, num_frames))
   gestures = (tuple(config.gestures) if config.gestures is not None else tuple(

@@ -8,12 +8,12 @@ import zipfile
 import numpy as np
 import pytest
 
-from gesture_jax.data import isogd
+from gesture_jax.data import isogd, isogd_layout
 from gesture_jax.data.synthetic import upper_body
 
 DUMMY = os.path.join(os.path.dirname(__file__), '..', '..', 'datasets', 'chalearn_isogd',
                      'dummy_data')
-P1, P2 = isogd.PHASE_1, isogd.PHASE_2
+P1, P2 = isogd_layout.PHASE_1, isogd_layout.PHASE_2
 
 
 def _video(path, frames=2, width=32, height=24, fps=10.0):
@@ -48,13 +48,13 @@ def _released(root, labels_in='zip', counts=(3, 2, 2)):
         f.write(''.join(f'{r[0]} {r[1]}\n' for r in rows))
       labels[f'{folder}_labels.txt'] = ''.join(f'{r[0]} {r[1]} {r[2]}\n' for r in rows)
   if labels_in == 'zip':
-    with zipfile.ZipFile(os.path.join(root, isogd.LABELS_ZIP), 'w') as zf:
+    with zipfile.ZipFile(os.path.join(root, isogd_layout.LABELS_ZIP), 'w') as zf:
       for name, text in labels.items():
         zf.writestr(f'IsoGD_labels/{name}', text)
   elif labels_in == 'folder':
-    os.makedirs(os.path.join(root, isogd.LABELS_DIR))
+    os.makedirs(os.path.join(root, isogd_layout.LABELS_DIR))
     for name, text in labels.items():
-      with open(os.path.join(root, isogd.LABELS_DIR, name), 'w') as f:
+      with open(os.path.join(root, isogd_layout.LABELS_DIR, name), 'w') as f:
         f.write(text)
   return str(root)
 
@@ -76,7 +76,7 @@ def flat(tmp_path_factory):
 
 
 def test_find_layout_released_and_flat(released, flat, tmp_path):
-  layout = isogd.find_layout(released)
+  layout = isogd_layout.find_layout(released)
   assert layout.kind == 'released'
   assert layout.list_files == {
       'train': os.path.join(released, P1, 'train_list.txt'),
@@ -84,17 +84,17 @@ def test_find_layout_released_and_flat(released, flat, tmp_path):
       'test': os.path.join(released, P2, 'test_list.txt')
   }
   assert layout.data_roots['test'] == os.path.join(released, P2)
-  assert layout.label_sources[0] == os.path.join(released, isogd.LABELS_ZIP)
-  assert isogd.find_layout(flat[0]).kind == 'flat'
+  assert layout.label_sources[0] == os.path.join(released, isogd_layout.LABELS_ZIP)
+  assert isogd_layout.find_layout(flat[0]).kind == 'flat'
   with pytest.raises(FileNotFoundError, match='not an IsoGD folder'):
-    isogd.find_layout(tmp_path)
+    isogd_layout.find_layout(tmp_path)
   (tmp_path / P1).mkdir()
   with pytest.raises(FileNotFoundError, match='no train list file'):
-    isogd.find_layout(tmp_path)
+    isogd_layout.find_layout(tmp_path)
 
 
 def test_released_layout_labels_from_zip(released):
-  found = isogd.read_samples(released)
+  found = isogd_layout.read_samples(released)
   assert found.report.num_skipped == 0 and found.report.summary().endswith('0 samples skipped')
   train, valid, test = (found.splits[k] for k in ('train', 'validation', 'test'))
   assert [s.label_1based for s in train] == [1, 2, 3]
@@ -111,12 +111,12 @@ def test_released_layout_labels_from_zip(released):
 
 def test_labels_from_unpacked_folder_and_missing_labels(tmp_path):
   root = _released(tmp_path / 'a', labels_in='folder', counts=(1, 1, 1))
-  found = isogd.read_samples(root)
+  found = isogd_layout.read_samples(root)
   assert [found.splits[k][0].label_1based for k in ('train', 'validation', 'test')] == [1, 10, 20]
   root = _released(tmp_path / 'b', labels_in=None, counts=(1, 1, 1))
   with pytest.raises(FileNotFoundError, match=r'valid_list.txt: lines without labels.*'
                      r'IsoGD_labels.zip'):
-    isogd.read_samples(root)
+    isogd_layout.read_samples(root)
 
 
 def test_malformed_lines_reported_with_file_and_line(tmp_path):
@@ -136,15 +136,15 @@ def test_malformed_lines_reported_with_file_and_line(tmp_path):
         good[0],  # 9 repeats line 1
     ]) + '\n')
   # One labels-file line malformed: valid/001/M_00002 then has no label.
-  with zipfile.ZipFile(os.path.join(root, isogd.LABELS_ZIP), 'w') as zf:
+  with zipfile.ZipFile(os.path.join(root, isogd_layout.LABELS_ZIP), 'w') as zf:
     zf.writestr('valid_labels.txt', 'valid/001/M_00001.avi valid/001/K_00001.avi 10\n'
                 'valid/001/M_00002.avi 11\n')
     zf.writestr('test_labels.txt', 'test/001/M_00001.avi test/001/K_00001.avi 20\n')
-  found = isogd.read_samples(root)
+  found = isogd_layout.read_samples(root)
   report = found.report
   assert [s.label_1based for s in found.splits['train']] == [1, 3]
   skipped = {(p.path, p.line_number) for p in report.skipped_lines}
-  labels_member = os.path.join(root, isogd.LABELS_ZIP) + '/valid_labels.txt'
+  labels_member = os.path.join(root, isogd_layout.LABELS_ZIP) + '/valid_labels.txt'
   valid_list = os.path.join(root, P1, 'valid_list.txt')
   assert skipped == {(train_list, 2), (train_list, 3), (train_list, 4), (train_list, 5),
                      (train_list, 9), (labels_member, 2), (valid_list, 2)}
@@ -160,7 +160,7 @@ def test_malformed_lines_reported_with_file_and_line(tmp_path):
   assert [s.label_1based for s in found.splits['validation']] == [10]
   assert report.num_skipped == 8
   # A configurable class count: 3 classes make labels 10, 20 unknown.
-  small = isogd.read_samples(root, num_classes=3)
+  small = isogd_layout.read_samples(root, num_classes=3)
   assert [s.label_1based for s in small.splits['train']] == [1, 3]
   assert small.splits['validation'] == [] and small.splits['test'] == []
 
@@ -175,7 +175,7 @@ def test_unreadable_videos_reported_not_fatal(tmp_path):
     f.write(data[:len(data) // 3])  # truncated
   open(os.path.join(train, 'M_00004.avi'), 'wb').close()  # empty
   train_list = os.path.join(root, P1, 'train_list.txt')
-  probed = isogd.read_samples(root, check_videos='probe')
+  probed = isogd_layout.read_samples(root, check_videos='probe')
   assert [s.label_1based for s in probed.splits['train']] == [1]
   assert len(probed.splits['validation']) == len(probed.splits['test']) == 1
   bad = probed.report.unreadable_videos
@@ -184,7 +184,7 @@ def test_unreadable_videos_reported_not_fatal(tmp_path):
   assert 'M_00002.avi' in bad[0].reason and 'K_00003.avi' in bad[1].reason
   assert 'empty video file' in bad[2].reason
   # 'exists' does not open videos: only the empty file is caught.
-  cheap = isogd.read_samples(root)
+  cheap = isogd_layout.read_samples(root)
   assert [s.label_1based for s in cheap.splits['train']] == [1, 2, 3]
   assert [p.line_number for p in cheap.report.unreadable_videos] == [4]
 
@@ -206,43 +206,46 @@ def test_probe_video(tmp_path):
 
 
 def test_thesis_split_sizes():
-  assert isogd.thesis_split_sizes(47930) == {'train': 35930, 'validation': 6000, 'test': 6000}
+  assert isogd_layout.thesis_split_sizes(47930) == {
+      'train': 35930, 'validation': 6000, 'test': 6000
+  }
   # 7 x 35930 / 47930 = 5.247 -> 5; 7 x 6000 / 47930 = 0.876 -> 1; test the rest.
-  assert isogd.thesis_split_sizes(7) == {'train': 5, 'validation': 1, 'test': 1}
+  assert isogd_layout.thesis_split_sizes(7) == {'train': 5, 'validation': 1, 'test': 1}
   # 100: 74.96 -> 75, 12.52 -> 13, 12.
-  assert isogd.thesis_split_sizes(100) == {'train': 75, 'validation': 13, 'test': 12}
+  assert isogd_layout.thesis_split_sizes(100) == {'train': 75, 'validation': 13, 'test': 12}
 
 
 def test_thesis_protocol_reshuffles_and_warns(released, caplog):
   with caplog.at_level(logging.WARNING, logger='gesture_jax.data.isogd'):
-    official = isogd.read_samples(released)
+    official = isogd_layout.read_samples(released)
   assert not caplog.records
   with caplog.at_level(logging.WARNING, logger='gesture_jax.data.isogd'):
-    thesis = isogd.read_samples(released, 'thesis', seed=3)
-  assert [r.getMessage() for r in caplog.records] == [isogd.THESIS_WARNING]
-  assert 'subjects' in isogd.THESIS_WARNING and 'not comparable' in isogd.THESIS_WARNING
+    thesis = isogd_layout.read_samples(released, 'thesis', seed=3)
+  assert [r.getMessage() for r in caplog.records] == [isogd_layout.THESIS_WARNING]
+  warning = isogd_layout.THESIS_WARNING
+  assert 'subjects' in warning and 'not comparable' in warning
   sizes = {k: len(v) for k, v in thesis.splits.items()}
-  assert sizes == isogd.thesis_split_sizes(7) == {'train': 5, 'validation': 1, 'test': 1}
+  assert sizes == isogd_layout.thesis_split_sizes(7) == {'train': 5, 'validation': 1, 'test': 1}
   pooled = sorted(s._replace(split='') for v in official.splits.values() for s in v)
   assert sorted(s._replace(split='') for v in thesis.splits.values() for s in v) == pooled
   assert all(s.split == k for k, v in thesis.splits.items() for s in v)
-  assert isogd.read_samples(released, 'thesis', seed=3).splits == thesis.splits
+  assert isogd_layout.read_samples(released, 'thesis', seed=3).splits == thesis.splits
   moved = [
-      isogd.read_samples(released, 'thesis', seed=seed).splits['test'][0].video_id
+      isogd_layout.read_samples(released, 'thesis', seed=seed).splits['test'][0].video_id
       for seed in range(6)
   ]
   assert len(set(moved)) > 1  # the seed picks the shuffle
   # Some official validation / test sample lands in thesis train for some seed.
   assert any(s.official_split != 'train'
              for seed in range(4)
-             for s in isogd.read_samples(released, 'thesis', seed=seed).splits['train'])
+             for s in isogd_layout.read_samples(released, 'thesis', seed=seed).splits['train'])
   with pytest.raises(ValueError, match='protocol must be one of'):
-    isogd.read_samples(released, 'random')
+    isogd_layout.read_samples(released, 'random')
 
 
 def test_flat_synthetic_layout_official_split_is_by_subject(flat):
   root, summary = flat
-  found = isogd.read_samples(root, check_videos='probe')
+  found = isogd_layout.read_samples(root, check_videos='probe')
   assert found.report.layout.kind == 'flat' and found.report.num_skipped == 0
   assert {k: len(v) for k, v in found.splits.items()} == summary['splits']
   for split, samples in found.splits.items():
@@ -257,7 +260,7 @@ def test_flat_synthetic_layout_official_split_is_by_subject(flat):
   try:
     with open(list_file, 'w') as f:
       f.write(text.replace(' 1\n', ' 3\n', 1))
-    bad = isogd.read_samples(root).report.skipped_lines
+    bad = isogd_layout.read_samples(root).report.skipped_lines
     assert [(p.path, p.reason) for p in bad] == [(list_file, 'label 3 outside 1..1 (unknown class)')
                                                 ]
   finally:
@@ -267,11 +270,11 @@ def test_flat_synthetic_layout_official_split_is_by_subject(flat):
 
 def test_dummy_data_reads_in_released_layout():
   root = os.path.normpath(DUMMY)
-  found = isogd.read_samples(root, check_videos='decode')
+  found = isogd_layout.read_samples(root, check_videos='decode')
   assert found.report.layout.kind == 'released' and found.report.num_skipped == 0
   assert {k: len(v) for k, v in found.splits.items()} == {'train': 2, 'validation': 1, 'test': 1}
   # Labels as the files hold them, read here without the reader.
-  with zipfile.ZipFile(os.path.join(root, isogd.LABELS_ZIP)) as zf:
+  with zipfile.ZipFile(os.path.join(root, isogd_layout.LABELS_ZIP)) as zf:
     zipped = {n: zf.read(n).decode().split() for n in zf.namelist()}
   assert [s.label_1based for s in found.splits['validation']
          ] == [int(zipped['valid_labels.txt'][2])]
