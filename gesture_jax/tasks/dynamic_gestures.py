@@ -13,9 +13,10 @@ the two hands' embeddings, ``manifest.json``, ``stats.json`` of the
 training split) through random-access sources (nothing is loaded whole),
 normalizes the pose with the TRAINING statistics inside the jitted step
 (padded steps stay 0), optionally mirrors training videos left-right
-(``config.augment``: `mirror_batch`, with the direction-dependent classes
-relabelled) and trains `gesture_jax.models.cnn_lstm.CNNLSTM` with the
-shared engine (`gesture_jax.train.loop`).
+(``config.augment``: `gesture_jax.data.dynamic_batches`, with the
+direction-dependent classes relabelled) and trains
+`gesture_jax.models.cnn_lstm.CNNLSTM` with the shared engine
+(`gesture_jax.train.loop`).
 
 The curriculum of ch. 4.6.2 / 4.7, all of it in the config:
 
@@ -50,8 +51,9 @@ bottom in the order a run happens: config check, the prepared folder and
 its sources, normalization, the model, the top-K pretraining, the head
 swap, the phases, evaluation and the curves. The helpers are steps of that
 run; only its entry points (`base_config`, `set_phases`, `validate_config`,
-`train_dynamic`, `evaluate_run`) are used elsewhere, and the shared engine
-itself is `gesture_jax.train.loop`.
+`train_dynamic`, `evaluate_run`) are used elsewhere. The shared engine is
+`gesture_jax.train.loop`, and what happens to a batch inside the step
+(mirroring, replay speed, normalization) is `gesture_jax.data.dynamic_batches`.
 """
 
 from __future__ import annotations
@@ -72,10 +74,10 @@ import numpy as np
 
 from gesture_jax import config as config_lib
 from gesture_jax import files, plots, precision
+from gesture_jax.data import dynamic_batches
 from gesture_jax.data import dynamic_records as records_lib
 from gesture_jax.data import sequences
 from gesture_jax.models import cnn_lstm, common
-from gesture_jax.pose import features
 from gesture_jax.train import distributed, early_stopping, freeze, loop
 from gesture_jax.train import metrics as metrics_lib
 
@@ -83,7 +85,6 @@ log = logging.getLogger(__name__)
 
 SPLITS = ('train', 'validation', 'test')
 # Model input stream -> record field.
-STREAM_FIELDS = {'pose': 'pose', 'left': 'emb_left', 'right': 'emb_right'}
 TOP5 = 5
 INDEX_FILE = 'record_index.json'
 TOP_K_FILE = 'top_k.json'
@@ -135,9 +136,10 @@ AUGMENT_KEYS = dict(
     # Pairs of class names whose meaning swaps in a mirror image (e.g.
     # ('swipe_left', 'swipe_right')); every other class keeps its label.
     mirror_swap=(),
-    # Training videos replayed at a random speed (`time_warp_batch`): rates
-    # log-uniform in [1 / (1 + w), 1 + w] for this w; 0 = off. People perform
-    # a gesture at different speeds; the records hold one speed per video.
+    # Training videos replayed at a random speed
+    # (`dynamic_batches.time_warp_batch`): rates log-uniform in
+    # [1 / (1 + w), 1 + w] for this w; 0 = off. People perform a gesture at
+    # different speeds; the records hold one speed per video.
     time_warp=0.0,
 )
 TOP_LEVEL_KEYS = ('seed', 'data', 'model', 'curriculum', 'augment', 'train', 'optim', 'phase_order',
@@ -345,7 +347,7 @@ def read_prepared(config: ml_collections.ConfigDict) -> Prepared:
   stats = sequences.load_stats(stats_path)
   needed = {'pose': pose_dim} if 'pose' in streams else {}
   if data.get('normalize_embeddings', False):
-    needed.update({STREAM_FIELDS[h]: emb_dim for h in hands})
+    needed.update({dynamic_batches.STREAM_FIELDS[h]: emb_dim for h in hands})
   for key, dim in needed.items():
     if key not in stats:
       raise ValueError(f'{stats_path}: no statistics of {key!r} (has {sorted(stats)})')
@@ -551,18 +553,19 @@ def normalization_consts(prepared: Prepared, config: ml_collections.ConfigDict) 
 
   With mirroring (``augment.mirror_prob`` > 0 or ``model.mirror_average``)
   the statistics are those of the training split together with its mirror
-  image (`mirrored_stats`): the distribution the model trains on, and
-  symmetric, so that mirroring commutes with the normalization.
+  image (`dynamic_batches.mirrored_stats`): the distribution the model
+  trains on, and symmetric, so that mirroring commutes with the
+  normalization.
   """
   kind = config.data.get('normalize', 'standardize')
   streams = tuple(config.model.streams)
   fields = ['pose'] if 'pose' in streams else []
   if config.data.get('normalize_embeddings', False):
-    fields += [STREAM_FIELDS[s] for s in streams if s != 'pose']
+    fields += [dynamic_batches.STREAM_FIELDS[s] for s in streams if s != 'pose']
   stats = dict(prepared.stats)
   if config.get('augment', {}).get('mirror_prob', 0.0) > 0 or config.model.get(
       'mirror_average', False):
-    stats = mirrored_stats(stats)
+    stats = dynamic_batches.mirrored_stats(stats)
   shift, scale = {}, {}
   for field in fields:
     st = stats[field]
@@ -570,151 +573,6 @@ def normalization_consts(prepared: Prepared, config: ml_collections.ConfigDict) 
     shift[field] = np.asarray(lo, np.float32)
     scale[field] = np.where(width < sequences.MIN_SCALE, 1.0, width).astype(np.float32)
   return {'shift': shift, 'scale': scale}
-
-
-def mirrored_stats(stats: Mapping) -> dict:
-  """{field: FeatureStats} of the data pooled with its mirror image (an equal mix).
-
-  The pose's mirror is `features.mirror_dynamic_129` (a signed permutation),
-  the hands' is left <-> right. Mean and variance are the mixture's:
-  ((m + m') / 2, (v + v') / 2 + ((m - m') / 2)**2); min and max its range.
-  Fields without a mirror partner are returned as they are.
-  """
-  out = dict(stats)
-
-  def arrays(st):
-    return dataclasses.replace(
-        st, **{k: np.asarray(getattr(st, k), np.float32) for k in ('mean', 'std', 'min', 'max')})
-
-  def pooled(a, b):
-    a, b = arrays(a), arrays(b)
-    var = (a.std**2 + b.std**2) / 2.0 + ((a.mean - b.mean) / 2.0)**2
-    return dataclasses.replace(a, mean=(a.mean + b.mean) / 2.0, std=np.sqrt(var),
-                               min=np.minimum(a.min, b.min), max=np.maximum(a.max, b.max))
-
-  if 'pose' in stats and len(stats['pose'].mean) == len(features.DYNAMIC_129_NAMES):
-    st = arrays(stats['pose'])
-    idx, sign = features.DYNAMIC_129_MIRROR, features.DYNAMIC_129_MIRROR_SIGN
-    lo, hi = st.min[idx] * sign, st.max[idx] * sign
-    image = dataclasses.replace(st, mean=st.mean[idx] * sign, std=st.std[idx],
-                                min=np.minimum(lo, hi), max=np.maximum(lo, hi))
-    out['pose'] = pooled(st, image)
-  if 'emb_left' in stats and 'emb_right' in stats:
-    out['emb_left'] = out['emb_right'] = pooled(stats['emb_left'], stats['emb_right'])
-  return out
-
-
-def mirror_batch(batch: Mapping, flip, mirror_label) -> dict:
-  """The videos of `batch` where `flip` (bool [N]) mirrored left-right; pure, jit-able.
-
-  The pose vectors go through `features.mirror_dynamic_129`, ``emb_left`` and
-  ``emb_right`` swap (when present), labels become ``mirror_label[label]``.
-  Rows whose label has no mirror image (``mirror_label`` -1) stay as they are.
-  """
-  labels = jnp.asarray(batch['label'], jnp.int32)
-  target = jnp.asarray(mirror_label)[labels]
-  flip = flip & (target >= 0)
-  out = dict(batch, label=jnp.where(flip, target, labels))
-
-  def pick(a, b):  # a where flipped, else b, rows broadcast over the trailing axes.
-    return jnp.where(flip.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
-
-  pose = jnp.asarray(batch['pose'], jnp.float32)
-  out['pose'] = pick(features.mirror_dynamic_129(pose), pose)
-  if 'emb_left' in batch and 'emb_right' in batch:
-    left, right = jnp.asarray(batch['emb_left']), jnp.asarray(batch['emb_right'])
-    out['emb_left'], out['emb_right'] = pick(right, left), pick(left, right)
-  return out
-
-
-# Per 129-d component, its power of the playback rate: velocities scale with
-# it, accelerations with its square, positions, lengths and angles not at all.
-_RATE_POWER = np.array(
-    [{'vel': 1, 'acc': 2}.get(n.split(':')[0], 0) for n in features.DYNAMIC_129_NAMES], np.float32)
-
-
-def time_warp_batch(batch: Mapping, rates) -> dict:
-  """The videos of `batch` replayed at `rates` (float [N] > 0); pure, jit-able.
-
-  Each record's valid steps (``mask``; the first to the last of them) are
-  resampled about their centre by linear interpolation: output step j reads
-  the source at ``centre_in + (j - centre_out) * rate``. A rate r > 1 (faster)
-  leaves floor(n / r) valid steps, centred and zero-padded as
-  `sequences.symmetric_window` pads; r < 1 (slower) plays the middle n * r
-  steps over min(T, n / r) steps. The ``pose`` velocities are multiplied by r
-  and its accelerations by r**2 (`features.DYNAMIC_129_NAMES`); the hand
-  embeddings are interpolated. Rate 1 returns the record unchanged; a record
-  without valid steps stays empty.
-  """
-  mask = jnp.asarray(batch['mask']).astype(bool)
-  steps = mask.shape[1]
-  rates = jnp.asarray(rates, jnp.float32)
-  fields = [f for f in STREAM_FIELDS.values() if f in batch]
-  if 'pose' in batch and batch['pose'].shape[-1] != len(_RATE_POWER):
-    raise ValueError(f'time_warp_batch: expected 129-d pose vectors, got {batch["pose"].shape}')
-
-  def one(m, rate, *xs):
-    n = jnp.sum(m).astype(jnp.float32)
-    first = jnp.argmax(m).astype(jnp.float32)
-    last = first + jnp.maximum(n - 1.0, 0.0)
-    n_out = jnp.clip(jnp.floor(n / rate + 1e-4), jnp.minimum(n, 1.0), steps)
-    start = jnp.floor((steps - n_out) / 2.0)
-    j = jnp.arange(steps, dtype=jnp.float32)
-    valid = (j >= start) & (j < start + n_out)
-    t = jnp.clip(first + (n - 1.0) / 2.0 + (j - start - (n_out - 1.0) / 2.0) * rate, first, last)
-    lo = jnp.floor(t).astype(jnp.int32)
-    hi = jnp.minimum(lo + 1, last.astype(jnp.int32))
-    w = (t - lo)[:, None]
-    out = []
-    for x in xs:
-      x = jnp.asarray(x, jnp.float32)
-      y = x[lo] * (1.0 - w) + x[hi] * w
-      out.append(jnp.where(valid[:, None], y, 0.0))
-    return valid, out
-
-  valid, warped = jax.vmap(one)(mask, rates, *[batch[f] for f in fields])
-  out = dict(batch, mask=valid.astype(jnp.asarray(batch['mask']).dtype))
-  for f, x in zip(fields, warped):
-    if f == 'pose':
-      x = x * rates[:, None, None]**jnp.asarray(_RATE_POWER)
-    out[f] = x.astype(jnp.asarray(batch[f]).dtype)
-  return out
-
-
-def make_preprocess(streams: Sequence[str], mirror_prob: float = 0.0, time_warp: float = 0.0):
-  """(key, batch, consts, train) -> (model inputs, labels); pure, jit-able.
-
-  In training, each video is mirrored (`mirror_batch`, ``consts['mirror_label']``)
-  with probability `mirror_prob`, and replayed at a random speed
-  (`time_warp_batch`, rates log-uniform in [1 / (1 + time_warp), 1 +
-  time_warp]) when `time_warp` > 0. Then the streams' record fields become
-  the model's inputs (``emb_left`` -> ``left``); fields in ``consts['shift']``
-  are normalized, and their padded (masked) steps set to 0.
-  """
-  streams = tuple(streams)
-
-  def preprocess(key, batch, consts, train):
-    if train and mirror_prob > 0:
-      flip = jax.random.bernoulli(key, mirror_prob, (len(batch['label']),))
-      batch = mirror_batch(batch, flip, consts['mirror_label'])
-    if train and time_warp > 0:
-      span = np.log1p(time_warp)
-      rates = jnp.exp(
-          jax.random.uniform(jax.random.fold_in(key, 1), (len(batch['label']),), minval=-span,
-                             maxval=span))
-      batch = time_warp_batch(batch, rates)
-    mask = jnp.asarray(batch['mask']).astype(bool)
-    inputs = {cnn_lstm.MASK_KEY: mask}
-    for stream in streams:
-      field = STREAM_FIELDS[stream]
-      x = jnp.asarray(batch[field], jnp.float32)
-      if field in consts['shift']:
-        x = (x - consts['shift'][field]) / consts['scale'][field]
-        x = jnp.where(mask[..., None], x, 0.0)
-      inputs[stream] = x
-    return inputs, jnp.asarray(batch['label'], jnp.int32)
-
-  return preprocess
 
 
 # ------------------------------------------------------------------------------------------------
@@ -834,11 +692,12 @@ def build_task(config: ml_collections.ConfigDict, prepared: Prepared, sources: M
   if init_variables is None:
     init_variables = lambda rng, x: cnn_lstm.host_init(model, rng, x)
   return loop.Task(
-      model=model, splits=splits, preprocess=make_preprocess(model.streams, mirror_prob,
-                                                             float(augment.get('time_warp', 0.0))),
-      class_names=names, consts=consts, init_variables=init_variables,
-      meta=_meta(config, prepared, consts,
-                 model), summary={'bad_records': {s: len(v.bad) for s, v in indexes.items()}})
+      model=model, splits=splits,
+      preprocess=dynamic_batches.make_preprocess(model.streams, mirror_prob,
+                                                 float(augment.get('time_warp',
+                                                                   0.0))), class_names=names,
+      consts=consts, init_variables=init_variables, meta=_meta(config, prepared, consts, model),
+      summary={'bad_records': {s: len(v.bad) for s, v in indexes.items()}})
 
 
 def pretrain_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:

@@ -159,7 +159,7 @@ def test_mirror_averaged_classifier_is_equivariant_streams_and_exports(tmp_path)
   from gesture_jax.data import sequences
   from gesture_jax.inference import export
   from gesture_jax.pose import features
-  from gesture_jax.tasks import dynamic_gestures as dg
+  from gesture_jax.data import dynamic_batches
   from tests.inference import fakes
   perm = (0, 1, 3, 2)  # swipe <-> stop
   model = cnn_lstm.from_config(
@@ -178,7 +178,8 @@ def test_mirror_averaged_classifier_is_equivariant_streams_and_exports(tmp_path)
                                   std=rng.uniform(0.5, 2, d).astype(np.float32), min=lo, max=lo + 3,
                                   count=10)
 
-  sym = dg.mirrored_stats({'pose': stats(POSE), 'emb_left': stats(EMB), 'emb_right': stats(EMB)})
+  sym = dynamic_batches.mirrored_stats(
+      {'pose': stats(POSE), 'emb_left': stats(EMB), 'emb_right': stats(EMB)})
   consts = {
       'shift': {k: v.mean for k, v in sym.items()}, 'scale': {k: v.std for k, v in sym.items()}
   }
