@@ -45,8 +45,8 @@ in 'upper', against the issue's 1.10x). A REACH_SEGMENTS length is seen
 only as a lower bound, tight only in frames that bring the segment near the
 image plane (tests/kinematics/test_bones.py::
 test_the_image_bounds_the_arms_from_below_only: arms 20 % too long fit
-noiseless frames to 0.11 px against the true arms' 0.09 px, with 64 mm of 3D
-error against 2.2). In one of the four clips no frame shows the upper arm at more
+noiseless frames to 0.005 px like the true arms, with 64 mm of 3D error
+against 0.3). In one of the four clips no frame shows the upper arm at more
 than 0.88 of its length (largest in-plane fraction: the motion keeps it
 turned >= 28 deg into depth); there the estimate is 0.85-0.86 of the truth
 (the shortest that reaches every frame; per clip 1.85x 'full', 2.14x

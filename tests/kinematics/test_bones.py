@@ -153,12 +153,13 @@ def test_scaled_and_clipped_factors():
 
 def test_the_image_bounds_the_arms_from_below_only():
   """Why estimated arms stay short of the issue's 1.10x in 'upper'
-  (`bones`: What a clip cannot show). Noiseless frames of the default body:
-  with the upper arms and forearms 20 % too long the fit reproduces the
-  image as closely as with the true ones (median 0.11 against 0.09 px:
-  every arm angle has an image coordinate, and a longer arm turns into
-  depth), yet its 3D pose is far worse (64 against 2.2 mm); 10 % too short,
-  the arms no longer reach and the image says so (1.9 px)."""
+  (`bones`: What a clip cannot show). Noiseless frames of the default body,
+  fitted in one pass (one program): with the upper arms and forearms 20 %
+  too long the fit reproduces the image as exactly as with the true ones
+  (median 0.005 against 0.006 px: every arm angle has an image coordinate,
+  and a longer arm turns into depth), yet its 3D pose is far off (64
+  against 0.3 mm); 10 % too short, the arms no longer reach and the image
+  says so (1.9 px)."""
   truth = random_poses(64, seed=40)
   kp = synthetic_frames(truth)
   upper = list(modes.MODES['upper'].keypoints)  # the legs are not fitted
@@ -166,10 +167,10 @@ def test_the_image_bounds_the_arms_from_below_only():
   rmse, pa = {}, {}
   for factor in (1.0, 0.9, 1.2):
     arms = body.bone_lengths(scale={'upper_arm': factor, 'forearm': factor})
-    r = fit.fit_pose_3d(kp, mode='upper', bones=arms)
+    r = fit.fit_pose_3d(kp, mode='upper', bones=arms, restart_above_px=None)
     rmse[factor] = float(np.median(r.reprojection_rmse))
     # Joints of the fitted angles on the true body: the pose, not the lengths.
     pa[factor] = median_pa_mpjpe_mm(np.asarray(fk.forward_kinematics(r.angles))[:, upper], joints)
-  assert rmse[1.0] < 0.2 and rmse[1.2] < 1.5 * rmse[1.0], rmse
-  assert rmse[0.9] > 5 * rmse[1.0], rmse
-  assert pa[1.2] > 10 * pa[1.0], pa  # measured 64 against 2.2 mm
+  assert rmse[1.0] < 0.05 and rmse[1.2] < 0.05, rmse
+  assert rmse[0.9] > 1.0, rmse
+  assert pa[1.0] < 2.0 and pa[1.2] > 30.0, pa
