@@ -84,7 +84,6 @@ from gesture_jax.train import metrics as metrics_lib
 log = logging.getLogger(__name__)
 
 SPLITS = ('train', 'validation', 'test')
-# Model input stream -> record field.
 TOP5 = 5
 INDEX_FILE = 'record_index.json'
 TOP_K_FILE = 'top_k.json'
