@@ -39,12 +39,9 @@ import time
 
 import numpy as np
 
+import dynamic_inference
 import static_train_step as sts
 import table
-
-
-def _widths(text: str) -> tuple[int, ...]:
-  return tuple(int(w) for w in text.split(','))
 
 
 def parse_args(argv=None):
@@ -56,10 +53,7 @@ def parse_args(argv=None):
   p.add_argument('--classes', type=int, default=249)
   p.add_argument('--dtypes', default='float32,bfloat16',
                  help='comma-separated compute dtypes; the first is the figure')
-  p.add_argument('--pose-widths', type=_widths, default=(256,), help='e.g. 256 or 128,64')
-  p.add_argument('--hand-widths', type=_widths, default=(1024,))
-  p.add_argument('--lstm-widths', type=_widths, default=(1024, 1024, 1024))
-  p.add_argument('--head-width', type=int, default=1024)
+  dynamic_inference.add_width_args(p)
   p.add_argument('--steps', type=int, default=5, help='timed steps per round')
   p.add_argument('--rounds', type=int, default=3, help='alternating rounds per contestant')
   p.add_argument('--json', default='', help='also write the table (and details) here')

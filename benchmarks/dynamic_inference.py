@@ -47,6 +47,14 @@ def _widths(text: str) -> tuple[int, ...]:
   return tuple(int(w) for w in text.split(','))
 
 
+def add_width_args(p: argparse.ArgumentParser) -> None:
+  """The CNN-LSTM's layer widths, the thesis's by default (also cnn_lstm_train's)."""
+  p.add_argument('--pose-widths', type=_widths, default=(256,), help='e.g. 256 or 128,64')
+  p.add_argument('--hand-widths', type=_widths, default=(1024,))
+  p.add_argument('--lstm-widths', type=_widths, default=(1024, 1024, 1024))
+  p.add_argument('--head-width', type=int, default=1024)
+
+
 def parse_args(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
   p.add_argument('--batch', type=int, default=64, help='videos per batched call')
@@ -55,10 +63,7 @@ def parse_args(argv=None):
   p.add_argument('--repeats', type=int, default=30, help='timed calls per measurement')
   p.add_argument('--dtype', choices=('float32', 'bfloat16'), default='float32',
                  help='compute dtype of the matmuls (params and LSTM state stay float32)')
-  p.add_argument('--pose-widths', type=_widths, default=(256,), help='e.g. 256 or 128,64')
-  p.add_argument('--hand-widths', type=_widths, default=(1024,))
-  p.add_argument('--lstm-widths', type=_widths, default=(1024, 1024, 1024))
-  p.add_argument('--head-width', type=int, default=1024)
+  add_width_args(p)
   p.add_argument('--unroll', type=int, default=1, help='LSTM time steps per scan iteration')
   p.add_argument('--use-mask', action='store_true', help='masked model (carry passes through)')
   p.add_argument(
