@@ -6,7 +6,7 @@ documents the layout (README.md) and re-exports the reader:
 
     from gesture_jax.data import isogd_layout
     found = isogd_layout.read_samples('/data/isogd')                      # official split
-    found = isogd_layout.read_samples('/data/isogd', 'thesis', seed=0)    # 35,930 / 6,000 / 6,000
+    found = isogd_layout.read_samples('/data/isogd', 'thesis')   # the author's 35,930 / 6,000 / 6,000
     print(found.report.summary())
 
 `dummy_data/` (written by make_dummy_data.py) is the released layout in

@@ -11,7 +11,7 @@ never fatal:
 
     >>> from gesture_jax.data import isogd, isogd_layout
     >>> found = isogd_layout.read_samples(manual_dir)                     # official split
-    >>> found = isogd_layout.read_samples(manual_dir, 'thesis', seed=0)   # 35,930 / 6,000 / 6,000
+    >>> found = isogd_layout.read_samples(manual_dir, 'thesis')   # the author's 35,930 / 6,000 / 6,000
     >>> found.splits['train'][0].label, found.report.summary()
     >>> isogd.probe_video(found.splits['test'][0].paths(manual_dir)[0])   # (frames, fps, w, h)
 
@@ -24,10 +24,12 @@ from __future__ import annotations
 import logging
 import os
 import zipfile
+from collections.abc import Iterable, Sequence
 from typing import NamedTuple
 
+import numpy as np
+
 from gesture_jax.data import isogd
-from gesture_jax.data import splits
 
 log = logging.getLogger(__name__)
 
@@ -143,6 +145,9 @@ class Sample(NamedTuple):
       files (`isogd.openpose_dir`, `isogd.ground_truth_path`).
     split: the split under the protocol read ('train', 'validation', 'test').
     official_split: the split of the released data set it came from.
+    list_line: its 1-based line in the official split's list file.
+    labels_line: the line of the labels file that labelled it (valid and
+      test of the released layout), 0 where the list line carries the label.
   """
   rgb: str
   depth: str
@@ -152,6 +157,8 @@ class Sample(NamedTuple):
   video_id: str
   split: str
   official_split: str
+  list_line: int = 0
+  labels_line: int = 0
 
   def paths(self, manual_dir: str | os.PathLike) -> tuple[str, str]:
     """(RGB, depth) absolute paths under manual_dir."""
@@ -213,6 +220,8 @@ PROTOCOLS = ('official', 'thesis')
 # ch. 4.2.1: train, valid and test (47,930 videos) pooled and re-shuffled
 # into 35,930 / 6,000 / 6,000.
 THESIS_SPLIT_SIZES = {'train': 35930, 'validation': 6000, 'test': 6000}
+# The author's re-shuffle: np.random.seed(7) (model_eval_isogd.py:14).
+THESIS_SEED = 7
 THESIS_WARNING = (
     'IsoGD thesis protocol: the official train, valid and test sets are pooled and '
     're-shuffled into 35,930 / 6,000 / 6,000 (thesis ch. 4.2.1); the same subjects appear in '
@@ -266,7 +275,7 @@ def _parse_label(text: str, num_classes: int) -> tuple[int | None, str]:
 
 
 def _labels_of(layout: Layout, split: str, num_classes: int, problems: list) -> dict | None:
-  """{rgb path: 1-based label} from the split's labels file (None if there is none)."""
+  """{rgb path: (1-based label, line)} from the split's labels file (None if there is none)."""
   found = _find_labels(layout, split)
   if found is None:
     return None
@@ -279,7 +288,7 @@ def _labels_of(layout: Layout, split: str, num_classes: int, problems: list) -> 
     if label is None:
       problems.append(Problem(where, number, reason))
     else:
-      labels[os.path.normpath(rgb)] = label
+      labels[os.path.normpath(rgb)] = (label, number)
   return labels
 
 
@@ -317,8 +326,8 @@ def _default_num_classes(layout: Layout) -> int:
   return NUM_CLASSES
 
 
-def _read_split(layout: Layout, split: str, num_classes: int, check_videos: str,
-                read_subjects: bool, report: Report) -> list[Sample]:
+def _read_split(layout: Layout, split: str, num_classes: int, read_subjects: bool,
+                report: Report) -> list[Sample]:
   """The Samples of one official split, in list-file order; problems go to `report`."""
   path = layout.list_files[split]
   data_root = layout.data_roots[split]
@@ -348,10 +357,11 @@ def _read_split(layout: Layout, split: str, num_classes: int, check_videos: str,
                   f'{line.strip()!r}'))
       continue
     rgb, depth = os.path.normpath(parts[0]), os.path.normpath(parts[1])
+    labels_line = 0
     if len(parts) == 3:
       label, reason = _parse_label(parts[2], num_classes)
     elif labels is not None and rgb in labels:
-      label, reason = labels[rgb], ''
+      (label, labels_line), reason = labels[rgb], ''
     elif labels is None:
       label, reason = None, (
           f'no label on the line, and no {isogd.split_folder(split)} labels file: '
@@ -365,22 +375,33 @@ def _read_split(layout: Layout, split: str, num_classes: int, check_videos: str,
       report.skipped_lines.append(Problem(path, number, f'{parts[0]} repeats line {seen[rgb]}'))
       continue
     seen[rgb] = number
-    if check_videos != 'none':
-      kind, reason = '', ''
-      for video in (rgb, depth):
-        kind, reason = _check_video(os.path.join(data_root, video), check_videos)
-        if kind:
-          break
-      if kind:
-        target = report.missing_videos if kind == 'missing' else report.unreadable_videos
-        target.append(Problem(path, number, reason))
-        continue
     video_id = isogd.video_stem(rgb).replace(os.sep, '/')
     subject = _subject_of(data_root, video_id, report.notes) if read_subjects else -1
     samples.append(
         Sample(prefix + rgb.replace(os.sep, '/'), prefix + depth.replace(os.sep, '/'),
-               label - isogd.LABEL_BASE, label, subject, video_id, split, split))
+               label - isogd.LABEL_BASE, label, subject, video_id, split, split, number,
+               labels_line))
   return samples
+
+
+def _drop_bad_videos(samples: list[Sample], layout: Layout, check_videos: str,
+                     report: Report) -> list[Sample]:
+  """The samples whose M_ and K_ videos pass `check_videos`; the others go to `report`."""
+  if check_videos == 'none':
+    return samples
+  kept = []
+  for sample in samples:
+    kind, reason = '', ''
+    for video in sample.paths(layout.manual_dir):
+      kind, reason = _check_video(video, check_videos)
+      if kind:
+        break
+    if kind:
+      target = report.missing_videos if kind == 'missing' else report.unreadable_videos
+      target.append(Problem(layout.list_files[sample.official_split], sample.list_line, reason))
+    else:
+      kept.append(sample)
+  return kept
 
 
 def thesis_split_sizes(num_samples: int) -> dict[str, int]:
@@ -388,9 +409,8 @@ def thesis_split_sizes(num_samples: int) -> dict[str, int]:
 
   validation = round(N x 6000 / 47930), test = round(N x 6000 / 47930),
   train = the rest (Python's round, half to even): exactly 35,930 / 6,000 /
-  6,000 for IsoGD's 47,930 videos, proportionally smaller for a smaller set
-  (or for IsoGD less skipped samples). `splits.split_random` with
-  fractions (35930, 6000, 6000) deals them out.
+  6,000 for the thesis's 47,930 videos, proportionally smaller for a smaller
+  set.
   """
   total = sum(THESIS_SPLIT_SIZES.values())
   train = round(num_samples * THESIS_SPLIT_SIZES['train'] / total)
@@ -398,7 +418,52 @@ def thesis_split_sizes(num_samples: int) -> dict[str, int]:
   return {'train': train, 'validation': validation, 'test': num_samples - train - validation}
 
 
-def read_samples(manual_dir: str | os.PathLike, protocol: str = 'official', *, seed: int = 0,
+def author_order(samples: Sequence[Sample]) -> list[Sample]:
+  """One official split in the row order of the author's pose files.
+
+  label_data.py:82-104 writes one file per class, ``gesture_<label>_dataset.h5``,
+  with its videos in the order of the labelled list it read (the labels
+  file for valid and test); list.py:19-20 stacks those files in sorted name
+  order, so class 10 comes before class 1 ('0' < '_').
+  """
+  return sorted(
+      samples, key=lambda s: (f'gesture_{s.label_1based}_dataset.h5', s.labels_line or s.list_line))
+
+
+def thesis_split(num_samples: int, seed: int = THESIS_SEED) -> dict[str, np.ndarray]:
+  """{split: indices into the pool} of the author's re-shuffle, in the shuffled order.
+
+  model_eval_isogd.py:53-74: ``np.random.seed(7)``, one ``np.random.shuffle``
+  of ``arange(N)``, validation ``[:6000]``, test ``[6000:12000]``, train
+  ``[12000:]``; `thesis_split_sizes` scales the cuts for another N.
+  """
+  order = np.arange(num_samples)
+  np.random.RandomState(seed).shuffle(order)
+  sizes = thesis_split_sizes(num_samples)
+  cut = sizes['validation'] + sizes['test']
+  return {
+      'train': order[cut:], 'validation': order[:sizes['validation']],
+      'test': order[sizes['validation']:cut]
+  }
+
+
+def _excluded(pool: list[Sample], exclude: Iterable[str], report: Report) -> list[Sample]:
+  """`pool` without the videos named in `exclude` (video ids, with or without '.avi')."""
+  names = {isogd.video_stem(os.path.normpath(v)).replace(os.sep, '/') for v in exclude}
+  if not names:
+    return pool
+  kept = [s for s in pool if s.video_id not in names]
+  unknown = names - {s.video_id for s in pool}
+  report.notes.append(f'thesis protocol: {len(pool) - len(kept)} videos excluded before the '
+                      'shuffle')
+  if unknown:
+    report.notes.append(f'thesis protocol: {len(unknown)} excluded videos are not in the lists, '
+                        f'e.g. {sorted(unknown)[0]}')
+  return kept
+
+
+def read_samples(manual_dir: str | os.PathLike, protocol: str = 'official', *,
+                 seed: int = THESIS_SEED, exclude: Iterable[str] = (),
                  num_classes: int | None = None, check_videos: str = 'exists',
                  read_subjects: bool = True) -> Samples:
   """Reads the samples of an IsoGD-style data set (either `find_layout` layout).
@@ -413,16 +478,20 @@ def read_samples(manual_dir: str | os.PathLike, protocol: str = 'official', *, s
   Protocols:
     'official': the released train / valid / test sets as they are (IsoGD's
       are subject-independent; so are the synthetic generator's).
-    'thesis': every labelled sample pooled (official train, validation,
-      test, in file order), shuffled by `np.random.default_rng(seed)` and cut
-      into `thesis_split_sizes` (35,930 / 6,000 / 6,000 for IsoGD), each split
-      in pooled order. Subjects leak across these splits: a
-      `logging.warning` (`THESIS_WARNING`) says so on every call.
+    'thesis': the author's re-shuffle (ch. 4.2.1): every labelled line of
+      train, valid and test, each split in `author_order`, pooled in that
+      order, less `exclude`, and cut by `thesis_split` (35,930 / 6,000 /
+      6,000 for 47,930 videos). Videos are checked after the cut, so a
+      missing one leaves every other sample in its split. Subjects leak
+      across these splits: a `logging.warning` (`THESIS_WARNING`) says so.
 
   Args:
     manual_dir: the data set root (`find_layout`).
     protocol: 'official' or 'thesis'.
-    seed: the thesis protocol's shuffle (ignored by 'official').
+    seed: the thesis protocol's shuffle (the author's: 7).
+    exclude: thesis protocol: videos left out of the pool before the
+      shuffle. The released lists hold 47,933 videos, the author's 47,930
+      (ch. 4.2.1); which 3 his pipeline dropped is in no published file.
     num_classes: labels must be 1..num_classes; default 249, or for a flat
       layout with a classes.txt (the synthetic set) its number of lines.
     check_videos: 'none', 'exists' (default; the file exists and is not
@@ -451,17 +520,19 @@ def read_samples(manual_dir: str | os.PathLike, protocol: str = 'official', *, s
     raise ValueError(f'num_classes must be a positive integer, got {num_classes!r}')
   report = Report(layout, [], [], [], [])
   official = {
-      split: _read_split(layout, split, num_classes, check_videos, read_subjects, report)
+      split: _read_split(layout, split, num_classes, read_subjects, report)
       for split in isogd.SPLIT_FOLDERS
   }
   if protocol == 'official':
-    return Samples(official, report)
+    return Samples(
+        {k: _drop_bad_videos(v, layout, check_videos, report) for k, v in official.items()}, report)
   log.warning(THESIS_WARNING)
-  pool = [s for split in isogd.SPLIT_FOLDERS for s in official[split]]
-  fractions = tuple(THESIS_SPLIT_SIZES[k] for k in isogd.SPLIT_FOLDERS)
-  assign = splits.split_random(len(pool), seed, fractions)
+  pool = [s for split in isogd.SPLIT_FOLDERS for s in author_order(official[split])]
+  pool = _excluded(pool, exclude, report)
   out = {
-      split: [pool[i]._replace(split=split) for i in sorted(assign[split].tolist())]
-      for split in isogd.SPLIT_FOLDERS
+      split:
+          _drop_bad_videos([pool[i]._replace(split=split)
+                            for i in indices], layout, check_videos, report)
+      for split, indices in thesis_split(len(pool), seed).items()
   }
-  return Samples(out, report)
+  return Samples({split: out[split] for split in isogd.SPLIT_FOLDERS}, report)
