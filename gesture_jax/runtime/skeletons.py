@@ -65,13 +65,13 @@ from typing import Mapping, NamedTuple
 import numpy as np
 
 import gesture_jax
-from gesture_jax.pose import confidence, mediapipe_worker, openpose, skeleton, tracking
+from gesture_jax.pose import confidence, hands, mediapipe_worker, openpose, skeleton, tracking
 from gesture_jax.runtime import sources
 
 log = logging.getLogger(__name__)
 
-# The depth patch around a joint (pixels on a side).
-DEPTH_WINDOW = 5
+# ch. 3.2.2 / SPEC 3: a joint's depth is the mean over a 6x6 patch at it.
+DEPTH_WINDOW = hands.WRIST_PATCH
 BY = ('index', 'frame_number')
 KINDS = ('openpose', 'mediapipe')
 # The config keys of each kind, besides 'kind'.
@@ -141,35 +141,49 @@ def _hand_or_none(hand: np.ndarray) -> np.ndarray | None:
 
 def joint_depth_at(body: np.ndarray, depth: np.ndarray | None,
                    window: int = DEPTH_WINDOW) -> np.ndarray:
-  """Each joint's depth: the median of the valid depth around its pixel.
+  """Each joint's depth: the mean of the valid depth in the patch at its pixel (ch. 3.2.2).
 
-  A joint's pixel is its (x, y) rounded half up (column, row); the patch is
-  the ``window`` x ``window`` pixels centred on it, cut at the image border.
-  Valid depth values are finite and positive. The median of an even number
-  of values is the mean of the middle two.
+  The patch is ``pose.hands.wrist_depth``'s, the one the hand crops use: a
+  joint's pixel is its (x, y) rounded half up (column, row), and the
+  ``window`` x ``window`` patch starts ``window // 2`` pixels before it (6x6:
+  columns x-3 .. x+2), cut at the image border. Valid depth values are
+  finite and positive.
 
   Args:
     body: [25, 3] (x px, y px, confidence); a joint with confidence <= 0,
       at (0, 0) or with a non-finite value is missing.
     depth: [H, W] metres (NaN or <= 0 invalid), or None.
-    window: the patch's side, an odd number of pixels.
+    window: the patch's side in pixels (ch. 3.2.2: 6).
 
   Returns:
     float32 [25] metres; NaN for a missing joint, a joint whose pixel is
     outside the image, a patch without valid depth, or ``depth`` None.
 
   Raises:
-    ValueError: wrong shapes, or a window that is not a positive odd integer.
+    ValueError: wrong shapes, or a window that is not a positive integer.
   """
   body = np.asarray(body, np.float64)
   if body.ndim != 2 or body.shape[1] != 3:
     raise ValueError(f'joint_depth_at: body must be [J, 3] (x, y, confidence), got {body.shape}')
-  if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1 or \
-     window % 2 == 0:
-    raise ValueError(f'joint_depth_at: window = {window!r} must be a positive odd integer')
+  if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
+    raise ValueError(f'joint_depth_at: window = {window!r} must be a positive integer')
   out = np.full(len(body), np.nan, np.float32)
   if depth is None:
     return out
+  depth = np.asarray(depth)
+  if depth.ndim != 2:
+    raise ValueError(f'joint_depth_at: depth must be [H, W], got {depth.shape}')
+  height, width = depth.shape
+  x, y, conf = body[:, 0], body[:, 1], body[:, 2]
+  with np.errstate(invalid='ignore'):
+    detected = np.all(np.isfinite(body), axis=1) & (conf > 0) & ~((x == 0) & (y == 0))
+    col = np.floor(np.where(detected, x, -1.0) + 0.5)
+    row = np.floor(np.where(detected, y, -1.0) + 0.5)
+    inside = detected & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+  xy = np.where(inside[:, None], body[:, :2], np.nan)
+  mean = hands.wrist_depth(depth, xy, patch=int(window))
+  out[inside] = mean[inside]
+  return out
   depth = np.asarray(depth)
   if depth.ndim != 2:
     raise ValueError(f'joint_depth_at: depth must be [H, W], got {depth.shape}')

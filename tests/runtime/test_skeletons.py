@@ -38,16 +38,16 @@ def _slow_joint_depth(body, depth, window):
       out.append(math.nan)
       continue
     values = []
-    for r in range(row - window // 2, row + window // 2 + 1):
-      for k in range(col - window // 2, col + window // 2 + 1):
+    for r in range(row - window // 2, row - window // 2 + window):
+      for k in range(col - window // 2, col - window // 2 + window):
         if 0 <= r < height and 0 <= k < width and math.isfinite(depth[r, k]) and depth[r, k] > 0:
           values.append(float(depth[r, k]))
-    out.append(statistics.median(values) if values else math.nan)
+    out.append(statistics.mean(values) if values else math.nan)
   return np.array(out)
 
 
 @pytest.mark.parametrize('seed', [0, 1, 2])
-@pytest.mark.parametrize('window', [1, 3, 5, 7])
+@pytest.mark.parametrize('window', [1, 3, 6, 7])
 def test_joint_depth_matches_the_slow_reference(seed, window):
   rng = np.random.default_rng(seed)
   height, width = 20, 30
@@ -82,23 +82,38 @@ def test_joint_depth_matches_the_slow_reference(seed, window):
 
 
 def test_joint_depth_hand_computed():
-  depth = np.arange(25, dtype=np.float32).reshape(5, 5) / 10  # depth[r, c] = (5 r + c) / 10
+  depth = np.arange(64, dtype=np.float32).reshape(8, 8) / 10  # depth[r, c] = (8 r + c) / 10
   depth[3, 2] = np.nan
   body = np.zeros((25, 3), np.float32)
   body[0] = (2.4, 2.6, 1.0)  # pixel (col 2, row 3); 3x3 rows 2..4, cols 1..3 less the NaN at (3, 2)
   body[1] = (2.5, 0.0, 1.0)  # half rounds up: col 3, row 0; cut at the top: rows 0..1, cols 2..4
   got = skeletons.joint_depth_at(body, depth, window=3)
-  # Row 2: 1.1 1.2 1.3; row 3: 1.6 (NaN) 1.8; row 4: 2.1 2.2 2.3 -> 8 values, median (1.6 + 1.8) / 2.
-  assert got[0] == pytest.approx(1.7)
-  # 0.2 0.3 0.4 / 0.7 0.8 0.9 -> median (0.4 + 0.7) / 2 (column 2 would give 0.45).
-  assert got[1] == pytest.approx(0.55)
+  # Row 2: 1.7 1.8 1.9; row 3: 2.5 (NaN) 2.7; row 4: 3.3 3.4 3.5 -> 8 values, mean 20.8 / 8.
+  assert got[0] == pytest.approx(2.6)
+  # 0.2 0.3 0.4 / 1.0 1.1 1.2 -> mean 0.7 (column 2 would give 0.65).
+  assert got[1] == pytest.approx(0.7)
   assert np.isnan(got[2:]).all()
   assert np.isnan(skeletons.joint_depth_at(body, None)).all()
 
 
+def test_joint_depth_is_the_mean_of_the_6x6_patch_of_the_thesis():
+  """ch. 3.2.2 / SPEC 3: 36 pixels, columns x-3 .. x+2 and rows y-3 .. y+2; mean, not median."""
+  assert skeletons.DEPTH_WINDOW == 6
+  depth = np.full((12, 12), 2.0, np.float32)
+  depth[2, 3] = 0.0  # invalid (no reading): dropped
+  depth[7, 7] = 38.0  # one far outlier in the patch: the mean moves, a median would not
+  depth[8, 8] = 100.0  # just outside the patch (row y+3, column x+3)
+  body = np.zeros((25, 3), np.float32)
+  body[4] = (5.0, 5.0, 0.9)  # patch rows 2..7, columns 2..7
+  got = skeletons.joint_depth_at(body, depth)
+  # 35 valid values: 34 x 2.0 + 38.0 -> 106 / 35.
+  assert got[4] == pytest.approx(106.0 / 35.0, rel=1e-6)
+  assert np.isnan(np.delete(got, 4)).all()
+
+
 def test_joint_depth_rejects_bad_arguments():
-  with pytest.raises(ValueError, match='odd'):
-    skeletons.joint_depth_at(np.zeros((25, 3)), np.ones((4, 4)), window=4)
+  with pytest.raises(ValueError, match='positive integer'):
+    skeletons.joint_depth_at(np.zeros((25, 3)), np.ones((4, 4)), window=0)
   with pytest.raises(ValueError, match=r'body must be \[J, 3\]'):
     skeletons.joint_depth_at(np.zeros((25, 2)), np.ones((4, 4)))
   with pytest.raises(ValueError, match=r'depth must be \[H, W\]'):
