@@ -22,7 +22,10 @@ video, in this order:
    counts and decoders are off by a frame or two; the extra keypoint frames
    are dropped and noted in the report), else the video is skipped as
    'frame_count_mismatch'. The frames are decoded only when the CNN runs;
-   otherwise the container is only opened;
+   otherwise the container is only opened. A job without a video
+   (``rgb_path`` '': keypoints only) takes each keypoint file as a frame at
+   the job's fps (else ``fps_fallback``); it gives a pose-only record, or
+   with a static CNN is skipped as 'no_video';
 3. skeleton filtering (``pose.filtering.filter_sequence``, body and hands);
 4. neck and wrist depth (``depth_source``): 'estimators' (f_n, f_l, f_r of a
    ``train-depth`` run), 'ground_truth' (the synthetic world's .npz: exact
@@ -100,7 +103,8 @@ class VideoJob(NamedTuple):
 
   Attributes:
     video_id: unique id, e.g. 'train/001/M_00001'.
-    rgb_path: the RGB video file.
+    rgb_path: the RGB video file; '' for keypoints without a video
+      (pose-only records: step 2 takes every keypoint file as a frame).
     pose_dir: folder of its per-frame OpenPose JSON.
     label: 0-based class.
     subject: subject id, -1 if unknown.
@@ -281,7 +285,8 @@ def load_models(config: PrepareConfig, static_run: str | None, depth_run: str | 
 
 
 def read_jobs(manual_dir: str, pose_root: str | None = None, *, protocol: str = 'official',
-              seed: int = 0, num_classes: int | None = None, with_ground_truth: bool = False,
+              seed: int = isogd_layout.THESIS_SEED, exclude: Sequence[str] = (),
+              num_classes: int | None = None, with_ground_truth: bool = False,
               fps: float | None = None) -> tuple[dict[str, list[VideoJob]], list[dict]]:
   """Jobs from an IsoGD-style data set (``isogd_layout.read_samples``: either layout and protocol).
 
@@ -293,7 +298,8 @@ def read_jobs(manual_dir: str, pose_root: str | None = None, *, protocol: str = 
       world's ``isogd.openpose_dir``).
     protocol: 'official' or 'thesis' (``isogd_layout.read_samples``; the thesis
       re-shuffle logs that it leaks subjects).
-    seed: the thesis protocol's shuffle.
+    seed: the thesis protocol's shuffle (the author's: 7).
+    exclude: thesis protocol: videos left out before the shuffle.
     num_classes: labels must lie in 1..num_classes (``isogd_layout.read_samples``).
     with_ground_truth: point the jobs at the synthetic ground truth (depth).
     fps: the jobs' fps for containers without one.
@@ -302,8 +308,8 @@ def read_jobs(manual_dir: str, pose_root: str | None = None, *, protocol: str = 
     ({split: [VideoJob]}, skipped lines and missing / unreadable videos as
     [{'list_file', 'line', 'text', 'reason'}]).
   """
-  samples = isogd_layout.read_samples(manual_dir, protocol, seed=seed, num_classes=num_classes,
-                                      read_subjects=with_ground_truth)
+  samples = isogd_layout.read_samples(manual_dir, protocol, seed=seed, exclude=exclude,
+                                      num_classes=num_classes, read_subjects=with_ground_truth)
   report = samples.report
   bad = [{'list_file': p.path, 'line': p.line_number or None, 'text': '', 'reason': p.reason}
          for p in report.skipped_lines + report.missing_videos + report.unreadable_videos]
@@ -445,6 +451,30 @@ class PosePart(NamedTuple):
   boxes: tuple
 
 
+def match_video_frames(job: VideoJob, config: PrepareConfig, seq, index: np.ndarray, count: int,
+                       notes: list) -> tuple[Any, np.ndarray]:
+  """Step 2's frame check: (the sequence and frame numbers inside the video's ``count`` frames).
+
+  Raises:
+    SkippedVideo: more than ``config.max_frame_mismatch`` frames disagree.
+  """
+  inside = (index >= 0) & (index < count)
+  extra, unmatched = int(np.sum(~inside)), count - int(np.sum(inside))
+  if max(extra, unmatched) > config.max_frame_mismatch or not np.any(inside):
+    raise SkippedVideo(
+        'frame_count_mismatch', f'{job.pose_dir}: {len(index)} keypoint frames '
+        f'(numbers {index.min()}..{index.max()}) but {job.rgb_path} has {count} '
+        f'(allowed difference: {config.max_frame_mismatch})')
+  if extra or unmatched:
+    notes.append(f'{job.pose_dir}: {len(index)} keypoint frames for {count} video frames; '
+                 f'{extra} past the video dropped')
+    if extra:
+      seq = seq._replace(pose=seq.pose[inside], hand_left=seq.hand_left[inside],
+                         hand_right=seq.hand_right[inside])
+      index = index[inside]
+  return seq, index
+
+
 def pose_part(job: VideoJob, config: PrepareConfig, models: Models,
               decode: bool = False) -> tuple[PosePart, np.ndarray | None]:
   """Steps 1-6 of one video but the CNN: (its `PosePart`, RGB frames if `decode`, else None).
@@ -465,21 +495,11 @@ def pose_part(job: VideoJob, config: PrepareConfig, models: Models,
   index = np.asarray(seq.frame_index, np.int64)
   if len(index) == 0:
     raise SkippedVideo('keypoints', f'{job.pose_dir}: no keypoint frames')
-  rgb, count, fps = open_video(job.rgb_path, decode=decode)
-  inside = (index >= 0) & (index < count)
-  extra, unmatched = int(np.sum(~inside)), count - int(np.sum(inside))
-  if max(extra, unmatched) > config.max_frame_mismatch or not np.any(inside):
-    raise SkippedVideo(
-        'frame_count_mismatch', f'{job.pose_dir}: {len(index)} keypoint frames '
-        f'(numbers {index.min()}..{index.max()}) but {job.rgb_path} has {count} '
-        f'(allowed difference: {config.max_frame_mismatch})')
-  if extra or unmatched:
-    notes.append(f'{job.pose_dir}: {len(index)} keypoint frames for {count} video frames; '
-                 f'{extra} past the video dropped')
-    if extra:
-      seq = seq._replace(pose=seq.pose[inside], hand_left=seq.hand_left[inside],
-                         hand_right=seq.hand_right[inside])
-      index = index[inside]
+  if job.rgb_path:
+    rgb, count, fps = open_video(job.rgb_path, decode=decode)
+    seq, index = match_video_frames(job, config, seq, index, count, notes)
+  else:  # Keypoints only (pose-only records): each keypoint file is a frame.
+    rgb, count, fps = None, len(index), float(job.fps or config.fps_fallback)
   if fps <= 0:
     fps = float(job.fps or config.fps_fallback)
     notes.append(f'{job.rgb_path}: no frame rate in the container, used {fps} fps')
@@ -525,6 +545,10 @@ def embed_part(part: PosePart, job: VideoJob, config: PrepareConfig, models: Mod
   emb = np.zeros((t, 2, emb_dim), np.float32)
   hand_label = np.full((t, 2), -1, np.int16)
   if models.embedder is not None:
+    if not job.rgb_path:
+      raise SkippedVideo(
+          'no_video', f'{job.video_id}: keypoints only (no video), but the hand embeddings '
+          'need its frames; prepare without a static run for pose-only records')
     if rgb is None:
       rgb, count, _ = open_video(job.rgb_path, decode=True)
       if count != part.count:
