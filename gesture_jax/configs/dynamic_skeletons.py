@@ -15,7 +15,9 @@ swap in a mirror image (``--config.augment.mirror_prob=0.5
 --config.augment.mirror_swap="(('left', 'right'),)"`` turns it on).
 
 Args (after ``:``): ``quick`` (default; a few hundred clips train in about a
-minute on 2 CPU cores), ``tiny`` (unit tests: widths of 16, 2 epochs).
+minute on 2 CPU cores; batches of 16, so at least 16 training clips, else
+``--config.train.batch_size=8``), ``tiny`` (unit tests: widths of 16, 2
+epochs).
 """
 
 from gesture_jax.tasks import dynamic_gestures
@@ -34,7 +36,7 @@ def get_config(arg=None):
   c.curriculum.top_k = 0
   c.optim.schedule = 'cosine'
   c.train.label_smoothing = 0.1
-  c.train.batch_size = 32
+  c.train.batch_size = 16  # A folder of a few dozen clips still fills a batch.
   c.train.eval_batch_size = 128
   c.train.log_every_steps = 10
   c.checkpoint.keep = 1
