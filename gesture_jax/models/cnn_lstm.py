@@ -14,13 +14,25 @@
 Per frame, each input stream (the 129-d augmented pose, the left and right
 1024-d hand embeddings of the static CNN) goes through its own
 time-distributed Dense -> BatchNorm -> ReLU -> Dropout layers (thesis: 0.85
-dropout after the first; the author's published script: Dense(256) on the
-pose, Dense(1024) on the hands). The streams are concatenated and fed to
-stacked LSTMs (3 x 1024); the state after the last frame goes through the
-head, ``fc`` Dense + ReLU and ``classifier`` Dense (softmax lives in the
-loss). The curriculum of ch. 4.6.2 / 4.7 replaces the head (the softmax
-layer and the FC layer before it) and unfreezes top-down in 4 phases:
-`HEAD_PATTERN`, `HEAD_DONT_LOAD` and `phase_rules` are those rules.
+dropout after the first), or none (``hand_widths=()``: the raw embeddings).
+The streams are concatenated, optionally go through time-distributed
+fusion layers, and feed stacked recurrent layers (3 x 1024 LSTMs); the state
+after the last frame goes through the head, ``fc`` Dense + ReLU and
+``classifier`` Dense (softmax lives in the loss). The curriculum of ch.
+4.6.2 / 4.7 replaces the head (the softmax layer and the FC layer before
+it) and unfreezes top-down in 4 phases: `HEAD_PATTERN`, `HEAD_DONT_LOAD` and
+`phase_rules` are those rules.
+
+Two architectures in one module (``experiments/dynamic_chalearn.py`` names
+both): the thesis text's (ch. 4.5.3, Fig. 4.7: the defaults), and the
+author's published script (rnn_skeleton_3.py ``conv_lstm()``): pose ->
+Dense(256) -> ReLU -> Dropout -> BatchNorm (``batch_norm_last``), the raw
+hand embeddings concatenated as (left, pose, right) (``concat_order``),
+Dense(1024) -> ReLU (``fusion_widths``), 3 Keras 2.2 GRUs (``cell='gru'``,
+``reset_after=False``, ``recurrent_activation='hard_sigmoid'``,
+``recurrent_dropout``) with Dropout -> BatchNorm -> Dropout between them
+(``rnn_batch_norm``), Dense(512) -> ReLU -> Dropout -> BatchNorm
+(``head_batch_norm``, no ``last_state_dropout``) -> the classifier.
 
 Parameter tree (top-level names are the freezing blocks)::
 
@@ -30,13 +42,19 @@ Parameter tree (top-level names are the freezing blocks)::
     lstm1/..., lstm2/...
     fc/{kernel, bias}, classifier/{kernel, bias}
 
-The LSTM is Keras's (gate order i, f, c, o; sigmoid and tanh; forget-gate
-bias initialised to 1 as ``unit_forget_bias``), so Keras weights import
-as they are. The input projection of all frames is one matmul before the
-time loop; each step then does one [N, H] x [H, 4H] matmul.
+    with cell='gru': gru0/{kernel [D, 3H], recurrent_kernel [H, 3H],
+    bias [3H] ([2, 3H] with reset_after)}, ...; with rnn_batch_norm
+    gru0_bn/{scale, bias}, gru1_bn/...; with head_batch_norm fc_bn/{scale, bias}.
+
+The LSTM is Keras's (gate order i, f, c, o; tanh, and sigmoid or Keras 2's
+hard sigmoid; forget-gate bias initialised to 1 as ``unit_forget_bias``),
+the GRU is Keras's (gate order z, r, h; both ``reset_after`` forms;
+recurrent dropout with one mask per gate as Keras 2's ``implementation=1``),
+so Keras weights import as they are. The input projection of all frames is
+one matmul before the time loop; each step then does the recurrent matmul.
 
 Masking (``use_mask``): sequences are padded symmetrically (zeros before and
-after the video, SPEC 5), so a masked step leaves the LSTM state unchanged
+after the video, SPEC 5), so a masked step leaves the recurrent state unchanged
 and the many-to-one output is the state after the last valid frame; the
 BatchNorm statistics skip padded frames too. Without masking the padded
 zeros are processed as frames, as the thesis did.
@@ -50,7 +68,8 @@ exactly mirror-equivariant, whatever the training left of a bias towards one
 side. The pose must be standardized with mirror-symmetric statistics
 (``tasks.dynamic_gestures`` symmetrizes them), so that mirroring commutes
 with the normalization. Training is unchanged (the mirror augmentation
-covers it); the streaming state holds both copies (`state_widths`).
+covers it); the streaming state holds both copies (`state_widths`): (c, h)
+per LSTM, h per GRU.
 
 `CNNLSTMEndToEnd` puts the hand CNN in the graph (rematerialized): hand crops
 in, the same sequence model on the CNN's embeddings.
@@ -65,6 +84,7 @@ must be seen in the others.
 
 from __future__ import annotations
 
+import functools
 import re
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -83,19 +103,25 @@ EMBEDDING_DIM = 1024  # ch. 4.5.3: the static CNN's hand embedding.
 MASK_KEY = 'mask'
 
 # The replaced head (ch. 4.7: "the softmax layer ... plus the FC layer
-# immediately preceding it"), as a '/'-joined parameter path regex.
-HEAD_MODULES = ('fc', 'classifier')
-HEAD_PATTERN = '(fc|classifier)/.*'
+# immediately preceding it"), as a '/'-joined parameter path regex; ``fc_bn``
+# is the BatchNorm between them of the author's script (``head_batch_norm``).
+HEAD_MODULES = ('fc', 'fc_bn', 'classifier')
+HEAD_PATTERN = '(fc|fc_bn|classifier)/.*'
 # merge_params' dont_load for the top-K -> all-classes head swap (variables paths).
-HEAD_DONT_LOAD = ('params/(fc|classifier)/.*',)
+HEAD_DONT_LOAD = ('params/(fc|fc_bn|classifier)/.*', 'batch_stats/fc_bn/.*')
 
-# Keras defaults: Dense / LSTM kernels glorot_uniform, recurrent kernel
+CELLS = ('lstm', 'gru')  # The recurrent layers; their blocks are named lstm0 ... or gru0 ...
+RECURRENT_ACTIVATIONS = ('sigmoid', 'hard_sigmoid')
+
+# Keras defaults: Dense / LSTM / GRU kernels glorot_uniform, recurrent kernel
 # orthogonal, BatchNormalization momentum 0.99 and epsilon 1e-3.
 KERNEL_INIT = nn.initializers.glorot_uniform()
 RECURRENT_INIT = nn.initializers.orthogonal()
 BN_EPSILON = 1e-3
 
-Carry = tuple[jax.Array, jax.Array]  # (c [N, H], h [N, H]), float32
+# One recurrent layer's state, float32 [N, H] each: (c, h) of an LSTM, (h,) of
+# a GRU; the output h is always the last entry.
+Carry = tuple[jax.Array, ...]
 
 
 def _blocks_rules(trainable: Sequence[str]) -> list[tuple[str, bool]]:
@@ -104,28 +130,41 @@ def _blocks_rules(trainable: Sequence[str]) -> list[tuple[str, bool]]:
   return [(f'({names})/.*', True), (f'(?!({names})/).*', False)]
 
 
-def phase_rules(num_lstm_layers: int = 3) -> tuple[list[tuple[str, bool]], ...]:
+def phase_rules(num_lstm_layers: int = 3, cell: str = 'lstm') -> tuple[list[tuple[str, bool]], ...]:
   """The 4 unfreezing phases of ch. 4.7 as `gesture_jax.train.freeze` rules.
 
   (1) the new head only, (2) + the last LSTM ("network layers until the last
-  LSTM block are unlocked"), (3) + all LSTMs, (4) everything. Within a
-  phase the rules are disjoint: each parameter path fully matches exactly
-  one rule, so their order does not matter.
+  LSTM block are unlocked"), (3) + all LSTMs (with the BatchNorm layers
+  between them, ``<cell><i>_bn``), (4) everything. Within a phase the rules
+  are disjoint: each parameter path fully matches exactly one rule, so
+  their order does not matter.
 
   Args:
-    num_lstm_layers: stacked LSTMs of the model (``len(model.lstm_widths)``).
+    num_lstm_layers: stacked recurrent layers of the model (``len(model.lstm_widths)``).
+    cell: the model's recurrent cell, 'lstm' or 'gru' (the blocks' name).
 
   Returns:
     Four lists of (regex, trainable) rules.
   """
   if num_lstm_layers < 1:
     raise ValueError(f'phase_rules: num_lstm_layers must be >= 1, got {num_lstm_layers}')
+  if cell not in CELLS:
+    raise ValueError(f'phase_rules: cell must be one of {CELLS}, got {cell!r}')
   return (_blocks_rules(HEAD_MODULES),
-          _blocks_rules(HEAD_MODULES + (f'lstm{num_lstm_layers - 1}',)),
-          _blocks_rules(HEAD_MODULES + (r'lstm\d+',)), [('.*', True)])
+          _blocks_rules(HEAD_MODULES + (f'{cell}{num_lstm_layers - 1}',)),
+          _blocks_rules(HEAD_MODULES + (rf'{cell}\d+', rf'{cell}\d+_bn')), [('.*', True)])
 
 
 PHASE_RULES = phase_rules(3)
+
+
+def hard_sigmoid(x: jax.Array) -> jax.Array:
+  """Keras 2's ``hard_sigmoid``: clip(0.2 x + 0.5, 0, 1) (Keras 3's has slope 1/6)."""
+  return jnp.clip(0.2 * x + 0.5, 0.0, 1.0)
+
+
+def _gate_fn(name: str):
+  return hard_sigmoid if name == 'hard_sigmoid' else jax.nn.sigmoid
 
 
 def lstm_forget_bias_init(key, shape, dtype=jnp.float32):
@@ -135,8 +174,20 @@ def lstm_forget_bias_init(key, shape, dtype=jnp.float32):
   return jnp.zeros(shape, dtype).at[units:2 * units].set(1.0)
 
 
+def _recurrent_dot(h: jax.Array, u: jax.Array, masks: jax.Array | None) -> jax.Array:
+  """h [N, H] @ u [H, G*H] -> [N, G*H] float32; masks [G, N, H] drop h separately per gate."""
+  if masks is None:
+    return jnp.dot(h.astype(u.dtype), u, preferred_element_type=jnp.float32)
+  gates = masks.shape[0]
+  hg = (h[None] * masks).astype(u.dtype)
+  ug = u.reshape(u.shape[0], gates, -1)
+  out = jnp.einsum('gnh,hgk->ngk', hg, ug, preferred_element_type=jnp.float32)
+  return out.reshape(h.shape[0], -1)
+
+
 def lstm_cell(recurrent_kernel: jax.Array, carry: Carry, xw: jax.Array,
-              valid: jax.Array | None = None) -> Carry:
+              valid: jax.Array | None = None, masks: jax.Array | None = None,
+              gate=jax.nn.sigmoid) -> Carry:
   """One LSTM step (thesis eq. 4.10) from a precomputed input projection.
 
   Args:
@@ -144,35 +195,150 @@ def lstm_cell(recurrent_kernel: jax.Array, carry: Carry, xw: jax.Array,
     carry: (c [N, H], h [N, H]) float32.
     xw: [N, 4H] input projection x_t @ kernel + bias.
     valid: optional bool [N]; where False the carry passes through unchanged.
+    masks: optional [4, N, H] recurrent-dropout masks (Keras
+      ``recurrent_dropout``: h is dropped separately for each gate).
+    gate: the recurrent activation (sigmoid, or Keras 2's `hard_sigmoid`).
 
   Returns:
     The new (c, h), float32.
   """
   c, h = carry
-  z = xw.astype(jnp.float32) + jnp.dot(h.astype(recurrent_kernel.dtype), recurrent_kernel,
-                                       preferred_element_type=jnp.float32)
+  z = xw.astype(jnp.float32) + _recurrent_dot(h, recurrent_kernel, masks)
   i, f, g, o = jnp.split(z, 4, axis=-1)
-  c_new = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
-  h_new = jax.nn.sigmoid(o) * jnp.tanh(c_new)
+  c_new = gate(f) * c + gate(i) * jnp.tanh(g)
+  h_new = gate(o) * jnp.tanh(c_new)
   if valid is not None:
     keep = valid[:, None]
     c_new, h_new = jnp.where(keep, c_new, c), jnp.where(keep, h_new, h)
   return c_new, h_new
 
 
-class LSTM(nn.Module):
-  """Keras-layout LSTM layer: ``kernel`` [D, 4H], ``recurrent_kernel`` [H, 4H], ``bias`` [4H].
+def gru_cell(recurrent_kernel: jax.Array, carry: Carry, xw: jax.Array,
+             valid: jax.Array | None = None, masks: jax.Array | None = None, gate=jax.nn.sigmoid,
+             recurrent_bias: jax.Array | None = None) -> Carry:
+  """One Keras GRU step from a precomputed input projection.
+
+  z = gate(x W_z + h U_z [+ b'_z]), r = gate(x W_r + h U_r [+ b'_r]),
+  without `recurrent_bias` (``reset_after=False``, Keras 2's default)
+  h~ = tanh(x W_h + (r * h) U_h), with it (``reset_after=True``, cuDNN's)
+  h~ = tanh(x W_h + r * (h U_h + b'_h)); then h' = z * h + (1 - z) * h~.
+
+  Args:
+    recurrent_kernel: [H, 3H] in the compute dtype, gates (z, r, h) as Keras.
+    carry: (h [N, H],) float32.
+    xw: [N, 3H] input projection x_t @ kernel + input bias.
+    valid: optional bool [N]; where False the carry passes through unchanged.
+    masks: optional [3, N, H] recurrent-dropout masks, one per gate (Keras
+      2's ``implementation=1``).
+    gate: the recurrent activation (sigmoid, or Keras 2's `hard_sigmoid`).
+    recurrent_bias: [3H] for ``reset_after=True``, else None.
+
+  Returns:
+    The new (h,), float32.
+  """
+  (h,) = carry
+  width = h.shape[-1]
+  x_z, x_r, x_h = jnp.split(xw.astype(jnp.float32), 3, axis=-1)
+  if recurrent_bias is not None:
+    h_z, h_r, h_h = jnp.split(_recurrent_dot(h, recurrent_kernel, masks) + recurrent_bias, 3, -1)
+    z, r = gate(x_z + h_z), gate(x_r + h_r)
+    candidate = jnp.tanh(x_h + r * h_h)
+  else:
+    zr_masks = None if masks is None else masks[:2]
+    h_z, h_r = jnp.split(_recurrent_dot(h, recurrent_kernel[:, :2 * width], zr_masks), 2, -1)
+    z, r = gate(x_z + h_z), gate(x_r + h_r)
+    h_in = r * (h if masks is None else h * masks[2])
+    candidate = jnp.tanh(x_h + jnp.dot(h_in.astype(
+        recurrent_kernel.dtype), recurrent_kernel[:,
+                                                  2 * width:], preferred_element_type=jnp.float32))
+  h_new = z * h + (1.0 - z) * candidate
+  if valid is not None:
+    h_new = jnp.where(valid[:, None], h_new, h)
+  return (h_new,)
+
+
+class _Recurrent(nn.Module):
+  """A Keras-layout recurrent layer; subclasses give ``setup`` (the weights) and ``cell``.
 
   Attributes:
     features: H, the state width.
     in_features: D, the input width.
     dtype: compute dtype of the matmuls (state, gates and params stay float32).
     unroll: time steps per iteration of the scan loop.
+    recurrent_activation: 'sigmoid' or 'hard_sigmoid' (Keras 2's, `hard_sigmoid`).
+    recurrent_dropout: Keras ``recurrent_dropout`` while training: per
+      sequence and gate, one mask on h (the same at every step) before the
+      recurrent matmul.
   """
   features: int
   in_features: int
   dtype: Any = jnp.float32
   unroll: int = 1
+  recurrent_activation: str = 'sigmoid'
+  recurrent_dropout: float = 0.0
+
+  GATES = 0
+  CARRY_SIZE = 1
+
+  def project(self, x: jax.Array) -> jax.Array:
+    """[..., D] -> [..., G*H] float32: the input half of every gate, for all frames at once."""
+    return jnp.dot(x.astype(self.dtype), self.kernel.astype(self.dtype),
+                   preferred_element_type=jnp.float32) + self.input_bias()
+
+  def input_bias(self) -> jax.Array:
+    return self.bias
+
+  def initial_carry(self, batch: int) -> Carry:
+    return tuple(jnp.zeros((batch, self.features), jnp.float32) for _ in range(self.CARRY_SIZE))
+
+  def cell_fn(self):
+    """The pure step ``(carry, xw, valid=None, masks=None) -> carry`` with this layer's weights."""
+    raise NotImplementedError
+
+  def _masks(self, batch: int, deterministic: bool) -> jax.Array | None:
+    rate = self.recurrent_dropout
+    if deterministic or rate == 0.0:
+      return None
+    keep = jax.random.bernoulli(self.make_rng('dropout'), 1.0 - rate,
+                                (self.GATES, batch, self.features))
+    return keep.astype(jnp.float32) / (1.0 - rate)
+
+  def __call__(self, x: jax.Array, valid: jax.Array | None = None,
+               deterministic: bool = True) -> tuple[Carry, jax.Array]:
+    """Runs the sequence from a zero state.
+
+    Args:
+      x: [N, T, D] inputs.
+      valid: optional bool [N, T]; masked steps keep the carry (and output it).
+      deterministic: no recurrent dropout (else it needs rngs={'dropout': key}).
+
+    Returns:
+      (final carry [N, H] each, outputs h_t [N, T, H] float32).
+    """
+    xw = jnp.swapaxes(self.project(x), 0, 1)  # [T, N, G*H]: scan runs over the leading axis.
+    masks = self._masks(x.shape[0], deterministic)
+    cell = self.cell_fn()  # The weights are read here, outside the scan.
+
+    def body(carry, frame):
+      carry = cell(carry, *frame, masks=masks)
+      return carry, carry[-1]
+
+    frames = (xw,) if valid is None else (xw, jnp.swapaxes(valid, 0, 1))
+    carry, hs = jax.lax.scan(body, self.initial_carry(x.shape[0]), frames, unroll=self.unroll)
+    return carry, jnp.swapaxes(hs, 0, 1)
+
+  def step(self, carry: Carry, x: jax.Array, valid: jax.Array | None = None) -> Carry:
+    """One frame in inference mode: x [N, D], carry [N, H] each -> the new carry."""
+    return self.cell_fn()(carry, self.project(x), valid)
+
+
+class LSTM(_Recurrent):
+  """Keras-layout LSTM layer: ``kernel`` [D, 4H], ``recurrent_kernel`` [H, 4H], ``bias`` [4H].
+
+  Gates (i, f, c, o); the carry is (c, h). Attributes as `_Recurrent`.
+  """
+  GATES = 4
+  CARRY_SIZE = 2
 
   def setup(self):
     self.kernel = self.param('kernel', KERNEL_INIT, (self.in_features, 4 * self.features),
@@ -181,39 +347,39 @@ class LSTM(nn.Module):
                                        (self.features, 4 * self.features), jnp.float32)
     self.bias = self.param('bias', lstm_forget_bias_init, (4 * self.features,), jnp.float32)
 
-  def project(self, x: jax.Array) -> jax.Array:
-    """[..., D] -> [..., 4H] float32: the input half of every gate, for all frames at once."""
-    return jnp.dot(x.astype(self.dtype), self.kernel.astype(self.dtype),
-                   preferred_element_type=jnp.float32) + self.bias
+  def cell_fn(self):
+    return functools.partial(lstm_cell, self.recurrent_kernel.astype(self.dtype),
+                             gate=_gate_fn(self.recurrent_activation))
 
-  def initial_carry(self, batch: int) -> Carry:
-    zeros = jnp.zeros((batch, self.features), jnp.float32)
-    return zeros, zeros
 
-  def __call__(self, x: jax.Array, valid: jax.Array | None = None) -> tuple[Carry, jax.Array]:
-    """Runs the sequence from a zero state.
+class GRU(_Recurrent):
+  """Keras-layout GRU layer: ``kernel`` [D, 3H], ``recurrent_kernel`` [H, 3H], ``bias``.
 
-    Args:
-      x: [N, T, D] inputs.
-      valid: optional bool [N, T]; masked steps keep the carry (and output it).
+  Gates (z, r, h) as Keras; the carry is (h,). ``bias`` is [3H] with
+  ``reset_after=False`` (Keras 2.2's default, the Keras of the author's
+  script), [2, 3H] (input bias, recurrent bias) with ``reset_after=True``
+  (Keras 2.3+ / tf.keras 2 / Keras 3's default). Other attributes as `_Recurrent`.
+  """
+  reset_after: bool = False
 
-    Returns:
-      (final carry (c, h) [N, H] each, outputs h_t [N, T, H] float32).
-    """
-    xw = jnp.swapaxes(self.project(x), 0, 1)  # [T, N, 4H]: scan runs over the leading axis.
-    u = self.recurrent_kernel.astype(self.dtype)
+  GATES = 3
+  CARRY_SIZE = 1
 
-    def body(carry, frame):
-      carry = lstm_cell(u, carry, *frame)
-      return carry, carry[1]
+  def setup(self):
+    self.kernel = self.param('kernel', KERNEL_INIT, (self.in_features, 3 * self.features),
+                             jnp.float32)
+    self.recurrent_kernel = self.param('recurrent_kernel', RECURRENT_INIT,
+                                       (self.features, 3 * self.features), jnp.float32)
+    shape = (2, 3 * self.features) if self.reset_after else (3 * self.features,)
+    self.bias = self.param('bias', nn.initializers.zeros, shape, jnp.float32)
 
-    frames = (xw,) if valid is None else (xw, jnp.swapaxes(valid, 0, 1))
-    carry, hs = jax.lax.scan(body, self.initial_carry(x.shape[0]), frames, unroll=self.unroll)
-    return carry, jnp.swapaxes(hs, 0, 1)
+  def input_bias(self) -> jax.Array:
+    return self.bias[0] if self.reset_after else self.bias
 
-  def step(self, carry: Carry, x: jax.Array, valid: jax.Array | None = None) -> Carry:
-    """One frame: x [N, D], carry (c, h) [N, H] -> the new carry."""
-    return lstm_cell(self.recurrent_kernel.astype(self.dtype), carry, self.project(x), valid)
+  def cell_fn(self):
+    return functools.partial(gru_cell, self.recurrent_kernel.astype(self.dtype),
+                             gate=_gate_fn(self.recurrent_activation),
+                             recurrent_bias=self.bias[1] if self.reset_after else None)
 
 
 class StreamLayer(nn.Module):
@@ -226,24 +392,30 @@ class StreamLayer(nn.Module):
       0.99, epsilon 1e-3; statistics over every leading axis, i.e. batch and time).
     bn_momentum: BatchNorm running-average momentum.
     dtype: compute dtype of the Dense.
+    batch_norm_last: the BatchNorm after the dropout instead, Dense -> ReLU
+      -> Dropout -> BatchNorm (the author's script, rnn_skeleton_3.py:128-130).
   """
   features: int
   dropout_rate: float = 0.0
   batch_norm: bool = True
   bn_momentum: float = 0.99
   dtype: Any = jnp.float32
+  batch_norm_last: bool = False
 
   @nn.compact
   def __call__(self, x, *, train: bool, use_running_average: bool, mask=None):
     """x: [..., D]; mask: optional bool [...] of entries that count in the batch statistics."""
     h = nn.Dense(self.features, dtype=self.dtype, kernel_init=KERNEL_INIT, name='dense')(x)
     h = h.astype(jnp.float32)
-    if self.batch_norm:
-      h = nn.BatchNorm(use_running_average=use_running_average, momentum=self.bn_momentum,
-                       epsilon=BN_EPSILON,
-                       name='batch_norm')(h, mask=None if mask is None else mask[..., None])
-    h = nn.relu(h)
-    return nn.Dropout(self.dropout_rate, deterministic=not train)(h)
+    norm = nn.BatchNorm(use_running_average=use_running_average, momentum=self.bn_momentum,
+                        epsilon=BN_EPSILON, name='batch_norm') if self.batch_norm else None
+    bn_mask = None if mask is None else mask[..., None]
+    if norm is not None and not self.batch_norm_last:
+      h = norm(h, mask=bn_mask)
+    h = nn.Dropout(self.dropout_rate, deterministic=not train)(nn.relu(h))
+    if norm is not None and self.batch_norm_last:
+      h = norm(h, mask=bn_mask)
+    return h
 
 
 class CNNLSTM(nn.Module):
@@ -280,6 +452,28 @@ class CNNLSTM(nn.Module):
       (a permutation that is its own inverse): inference averages the
       sequence's and its mirror image's log-probabilities (see the module
       docstring). Needs the 129-d pose and both hands or neither.
+    cell: the recurrent layers, 'lstm' (`LSTM`, blocks ``lstm0`` ...) or
+      'gru' (`GRU`, blocks ``gru0`` ...); ``lstm_widths`` gives their widths.
+    reset_after: the GRU's Keras flag (False: Keras 2.2's default, the
+      author's script; True: Keras 2.3+ / Keras 3's).
+    recurrent_activation: the gates' 'sigmoid' (Keras 2.3+) or Keras 2's
+      'hard_sigmoid' (Keras <= 2.2's default, the author's script).
+    recurrent_dropout: Keras ``recurrent_dropout`` of every recurrent layer.
+    concat_order: the order of the streams in the concatenation (a
+      permutation of ``streams``; () = ``streams``' order). The author's
+      script concatenates (left, pose, right).
+    batch_norm_last: stream and fusion layers are Dense -> ReLU -> Dropout
+      -> BatchNorm (the author's script) instead of Dense -> BatchNorm ->
+      ReLU -> Dropout.
+    fusion_batch_norm, fusion_dropout: BatchNorm and dropout of the fusion
+      layers (None: ``batch_norm`` and ``dropout_rate``).
+    rnn_batch_norm: between two recurrent layers Dropout -> BatchNorm
+      (block ``<cell><i>_bn`` after layer i) -> Dropout (the author's
+      script) instead of one Dropout.
+    last_state_dropout: dropout on the last recurrent state before ``fc``
+      (the script has none).
+    head_batch_norm: ``fc`` -> ReLU -> Dropout -> BatchNorm (block
+      ``fc_bn``, part of the replaced head) -> ``classifier`` (the script).
   """
   num_classes: int
   streams: tuple[str, ...] = STREAMS
@@ -298,6 +492,17 @@ class CNNLSTM(nn.Module):
   dtype: Any = jnp.float32
   unroll: int = 1
   mirror_labels: tuple[int, ...] = ()
+  cell: str = 'lstm'
+  reset_after: bool = False
+  recurrent_activation: str = 'sigmoid'
+  recurrent_dropout: float = 0.0
+  concat_order: tuple[str, ...] = ()
+  batch_norm_last: bool = False
+  fusion_batch_norm: bool | None = None
+  fusion_dropout: float | None = None
+  rnn_batch_norm: bool = False
+  last_state_dropout: bool = True
+  head_batch_norm: bool = False
 
   def setup(self):
     self._check_config()
@@ -312,9 +517,13 @@ class CNNLSTM(nn.Module):
       setattr(self, f'fusion_dense{i}', self._stream_layer(features, -1))
       width = features
     for i, features in enumerate(self.lstm_widths):
-      setattr(self, f'lstm{i}', LSTM(features, width, self.dtype, self.unroll))
+      setattr(self, self.rnn_name(i), self._recurrent_layer(int(features), width))
+      if self.rnn_batch_norm and i < len(self.lstm_widths) - 1:
+        setattr(self, f'{self.rnn_name(i)}_bn', self._batch_norm())
       width = features
     self.fc = nn.Dense(self.head_width, dtype=self.dtype, kernel_init=KERNEL_INIT)
+    if self.head_batch_norm:
+      self.fc_bn = self._batch_norm()
     self.classifier = nn.Dense(self.num_classes, kernel_init=KERNEL_INIT)
     self.dropout = nn.Dropout(self.dropout_rate)
 
@@ -334,6 +543,17 @@ class CNNLSTM(nn.Module):
               tuple(self.lstm_widths) + (self.head_width, self.num_classes))
     if any(int(w) < 1 for w in widths):
       raise ValueError(f'CNNLSTM: every width and num_classes must be >= 1, got {widths}')
+    if self.cell not in CELLS:
+      raise ValueError(f'CNNLSTM: cell must be one of {CELLS}, got {self.cell!r}')
+    if self.recurrent_activation not in RECURRENT_ACTIVATIONS:
+      raise ValueError(f'CNNLSTM: recurrent_activation must be one of {RECURRENT_ACTIVATIONS}, '
+                       f'got {self.recurrent_activation!r}')
+    if not 0.0 <= self.recurrent_dropout < 1.0:
+      raise ValueError(f'CNNLSTM: recurrent_dropout must be in [0, 1), got '
+                       f'{self.recurrent_dropout}')
+    if self.concat_order and sorted(self.concat_order) != sorted(streams):
+      raise ValueError(f'CNNLSTM: concat_order must order the streams {streams}, got '
+                       f'{tuple(self.concat_order)}')
     if self.mirror_labels:
       perm = np.asarray(self.mirror_labels)
       if (perm.shape != (self.num_classes,) or perm.min() < 0 or perm.max() >= self.num_classes or
@@ -348,8 +568,33 @@ class CNNLSTM(nn.Module):
             f'CNNLSTM: mirror_labels needs both hand streams or neither, got {streams}')
 
   def _stream_layer(self, features: int, index: int) -> StreamLayer:
-    rate = self.first_dropout if index == 0 else self.dropout_rate
-    return StreamLayer(int(features), rate, self.batch_norm, self.bn_momentum, self.dtype)
+    """Layer `index` of a stream (0: the first), or a fusion layer (-1)."""
+    rate, norm = self.dropout_rate, self.batch_norm
+    if index == 0:
+      rate = self.first_dropout
+    elif index < 0:
+      rate = rate if self.fusion_dropout is None else self.fusion_dropout
+      norm = norm if self.fusion_batch_norm is None else self.fusion_batch_norm
+    return StreamLayer(int(features), rate, norm, self.bn_momentum, self.dtype,
+                       self.batch_norm_last)
+
+  def _batch_norm(self) -> nn.BatchNorm:
+    return nn.BatchNorm(momentum=self.bn_momentum, epsilon=BN_EPSILON)
+
+  def _recurrent_layer(self, features: int, in_features: int) -> _Recurrent:
+    kw = dict(dtype=self.dtype, unroll=self.unroll, recurrent_activation=self.recurrent_activation,
+              recurrent_dropout=self.recurrent_dropout)
+    if self.cell == 'gru':
+      return GRU(features, in_features, reset_after=self.reset_after, **kw)
+    return LSTM(features, in_features, **kw)
+
+  def rnn_name(self, i: int) -> str:
+    """The block name of recurrent layer `i`: ``lstm<i>`` or ``gru<i>``."""
+    return f'{self.cell}{i}'
+
+  def carry_size(self) -> int:
+    """Arrays in one recurrent layer's streaming state: 2 (c, h) for an LSTM, 1 (h) for a GRU."""
+    return GRU.CARRY_SIZE if self.cell == 'gru' else LSTM.CARRY_SIZE
 
   def stream_widths(self, stream: str) -> tuple[int, ...]:
     """The time-distributed Dense widths of one stream."""
@@ -362,8 +607,11 @@ class CNNLSTM(nn.Module):
     """Top-level parameter blocks (the names `frozen` and the freezing rules use)."""
     names = {f'{s}_dense{i}' for s in self.streams for i in range(len(self.stream_widths(s)))}
     names |= {f'fusion_dense{i}' for i in range(len(self.fusion_widths))}
-    names |= {f'lstm{i}' for i in range(len(self.lstm_widths))}
-    return frozenset(names | set(HEAD_MODULES))
+    names |= {self.rnn_name(i) for i in range(len(self.lstm_widths))}
+    if self.rnn_batch_norm:
+      names |= {f'{self.rnn_name(i)}_bn' for i in range(len(self.lstm_widths) - 1)}
+    names |= {'fc', 'classifier'} | ({'fc_bn'} if self.head_batch_norm else set())
+    return frozenset(names)
 
   def check_inputs(self, inputs: Mapping, time_axis: bool = True) -> tuple[dict, jax.Array | None]:
     """The active streams of `inputs` and the mask, or a ValueError naming the bad input.
@@ -421,7 +669,7 @@ class CNNLSTM(nn.Module):
                        f'{sorted(self.block_names())}')
 
   def state_widths(self) -> tuple[int, ...]:
-    """Widths of the streaming (c, h) state per LSTM: doubled with mirror averaging."""
+    """Widths of the streaming state per recurrent layer: doubled with mirror averaging."""
     copies = 2 if self.mirror_labels else 1
     return tuple(copies * int(w) for w in self.lstm_widths)
 
@@ -449,26 +697,43 @@ class CNNLSTM(nn.Module):
   def frame_features(self, arrays: Mapping, train: bool = False, frozen=frozenset(),
                      mask=None) -> jax.Array:
     """Stream layers, concatenation and fusion layers: [..., D_s] each -> [..., F]."""
-    parts = []
+    parts = {}
     for stream in self.streams:
       h = arrays[stream]
       for i in range(len(self.stream_widths(stream))):
         name = f'{stream}_dense{i}'
         h = getattr(self, name)(h, train=train, use_running_average=not train or name in frozen,
                                 mask=mask)
-      parts.append(h.astype(jnp.float32))
-    h = jnp.concatenate(parts, axis=-1) if len(parts) > 1 else parts[0]
+      parts[stream] = h.astype(jnp.float32)
+    ordered = [parts[s] for s in (self.concat_order or self.streams)]
+    h = jnp.concatenate(ordered, axis=-1) if len(ordered) > 1 else ordered[0]
     for i in range(len(self.fusion_widths)):
       name = f'fusion_dense{i}'
       h = getattr(self, name)(h, train=train, use_running_average=not train or name in frozen,
                               mask=mask)
     return h
 
-  def head(self, h: jax.Array, train: bool = False) -> tuple[jax.Array, jax.Array]:
-    """Last LSTM state [N, H] -> (logits [N, num_classes] float32, fc output [N, head_width])."""
+  def between(self, i: int, h: jax.Array, train: bool = False, frozen=frozenset(),
+              mask=None) -> jax.Array:
+    """What recurrent layer `i`'s outputs [..., H] go through before layer i + 1."""
     h = self.dropout(h, deterministic=not train)
+    if self.rnn_batch_norm:
+      name = f'{self.rnn_name(i)}_bn'
+      h = getattr(self, name)(h, use_running_average=not train or name in frozen,
+                              mask=None if mask is None else mask[..., None])
+      h = self.dropout(h, deterministic=not train)
+    return h
+
+  def head(self, h: jax.Array, train: bool = False,
+           frozen=frozenset()) -> tuple[jax.Array, jax.Array]:
+    """Last recurrent state [N, H] -> (logits [N, num_classes] float32, fc output [N, head_width])."""
+    if self.last_state_dropout:
+      h = self.dropout(h, deterministic=not train)
     embedding = nn.relu(self.fc(h).astype(jnp.float32))
-    logits = self.classifier(self.dropout(embedding, deterministic=not train))
+    h = self.dropout(embedding, deterministic=not train)
+    if self.head_batch_norm:
+      h = self.fc_bn(h, use_running_average=not train or 'fc_bn' in frozen)
+    logits = self.classifier(h)
     return logits.astype(jnp.float32), embedding
 
   def __call__(self, inputs: Mapping, train: bool = False, frozen=frozenset()):
@@ -482,7 +747,7 @@ class CNNLSTM(nn.Module):
       frozen: top-level block names whose BatchNorm stays in inference mode.
 
     Returns:
-      (logits [N, num_classes] float32, {'features': [N, H] last LSTM state,
+      (logits [N, num_classes] float32, {'features': [N, H] last recurrent state,
       'embedding': [N, head_width] fc output after ReLU}). With
       ``mirror_labels`` and not `train`, the logits are the averaged
       log-probabilities of the sequences and their mirror images (the aux
@@ -497,9 +762,10 @@ class CNNLSTM(nn.Module):
     h = self.frame_features(arrays, train, frozen, valid)
     for i in range(len(self.lstm_widths)):
       if i:
-        h = self.dropout(h, deterministic=not train)
-      (_, last), h = getattr(self, f'lstm{i}')(h, valid)
-    logits, embedding = self.head(last, train)
+        h = self.between(i - 1, h, train, frozen, valid)
+      carry, h = getattr(self, self.rnn_name(i))(h, valid, not train)
+    last = carry[-1]
+    logits, embedding = self.head(last, train, frozen)
     if mirrored:
       n = logits.shape[0] // 2
       return self._mirror_average(logits), {'features': last[:n], 'embedding': embedding[:n]}
@@ -509,9 +775,9 @@ class CNNLSTM(nn.Module):
     """One frame of every sequence in inference mode (the online form of ``__call__``).
 
     Args:
-      state: one (c, h) [N, W_l] pair per LSTM (`init_state`; W_l =
-        `state_widths`: with mirror averaging the sequence's and its mirror
-        image's states side by side).
+      state: per recurrent layer its carry of [N, W_l] arrays, (c, h) of an
+        LSTM, (h,) of a GRU (`init_state`; W_l = `state_widths`: with mirror
+        averaging the sequence's and its mirror image's states side by side).
       frame: ``{'pose': [N, pose_dim], 'left' / 'right': [N, embedding_dim],
         'mask': [N] bool (optional)}``; with use_mask, a False entry leaves
         that sequence's state unchanged.
@@ -520,13 +786,15 @@ class CNNLSTM(nn.Module):
       (new state, logits [N, num_classes] of the frames seen so far).
     """
     if len(state) != len(self.lstm_widths):
-      raise ValueError(f'CNNLSTM.step: state has {len(state)} (c, h) pairs, the model '
-                       f'{len(self.lstm_widths)} LSTMs; start from init_state(model, batch)')
+      raise ValueError(f'CNNLSTM.step: state has {len(state)} layer states, the model '
+                       f'{len(self.lstm_widths)} recurrent layers; start from '
+                       'init_state(model, batch)')
     widths = self.state_widths()
-    for i, (c, h) in enumerate(state):
-      if c.shape[-1] != widths[i] or h.shape[-1] != widths[i]:
-        raise ValueError(f'CNNLSTM.step: state {i} has width {c.shape[-1]}, the model '
-                         f'{widths[i]}; start from init_state(model, batch)')
+    for i, carry in enumerate(state):
+      if len(carry) != self.carry_size() or any(x.shape[-1] != widths[i] for x in carry):
+        raise ValueError(f'CNNLSTM.step: state {i} has {len(carry)} arrays of widths '
+                         f'{[x.shape[-1] for x in carry]}, the {self.cell} model '
+                         f'{self.carry_size()} of {widths[i]}; start from init_state(model, batch)')
     arrays, mask = self.check_inputs(frame, time_axis=False)
     mirrored = bool(self.mirror_labels)
     if mirrored:  # [N, 2H] side by side <-> [2N, H] stacked.
@@ -539,9 +807,11 @@ class CNNLSTM(nn.Module):
     h = self.frame_features(arrays)
     new_state = []
     for i in range(len(self.lstm_widths)):
-      carry = getattr(self, f'lstm{i}').step(state[i], h, valid)
+      if i:
+        h = self.between(i - 1, h)
+      carry = getattr(self, self.rnn_name(i)).step(tuple(state[i]), h, valid)
       new_state.append(carry)
-      h = carry[1]
+      h = carry[-1]
     logits = self.head(h)[0]
     if mirrored:
       new_state = [
@@ -561,8 +831,14 @@ class CNNLSTM(nn.Module):
 # come from the data: classes, feature widths).
 CONFIG_KEYS = ('streams', 'pose_widths', 'hand_widths', 'fusion_widths', 'lstm_widths',
                'head_width', 'first_dropout', 'dropout_rate', 'batch_norm', 'bn_momentum',
-               'use_mask', 'dtype', 'unroll', 'mirror_labels')
+               'use_mask', 'dtype', 'unroll', 'mirror_labels', 'cell', 'reset_after',
+               'recurrent_activation', 'recurrent_dropout', 'concat_order', 'batch_norm_last',
+               'fusion_batch_norm', 'fusion_dropout', 'rnn_batch_norm', 'last_state_dropout',
+               'head_batch_norm')
 _TUPLE_KEYS = ('pose_widths', 'hand_widths', 'fusion_widths', 'lstm_widths', 'mirror_labels')
+_BOOL_KEYS = ('batch_norm', 'use_mask', 'reset_after', 'batch_norm_last', 'rnn_batch_norm',
+              'last_state_dropout', 'head_batch_norm')
+_FLOAT_KEYS = ('first_dropout', 'dropout_rate', 'bn_momentum', 'recurrent_dropout')
 
 
 def from_config(model_config: Mapping, num_classes: int, pose_dim: int = POSE_DIM,
@@ -588,14 +864,18 @@ def from_config(model_config: Mapping, num_classes: int, pose_dim: int = POSE_DI
     try:
       if key in _TUPLE_KEYS:
         value = tuple(int(w) for w in value)
-      elif key == 'streams':
+      elif key in ('streams', 'concat_order'):
         value = tuple(str(v) for v in value)
+      elif key in ('cell', 'recurrent_activation'):
+        value = str(value)
       elif key in ('head_width', 'unroll'):
         value = int(value)
-      elif key in ('first_dropout', 'dropout_rate', 'bn_momentum'):
+      elif key in _FLOAT_KEYS:
         value = float(value)
-      elif key in ('batch_norm', 'use_mask'):
+      elif key in _BOOL_KEYS:
         value = bool(value)
+      elif key in ('fusion_batch_norm', 'fusion_dropout'):  # None: the layers' defaults
+        value = None if value is None else (bool if key == 'fusion_batch_norm' else float)(value)
       elif key == 'dtype':  # 'auto': bfloat16 where it is fast (gesture_jax.precision)
         value = precision.compute_dtype(value) if value == 'auto' else jnp.dtype(value)
     except (TypeError, ValueError) as e:
@@ -629,13 +909,18 @@ def predict(model: CNNLSTM, variables, pose=None, left=None, right=None, mask=No
 
 
 def init_state(model: CNNLSTM, batch: int = 1) -> tuple[Carry, ...]:
-  """The streaming state before the first frame: zero (c, h) [batch, W] per LSTM (`state_widths`)."""
-  return tuple((jnp.zeros((batch, w), jnp.float32), jnp.zeros((batch, w), jnp.float32))
-               for w in model.state_widths())
+  """The streaming state before the first frame: per recurrent layer zero [batch, W] arrays.
+
+  (c, h) per LSTM, (h,) per GRU (``model.carry_size()``); W = ``model.state_widths()``.
+  """
+  return tuple(
+      tuple(jnp.zeros((batch, w), jnp.float32)
+            for _ in range(model.carry_size()))
+      for w in model.state_widths())
 
 
 def step(model: CNNLSTM, variables, state, pose_t=None, left_t=None, right_t=None, valid_t=None):
-  """Advances the LSTM state one frame (online recognition); pure and jittable.
+  """Advances the recurrent state one frame (online recognition); pure and jittable.
 
   After the frames of a sequence the logits equal ``model.apply`` on the
   whole sequence (train=False).

@@ -491,3 +491,133 @@ def test_end_to_end_equals_two_stage_and_trains_the_cnn():
     if not name.startswith('classifier'):  # the static head does not feed the embedding
       assert float(jnp.abs(g).max()) > 0, name
     np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-4, atol=1e-6, err_msg=name)
+
+
+# ----------------------------------------------------------------------------
+# The GRU and the author's script's architecture (rnn_skeleton_3.py conv_lstm()).
+# ----------------------------------------------------------------------------
+
+
+def keras2_hard_sigmoid(z):
+  return np.clip(0.2 * z + 0.5, 0.0, 1.0)
+
+
+def np_gru(x, kernel, recurrent, bias, reset_after, gate=sigmoid, valid=None, masks=None):
+  """Keras GRU, gates (z, r, h), one recurrent-dropout mask per gate. Returns (outputs, h)."""
+  n, t, _ = x.shape
+  hidden = recurrent.shape[0]
+  u_z, u_r, u_h = recurrent[:, :hidden], recurrent[:, hidden:2 * hidden], recurrent[:, 2 * hidden:]
+  b_in = bias[0] if reset_after else bias
+  m = np.ones((3, n, hidden)) if masks is None else masks
+  h = np.zeros((n, hidden))
+  outputs = []
+  for s in range(t):
+    xw = x[:, s] @ kernel + b_in
+    x_z, x_r, x_h = xw[:, :hidden], xw[:, hidden:2 * hidden], xw[:, 2 * hidden:]
+    if reset_after:
+      b_z, b_r, b_h = bias[1, :hidden], bias[1, hidden:2 * hidden], bias[1, 2 * hidden:]
+      z = gate(x_z + (h * m[0]) @ u_z + b_z)
+      r = gate(x_r + (h * m[1]) @ u_r + b_r)
+      cand = np.tanh(x_h + r * ((h * m[2]) @ u_h + b_h))
+    else:
+      z = gate(x_z + (h * m[0]) @ u_z)
+      r = gate(x_r + (h * m[1]) @ u_r)
+      cand = np.tanh(x_h + (r * (h * m[2])) @ u_h)
+    h_new = z * h + (1.0 - z) * cand
+    keep = np.ones((n, 1), bool) if valid is None else valid[:, s, None]
+    h = np.where(keep, h_new, h)
+    outputs.append(h)
+  return np.stack(outputs, 1), h
+
+
+@pytest.mark.parametrize('reset_after', [False, True])
+@pytest.mark.parametrize('activation', ['sigmoid', 'hard_sigmoid'])
+def test_gru_layer_matches_numpy_loop(reset_after, activation):
+  rng = np.random.default_rng(21)
+  x = rng.normal(size=(N, T, 5)).astype(np.float32)
+  valid = rng.uniform(size=(N, T)) < 0.7
+  layer = cnn_lstm.GRU(4, 5, reset_after=reset_after, recurrent_activation=activation)
+  q = random_variables(layer, x, seed=22)['params']
+  assert q['bias'].shape == ((2, 12) if reset_after else (12,))
+  gate = keras2_hard_sigmoid if activation == 'hard_sigmoid' else sigmoid
+  args = [np.asarray(q[k], np.float64) for k in ('kernel', 'recurrent_kernel', 'bias')]
+  for mask in (None, valid):
+    (h,), outputs = jax.jit(layer.apply)({'params': q}, x, mask)
+    want, want_h = np_gru(x.astype(np.float64), *args, reset_after, gate, mask)
+    np.testing.assert_allclose(np.asarray(outputs), want, atol=2e-6)
+    np.testing.assert_allclose(np.asarray(h), want_h, atol=2e-6)
+  assert float(np.std(want)) > 0.05
+  # The other reset_after form on the same numbers is another function.
+  if reset_after:
+    other, _ = np_gru(x.astype(np.float64), *args[:2], args[2][0], False, gate, valid)
+    assert not np.allclose(other, want, atol=1e-3)
+
+
+@pytest.mark.parametrize('reset_after', [False, True])
+def test_gru_recurrent_dropout_is_one_mask_per_gate_and_sequence(reset_after):
+  rng = np.random.default_rng(23)
+  x = rng.normal(size=(N, T, 5)).astype(np.float32)
+  layer = cnn_lstm.GRU(4, 5, reset_after=reset_after, recurrent_dropout=0.5)
+  q = random_variables(layer, x, seed=24)['params']
+  key = {'dropout': jax.random.key(3)}
+  (_, outputs) = layer.apply({'params': q}, x, None, False, rngs=key)
+  masks = np.asarray(
+      layer.apply({'params': q}, N, False, method=lambda m, n, d: m._masks(n, d), rngs=key),
+      np.float64)
+  assert masks.shape == (3, N, 4) and set(np.unique(masks)) == {0.0, 2.0}  # kept / (1 - 0.5)
+  assert not np.array_equal(masks[0], masks[1])  # one mask per gate
+  args = [np.asarray(q[k], np.float64) for k in ('kernel', 'recurrent_kernel', 'bias')]
+  want, _ = np_gru(x.astype(np.float64), *args, reset_after, masks=masks)
+  np.testing.assert_allclose(np.asarray(outputs), want, atol=2e-6)
+  plain, _ = np_gru(x.astype(np.float64), *args, reset_after)
+  assert not np.allclose(want, plain, atol=1e-3)
+  # Inference (deterministic) has no recurrent dropout.
+  np.testing.assert_allclose(np.asarray(layer.apply({'params': q}, x)[1]), plain, atol=2e-6)
+
+
+def test_lstm_recurrent_dropout_masks_each_gate():
+  rng = np.random.default_rng(25)
+  x = rng.normal(size=(N, T, 5)).astype(np.float32)
+  q = random_variables(cnn_lstm.LSTM(4, 5), x, seed=26)['params']
+  h = rng.normal(size=(N, 4)).astype(np.float32)
+  masks = (rng.uniform(size=(4, N, 4)) < 0.5).astype(np.float32) * 2.0
+  xw = rng.normal(size=(N, 16)).astype(np.float32)
+  c_new, h_new = cnn_lstm.lstm_cell(q['recurrent_kernel'], (h, h), xw, masks=masks)
+  u = np.asarray(q['recurrent_kernel'], np.float64)
+  z = xw + np.concatenate([(h * masks[g]) @ u[:, 4 * g:4 * g + 4] for g in range(4)], -1)
+  c_want = sigmoid(z[:, 4:8]) * h + sigmoid(z[:, :4]) * np.tanh(z[:, 8:12])
+  np.testing.assert_allclose(np.asarray(c_new), c_want, atol=2e-6)
+  np.testing.assert_allclose(np.asarray(h_new), sigmoid(z[:, 12:]) * np.tanh(c_want), atol=2e-6)
+
+
+def _keras_or_skip():
+  try:
+    import keras
+  except ImportError as e:
+    pytest.skip(f'keras unavailable: {e}')
+  if keras.backend.backend() != 'jax':
+    pytest.skip('keras was imported with another backend before this module')
+  return keras
+
+
+@pytest.mark.parametrize('reset_after, activation', [(False, 'hard_sigmoid'), (True, 'sigmoid'),
+                                                     (False, 'sigmoid')])
+def test_gru_layer_matches_keras(reset_after, activation):
+  keras = _keras_or_skip()
+  rng = np.random.default_rng(27)
+  x = rng.normal(size=(N, T, 5)).astype(np.float32)
+  layer = cnn_lstm.GRU(4, 5, reset_after=reset_after, recurrent_activation=activation)
+  q = random_variables(layer, x, seed=28)['params']
+  # Keras 3's 'hard_sigmoid' has slope 1/6; Keras 2's (the script's) 0.2.
+  gate = ((lambda z: keras.ops.clip(0.2 * z + 0.5, 0.0, 1.0))
+          if activation == 'hard_sigmoid' else 'sigmoid')
+  ref = keras.layers.GRU(4, return_sequences=True, return_state=True, reset_after=reset_after,
+                         recurrent_activation=gate)
+  ref.build((None, T, 5))
+  assert [tuple(w.shape) for w in ref.weights
+         ] == [tuple(q[k].shape) for k in ('kernel', 'recurrent_kernel', 'bias')]
+  ref.set_weights([np.asarray(q[k]) for k in ('kernel', 'recurrent_kernel', 'bias')])
+  seq, keras_h = ref(x)
+  (h,), outputs = layer.apply({'params': q}, x)
+  np.testing.assert_allclose(np.asarray(outputs), np.asarray(seq), atol=1e-5)
+  np.testing.assert_allclose(np.asarray(h), np.asarray(keras_h), atol=1e-5)
