@@ -1,8 +1,15 @@
 """Thesis set-up (ch. 4.6.3, 4.7): the CNN-LSTM on the Praxis gestures, 14 classes, no top-K.
 
-    gesture-jax prepare ... --out data/praxis_prepared            # mirrored copies included
+    gesture-jax prepare praxis --manual-dir /data/praxis --praxis-config praxis.json \
+        --static-run checkpoints/static --out data/praxis_prepared   # + mirrored copies
     gesture-jax train-dynamic --config experiments/dynamic_praxis.py \
         --config.data.prepared_dir=data/praxis_prepared --workdir checkpoints/praxis
+
+``prepare praxis`` keeps the correct performances of the 14 dynamic gestures
+(name them in praxis.json's ``gestures``), adds each recording's mirror and
+splits the 2 x 1,247 samples as ch. 4.6.3 did: 501 test at random, then a
+0.2 validation hold-out of the 1,993 others (1,594 / 399 / 501;
+``data.praxis_prepare``); ``--protocol subject`` splits by subject instead.
 
 "Rather a straightforward procedure" (ch. 4.6.3): no pretraining, every
 layer trainable from the start, the optimizer, learning rate and decay of
