@@ -5,6 +5,8 @@
     gesture-jax prepare isogd --manual-dir /data/IsoGD --pose-dir /data/IsoGD_openpose \\
         --out prepared/isogd --static-run checkpoints/static --depth-run checkpoints/depth
     gesture-jax prepare index --index clips/index.csv --out prepared/clips
+    gesture-jax prepare praxis --manual-dir /data/praxis [--praxis-config praxis.json] \\
+        --out prepared/praxis --static-run checkpoints/static    # --protocol thesis | subject
 
 ``index`` reads anyone's clips from a CSV (``gesture_jax.data.clip_index``:
 label, subject, video and / or keypoints, optional depth and split);
@@ -25,6 +27,13 @@ import json
 import os
 
 DATASETS = ('isogd', 'synthetic', 'praxis', 'index')
+PROTOCOLS = ('official', 'thesis', 'subject')
+# The protocols of each data set, the first the default.
+DATASET_PROTOCOLS = {
+    'isogd': ('official', 'thesis'), 'synthetic': ('official', 'thesis'),
+    'praxis': ('thesis', 'subject')
+}
+PRAXIS_KEYPOINTS = 'praxis_keypoints'  # The Praxis samples' OpenPose JSON, inside --out.
 
 DESCRIPTION = """\
 Stage 1 of the dynamic-gesture training (thesis ch. 4.4-4.6): per video, the
@@ -59,8 +68,15 @@ def add_parser(sub) -> None:
                  help='frame rate for videos whose container holds none (default 10)')
   p.add_argument('--workers', type=int, default=1, help='worker processes')
   p.add_argument('--shards', type=int, default=16, help='shards per split')
-  p.add_argument('--protocol', choices=('official', 'thesis'), default='official',
-                 help="IsoGD's released splits, or the thesis's re-shuffle (leaks subjects)")
+  p.add_argument(
+      '--protocol', choices=PROTOCOLS, default=None,
+      help="isogd: 'official' (default, the released splits) or 'thesis' (the author's "
+      "re-shuffle; leaks subjects); praxis: 'thesis' (default, ch. 4.6.3's random 501 test "
+      "videos and 0.2 validation; leaks) or 'subject' (3:1:1 by subject)")
+  p.add_argument(
+      '--praxis-config', default=None, metavar='FILE.json',
+      help='praxis: the reader config (gesture_jax.data.praxis.PraxisConfig keys; root '
+      'defaults to --manual-dir; see datasets/praxis/README.md)')
   p.add_argument('--seed', type=int, default=7,
                  help="the thesis protocol's shuffle (default: the author's np.random.seed(7))")
   p.add_argument(
@@ -92,28 +108,57 @@ def _read_exclude(path: str | None) -> list[str]:
   return [parts[0] for parts in lines if parts]
 
 
+def _praxis_jobs(args, protocol: str):
+  """(jobs, bad samples, gesture names) of ``prepare praxis`` (``data.praxis_prepare``)."""
+  from gesture_jax.data import praxis, praxis_prepare
+  values = {}
+  if args.praxis_config:
+    if not os.path.isfile(args.praxis_config):
+      raise FileNotFoundError(f'--praxis-config {args.praxis_config}: no such file')
+    with open(args.praxis_config, encoding='utf-8') as f:
+      try:
+        values = json.load(f)
+      except json.JSONDecodeError as e:
+        raise ValueError(f'--praxis-config {args.praxis_config}: not JSON ({e})') from None
+    if not isinstance(values, dict):
+      raise ValueError(f'--praxis-config {args.praxis_config}: expected a JSON object of '
+                       'PraxisConfig keys')
+  config = praxis.make_config({'root': args.manual_dir, **values})
+  keypoints = os.path.join(args.out, PRAXIS_KEYPOINTS)
+  found = praxis_prepare.praxis_jobs(config, keypoints, protocol=protocol, seed=args.seed,
+                                     pose_dir=args.pose_dir)
+  return found.jobs, found.bad, list(found.gestures)
+
+
 def run(args, overrides=()) -> dict:
   from gesture_jax.data import dynamic_prepare as dp
   if args.dataset == 'index':
     return run_index(args)
   if args.manual_dir is None:
     raise ValueError(f'prepare {args.dataset}: needs --manual-dir (the data set root)')
-  if args.dataset == 'praxis':
-    raise ValueError('prepare praxis: not wired yet (its layout is not public; the reader is '
-                     'configurable, see SPEC 2.2); prepare isogd and synthetic work')
   if not os.path.isdir(args.manual_dir):
     raise FileNotFoundError(f'--manual-dir {args.manual_dir}: no such folder')
+  protocols = DATASET_PROTOCOLS[args.dataset]
+  protocol = args.protocol or protocols[0]
+  if protocol not in protocols:
+    raise ValueError(f'prepare {args.dataset}: --protocol must be one of {protocols}, got '
+                     f'{protocol!r}')
   synthetic = args.dataset == 'synthetic'
-  focal, class_names = args.focal_px, None
+  focal, class_names, fps = args.focal_px, None, args.fps or dp.ISOGD_FPS
   if synthetic:
     info = _synthetic_info(args.manual_dir)
     focal, class_names = focal or float(info['focal_px']), info.get('classes')
+  if args.dataset == 'praxis':
+    from gesture_jax.data import praxis_prepare
+    jobs, bad_lines, class_names = _praxis_jobs(args, protocol)
+    focal, fps = focal or praxis_prepare.FOCAL_PX, args.fps or praxis_prepare.FPS
+  else:
+    jobs, bad_lines = dp.read_jobs(args.manual_dir, args.pose_dir, protocol=protocol,
+                                   seed=args.seed, exclude=_read_exclude(args.thesis_exclude),
+                                   with_ground_truth=synthetic)
   depth_source = ('estimators' if args.depth_run else 'ground_truth' if synthetic else 'reference')
   config = dp.PrepareConfig(focal_px=focal or dp.ISOGD_FOCAL_PX, depth_source=depth_source,
-                            fps_fallback=args.fps or dp.ISOGD_FPS)
-  jobs, bad_lines = dp.read_jobs(args.manual_dir, args.pose_dir, protocol=args.protocol,
-                                 seed=args.seed, exclude=_read_exclude(args.thesis_exclude),
-                                 with_ground_truth=synthetic)
+                            fps_fallback=fps)
   static_run = None if args.no_cnn else args.static_run
   summary = dp.prepare(jobs, args.out, config, static_run=static_run, depth_run=args.depth_run,
                        bad_lines=bad_lines, workers=args.workers, num_shards=args.shards,

@@ -112,6 +112,8 @@ class VideoJob(NamedTuple):
     fps: frame rate to use when the container holds none (None: the config's).
     ground_truth: the synthetic world's ground-truth .npz (depth_source
       'ground_truth'), or None.
+    mirror: flip the frames left-right before the hand crops (a mirrored
+      copy, e.g. Praxis's; its keypoints are mirrored already).
   """
   video_id: str
   rgb_path: str
@@ -121,6 +123,7 @@ class VideoJob(NamedTuple):
   split: str
   fps: float | None = None
   ground_truth: str | None = None
+  mirror: bool = False
 
 
 class SkippedVideo(Exception):
@@ -558,7 +561,10 @@ def embed_part(part: PosePart, job: VideoJob, config: PrepareConfig, models: Mod
     src, n = part.window
     kept = slice(src, src + n)
     center, side, angle, valid = part.boxes
-    out, labels = models.embedder(rgb[part.frames], center, np.where(valid, side, 0.0), angle)
+    frames = rgb[part.frames]
+    if job.mirror:
+      frames = frames[:, :, ::-1]
+    out, labels = models.embedder(frames, center, np.where(valid, side, 0.0), angle)
     emb[kept] = np.where(valid[..., None], out, 0.0)
     hand_label[kept] = np.where(valid, labels, -1)
   emb40, _ = sequences.pad_or_trim(emb, config.length)
