@@ -18,6 +18,13 @@ Layout of ``upper_body_97`` (names in ``UPPER_BODY_97_NAMES``):
   [90:97)  7 angles between each link (same order as above) and the line of
            best fit through the present joints.
 
+This layout is the author's code, not the thesis text. Ch. 4.3.1 counts 21
+non-anatomical pair vectors (42 values), 21 lengths, 6 triplet angles and
+28 link-to-fit-line angles (42 + 21 + 34 = 97); the author's
+create_descriptor_each_video.py (``get_link_distances``, ``get_angles``)
+builds all 28 pairs, their 28 lengths, 6 triplet and 7 link-to-line angles
+(56 + 28 + 13 = 97), as here (SPEC 4): the vectors his models were trained on.
+
 ``hand_54(p, side)`` uses 6 joints (Nose, Neck, same-side Shoulder, Elbow,
 Wrist, other Shoulder) with the same construction: 15 pair vectors (30; the
 5 links Neck->Nose, Neck->Sh, Sh->El, El->Wr, Neck->OtherSh first), 15

@@ -177,8 +177,36 @@ def _landmark_array(landmark_list, count: int, with_visibility: bool):
   return np.asarray(rows[:count], np.float64)
 
 
+def parse_size(text: str) -> tuple[int, int]:
+  """'1440x1080' -> (width, height), both positive.
+
+  Raises:
+    ValueError: not WIDTHxHEIGHT with positive integers.
+  """
+  parts = text.lower().split('x')
+  try:
+    width, height = (int(p) for p in parts)
+  except ValueError:
+    raise ValueError(f'--resize {text!r}: expected WIDTHxHEIGHT, e.g. 1440x1080') from None
+  if width < 1 or height < 1:
+    raise ValueError(f'--resize {text!r}: width and height must be positive')
+  return width, height
+
+
+def model_frame(frame: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
+  """The BGR frame MediaPipe sees: resized to size (width, height) with cubic interpolation.
+
+  The landmarks come back normalized to the image, so the keypoints are
+  written in the original frame's pixels either way.
+  """
+  if size is None or (frame.shape[1], frame.shape[0]) == tuple(size):
+    return frame
+  import cv2
+  return cv2.resize(frame, tuple(size), interpolation=cv2.INTER_CUBIC)
+
+
 def run_videos(videos_dir: str, out_dir: str, min_visibility: float = 0.5, overwrite: bool = False,
-               pattern: str = '*') -> dict:
+               pattern: str = '*', resize: tuple[int, int] | None = None) -> dict:
   """Runs MediaPipe Holistic (model_complexity=1, offline) on every video under ``videos_dir``.
 
   Videos are the files under ``videos_dir`` whose name matches ``pattern``
@@ -188,7 +216,10 @@ def run_videos(videos_dir: str, out_dir: str, min_visibility: float = 0.5, overw
   tracker must not carry a person over from the previous video). A video
   whose output folder already has one file per frame is skipped
   (resumable) unless ``overwrite``. Unreadable videos are counted and listed.
-  Progress goes to stderr, one line per video with the ETA.
+  Progress goes to stderr, one line per video with the ETA. ``resize``
+  (width, height) resizes each frame before the model (`model_frame`); the
+  thesis ran OpenPose on "1080 x 1440 sized videos" (ch. 4.3.2), read here as
+  1440 wide by 1080 high, the 4:3 of IsoGD's 320 x 240 (ours).
 
   Returns:
     {'videos': done, 'skipped': already done, 'bad': [paths], 'frames': n}.
@@ -227,7 +258,7 @@ def run_videos(videos_dir: str, out_dir: str, min_visibility: float = 0.5, overw
         if not ok:
           break
         height, width = frame.shape[:2]
-        result = model.process(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+        result = model.process(cv2.cvtColor(model_frame(frame, resize), cv2.COLOR_BGR2RGB))
         body = _landmark_array(result.pose_landmarks, 33, True)
         pose = (np.zeros((NUM_BODY_25, 3), np.float32) if body is None else landmarks_to_body25(
             body, width, height, min_visibility))
@@ -256,8 +287,17 @@ def main(argv=None) -> int:
   parser.add_argument('--overwrite', action='store_true')
   parser.add_argument('--pattern', default='*',
                       help="video file names to read (fnmatch), e.g. 'M_*' for IsoGD's RGB videos")
+  parser.add_argument(
+      '--resize', default=None, metavar='WxH',
+      help='resize frames before the model, e.g. 1440x1080 as the thesis did for '
+      'OpenPose; keypoints stay in the video\'s pixels')
   args = parser.parse_args(argv)
-  summary = run_videos(args.videos, args.out, args.min_visibility, args.overwrite, args.pattern)
+  try:
+    resize = None if args.resize is None else parse_size(args.resize)
+  except ValueError as e:
+    parser.error(str(e))
+  summary = run_videos(args.videos, args.out, args.min_visibility, args.overwrite, args.pattern,
+                       resize)
   print(f"{summary['videos']} videos ({summary['frames']} frames) written, "
         f"{summary['skipped']} already done, {len(summary['bad'])} unreadable")
   for path in summary['bad']:

@@ -76,3 +76,19 @@ def test_module_has_no_heavy_imports(module):
           'if m in sys.modules))')
   out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True)
   assert out.stdout.strip() == '[]'
+
+
+def test_resize_before_the_model_keeps_the_videos_pixels():
+  assert mo.parse_size('1440x1080') == (1440, 1080)
+  for bad in ('1440', '0x10', 'axb', '1x2x3'):
+    with pytest.raises(ValueError, match='--resize'):
+      mo.parse_size(bad)
+  frame = np.zeros((240, 320, 3), np.uint8)
+  frame[60:120, 80:160] = 255  # a box in the top-left quarter
+  big = mo.model_frame(frame, (1440, 1080))
+  assert big.shape == (1080, 1440, 3) and mo.model_frame(frame, None) is frame
+  # The box's normalized position is the same in both, so landmarks that
+  # MediaPipe reports normalized map back to the same video pixels.
+  ys, xs = np.nonzero(big[..., 0] > 127)
+  assert (xs.min() / 1440, ys.min() / 1080) == pytest.approx((80 / 320, 60 / 240), abs=2e-3)
+  assert mo.landmarks_to_body25(_landmarks(), W, H)[0, 0] == pytest.approx(_landmarks()[0, 0] * W)
