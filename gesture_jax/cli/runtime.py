@@ -89,7 +89,8 @@ def finish_scenario(config) -> dict:
   png = timeline.plot_timeline(log, os.path.join(run_dir, 'timeline.png'),
                                title='gesture-jax runtime scenario')
   checks = scenario.check_session(log, stop_time_s=config['controller']['stop_time_s'],
-                                  arm=robot.ArmConfig(**config['controller']['arm']))
+                                  arm=robot.ArmConfig(**config['controller']['arm']),
+                                  ssm_in_teach=bool(config['controller'].get('ssm_in_teach')))
   report = {'log': log_path, 'timeline': png, 'checks': checks, 'summary': timeline.summary(log)}
   files.write_json(os.path.join(run_dir, 'scenario.json'), report)
   return report

@@ -94,7 +94,14 @@ def get_config(arg=None):
       'stop_time_s': 0.5,  # a Stop must bring the arm to rest within this
       'max_speed': 0.3,
       'position_gain': 2.0,
-      'admittance': 0.01,
+      'admittance': 0.01,  # hand guiding: m/s per N (the velocity follows the force, ch. 3.5)
+      # Also scale hand guiding by speed and separation monitoring (stricter
+      # than ch. 3.5, where the teach velocity "simply follows the force").
+      'ssm_in_teach': False,
+      'task_admittance': 0.002,  # the force task's regulation, m/s per N of error (ours)
+      # The simulated arms' work surface under the waypoints, which the task
+      # presses on (ours; z_m far below, e.g. -10, for free space).
+      'surface': {'z_m': 0.28, 'stiffness_n_per_m': 3000.0},
       'arrive_tolerance_m': 0.005,
       'duration_s': 180.0,
       'end_linger_s': 0.5,

@@ -10,14 +10,16 @@ One control period (``period_s``, 5 ms as the thesis's FRI loop):
      its timeout is an ``fsm.Fault`` (cleared by the next message);
   3. robot events: arrival at the target waypoint, the end of the force
      task, contacts (external force above ``contact_threshold_n``, ending
-     below half of it);
-  4. FSM transitions, whose actions set the motion: hand guiding
-     (admittance: velocity = ``admittance`` x external force), going to a
-     waypoint (proportional, at most ``max_speed``), the task (holding
-     still for its duration), stopped;
+     below half of it; during the task, less the surface's reaction to it);
+  4. FSM transitions, whose actions set the motion (``Motion``,
+     ``motion_velocity``): hand guiding (admittance: velocity =
+     ``admittance`` x external force), going to a waypoint (proportional,
+     at most ``max_speed``), the task (force regulation along its axis),
+     back to the waypoint after it, stopped;
   5. safety: the velocity limit of the closest confident, unoccluded body
-     part (``safety.separation_monitor``, jitted) scales the command, in
-     every phase, hand guiding included;
+     part (``safety.separation_monitor``, jitted) scales the command of
+     every autonomous motion; hand guiding follows the force as in ch. 3.5
+     unless ``ssm_in_teach`` (``applied_scaling``);
   6. send the command to the robot adapter and log the period.
 
 The robot is ``controller.robot``: ``'simulated'`` (``robot.SimulatedArm``),
@@ -46,6 +48,7 @@ import math
 import os
 import threading
 import time
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -64,11 +67,13 @@ def make_robot(cfg) -> robot.RobotAdapter:
   kind = cfg['robot']
   arm_config = robot.check_arm_config(robot.ArmConfig(**cfg['arm']))
   start = tuple(cfg['start'])
+  surface = cfg.get('surface')
+  surface = None if not surface else (surface['z_m'], surface['stiffness_n_per_m'])
   if kind == 'simulated':
-    return robot.SimulatedArm(arm_config, position=start)
+    return robot.SimulatedArm(arm_config, position=start, surface=surface)
   if kind == 'scenario':
     from gesture_jax.runtime import scenario  # pylint: disable=import-outside-toplevel
-    return scenario.ScenarioArm(arm_config, position=start)
+    return scenario.ScenarioArm(arm_config, position=start, surface=surface)
   module, sep, name = kind.partition(':')
   if not sep:
     raise ValueError(f"controller.robot = {kind!r}: use 'simulated', 'scenario' or "
@@ -91,6 +96,224 @@ def robot_box(position, camera) -> tuple[tuple[float, float, float, float], floa
   v = camera['height'] / 2 + f * cam[1] / cam[2]
   half = 0.5 * f * camera['robot_size_m'] / cam[2]
   return (u - half, v - half, u + half, v + half), float(cam[2])
+
+
+# ----------------------------------------------------------------------------
+# One control period's motion: pure pieces (the loop below and the tests use them)
+# ----------------------------------------------------------------------------
+
+
+class Motion(NamedTuple):
+  """What the arm is doing, as the FSM's actions set it.
+
+  Attributes:
+    guiding: hand guiding (TEACH).
+    stopped: soft or monitored stop.
+    goal: ``('goto', index, pose [3])`` (to a waypoint, or back to it after
+      its task), ``('task', index)`` (the force task there) or None.
+    task_elapsed: seconds of the force task done.
+    pressing: the force task, or the way back to its waypoint (when the
+      arm leaves the surface it pressed on).
+  """
+  guiding: bool = False
+  stopped: bool = False
+  goal: tuple | None = None
+  task_elapsed: float = 0.0
+  pressing: bool = False
+
+
+class MotionConfig(NamedTuple):
+  """The controller's motion settings (``controller.*`` of the runtime config).
+
+  Attributes:
+    admittance: hand guiding, m/s per N: the velocity follows the force (ch. 3.5).
+    position_gain: going to a waypoint, 1/s (ours).
+    max_speed: every command's cap, m/s (ch. 3.5: the highest limit, 0.3 m/s).
+    task_admittance: the force task's regulation, m/s per N of force error (ours).
+    task_force_n, task_axis: the task (ch. 3.5: 30 N downwards).
+    ssm_in_teach: also scale hand guiding by speed and separation
+      monitoring. False (the default): in TEACH "the velocity simply follows
+      the force applied to the robot" (ch. 3.5, Fig. 3.15); see the README.
+  """
+  admittance: float = 0.01
+  position_gain: float = 2.0
+  max_speed: float = safety.FAR_VELOCITY
+  task_admittance: float = 0.002
+  task_force_n: float = fsm.TASK_FORCE_N
+  task_axis: tuple[float, float, float] = fsm.TASK_AXIS
+  ssm_in_teach: bool = False
+
+
+def apply_actions(motion: Motion, actions, state: fsm.FsmState) -> Motion:
+  """The motion after the FSM's ``actions``, which led to ``state``; pure."""
+  for action in actions:
+    if isinstance(action, fsm.HandGuiding):
+      motion = motion._replace(guiding=action.on)
+    elif isinstance(action, fsm.GoTo):
+      motion = motion._replace(goal=('goto', action.index, np.asarray(action.pose, np.float64)),
+                               stopped=False)
+    elif isinstance(action, fsm.ApplyForce):
+      motion = motion._replace(goal=('task', state.target), task_elapsed=0.0)
+    elif isinstance(action, (fsm.SoftStop, fsm.MonitoredStop)):
+      motion = motion._replace(stopped=True)
+    elif isinstance(action, fsm.Resume):
+      motion = motion._replace(stopped=False)
+    elif isinstance(action, fsm.End):
+      motion = motion._replace(goal=None, guiding=False)
+  if state.phase is fsm.Phase.DONE:
+    motion = motion._replace(goal=None)
+  pressing = motion.goal is not None and state.step in (fsm.Step.TASK, fsm.Step.RETURN)
+  return motion._replace(pressing=pressing)
+
+
+def robot_events(motion: Motion, phase: fsm.Phase, pose, *, period_s: float, tolerance_m: float,
+                 task_duration_s: float) -> tuple[Motion, tuple]:
+  """Arrival at the goal's waypoint, the end of the force task; pure.
+
+  The task's time runs only while the replay moves (not while stopped) and
+  counts from its start, the approach to the surface included (ours: a task
+  that finds no surface still ends).
+
+  Returns:
+    ``(motion, events)``: at most one ``WaypointReached`` or ``TaskDone``.
+  """
+  if phase is not fsm.Phase.REPLAY or motion.stopped or motion.goal is None:
+    return motion, ()
+  if motion.goal[0] == 'goto':
+    near = np.linalg.norm(motion.goal[2] - np.asarray(pose, np.float64)) < tolerance_m
+    return motion, ((fsm.WaypointReached(motion.goal[1]),) if near else ())
+  elapsed = motion.task_elapsed + period_s
+  motion = motion._replace(task_elapsed=elapsed)
+  return motion, ((fsm.TaskDone(motion.goal[1]),) if elapsed >= task_duration_s else ())
+
+
+def step_fsm(state: fsm.FsmState, motion: Motion, event,
+             fsm_config: fsm.FsmConfig) -> tuple[fsm.FsmState, Motion, tuple]:
+  """One FSM transition and the motion its actions set: ``(state, motion, actions)``; pure."""
+  new, actions = fsm.transition(state, event, fsm_config)
+  if len(actions) == 1 and isinstance(actions[0], fsm.Ignored):
+    return new, motion, actions
+  return new, apply_actions(motion, actions, new), actions
+
+
+def robot_step(state: fsm.FsmState, motion: Motion, contact: bool, pose, force, *,
+               fsm_config: fsm.FsmConfig, motion_cfg: MotionConfig, period_s: float,
+               tolerance_m: float, threshold_n: float):
+  """A control period's robot events (contact, arrival, task end) through the FSM; pure.
+
+  Args:
+    state, motion: the FSM state and the motion now.
+    contact: whether a contact is in progress (started above ``threshold_n``,
+      it ends below half of it; ``contact_force`` measures it).
+    pose, force: the arm's position [3] (m) and external force [3] (N).
+    fsm_config, motion_cfg: the session's settings.
+    period_s, tolerance_m: the control period; how near a waypoint counts
+      as reached.
+    threshold_n: the contact threshold.
+
+  Returns:
+    ``(state, motion, contact, steps)``; ``steps`` are the transitions made,
+    ``(before, event, after, actions)`` in order.
+  """
+  steps = []
+
+  def fold(event):
+    nonlocal state, motion
+    before = state
+    state, motion, actions = step_fsm(state, motion, event, fsm_config)
+    steps.append((before, event, state, actions))
+
+  touch_n = contact_force(force, motion, motion_cfg)
+  if not contact and touch_n > threshold_n:
+    contact = True
+    fold(fsm.ContactStart())
+  elif contact and touch_n < threshold_n / 2:
+    contact = False
+    fold(fsm.ContactEnd())
+  motion, events = robot_events(motion, state.phase, pose, period_s=period_s,
+                                tolerance_m=tolerance_m, task_duration_s=fsm_config.task_duration_s)
+  for event in events:
+    fold(event)
+  return state, motion, contact, tuple(steps)
+
+
+def task_reaction(force, axis) -> float:
+  """How hard the surface pushes back against the task's push (N, >= 0): -force . axis."""
+  return max(-float(np.dot(np.asarray(force, np.float64), axis)), 0.0)
+
+
+def contact_force(force, motion: Motion, config: MotionConfig) -> float:
+  """The external force (N) that counts as a contact this period.
+
+  During the force task and the way back from it, the surface's reaction
+  along the task axis, up to the task's force, is the task's own and does
+  not count; the rest does (a lateral push, a pull, a reaction beyond the
+  task's force). A push along the axis while the task presses hides in the
+  task's force: only the force sensor's excess over it can tell.
+  """
+  force = np.asarray(force, np.float64)
+  if not motion.pressing:
+    return float(np.linalg.norm(force))
+  axis = np.asarray(config.task_axis, np.float64)
+  explained = -min(task_reaction(force, axis), config.task_force_n) * axis
+  return float(np.linalg.norm(force - explained))
+
+
+def motion_velocity(motion: Motion, phase: fsm.Phase, pose, force,
+                    config: MotionConfig) -> np.ndarray:
+  """The commanded velocity [3] (m/s) before safety scaling, at most ``max_speed``; pure.
+
+  Hand guiding (TEACH): ``admittance`` x the external force. To a waypoint:
+  ``position_gain`` x the way left. The force task: along its axis,
+  ``task_admittance`` x (task force - the surface's reaction), so the arm
+  presses until the surface pushes back with the task's force.
+  """
+  velocity = np.zeros(3)
+  moving = phase is fsm.Phase.REPLAY and not motion.stopped and motion.goal is not None
+  if phase is fsm.Phase.TEACH and motion.guiding:
+    velocity = config.admittance * np.asarray(force, np.float64)
+  elif moving and motion.goal[0] == 'goto':
+    velocity = config.position_gain * (motion.goal[2] - np.asarray(pose, np.float64))
+  elif moving:
+    axis = np.asarray(config.task_axis, np.float64)
+    error = config.task_force_n - task_reaction(force, axis)
+    velocity = config.task_admittance * error * axis
+  norm = float(np.linalg.norm(velocity))
+  if norm > config.max_speed:
+    velocity = velocity * (config.max_speed / norm)
+  return velocity
+
+
+def applied_scaling(scaling: float, motion: Motion, phase: fsm.Phase,
+                    config: MotionConfig) -> float:
+  """The speed and separation factor the command gets: ``scaling``, or 1 while hand guiding.
+
+  Speed and separation monitoring scales every autonomous motion (INIT,
+  the replay's moves, its force task). Hand guiding follows the force
+  (ch. 3.5) unless ``config.ssm_in_teach``.
+  """
+  if phase is fsm.Phase.TEACH and motion.guiding and not config.ssm_in_teach:
+    return 1.0
+  return float(scaling)
+
+
+def motion_config(cfg, fsm_config: fsm.FsmConfig) -> MotionConfig:
+  """The ``MotionConfig`` of a ``controller`` config mapping; ValueError naming a bad key."""
+  values = {}
+  for key in ('admittance', 'position_gain', 'max_speed', 'task_admittance'):
+    value = cfg.get(key, MotionConfig._field_defaults[key])
+    try:
+      ok = math.isfinite(float(value)) and float(value) > 0
+    except (TypeError, ValueError):
+      ok = False
+    if not ok:
+      raise ValueError(f'controller.{key} = {value!r} must be a positive number')
+    values[key] = float(value)
+  ssm_in_teach = cfg.get('ssm_in_teach', False)
+  if not isinstance(ssm_in_teach, bool):
+    raise ValueError(f'controller.ssm_in_teach = {ssm_in_teach!r} must be True or False')
+  return MotionConfig(**values, task_force_n=fsm_config.task_force_n,
+                      task_axis=fsm_config.task_axis, ssm_in_teach=ssm_in_teach)
 
 
 class _Session:
@@ -164,6 +387,7 @@ def run(ctx) -> int:  # pylint: disable=too-many-locals,too-many-branches,too-ma
   """The controller loop; returns 0 when the session ends (END) or is shut down."""
   cfg = ctx.config['controller']
   fsm_config = fsm.make_config(cfg['gestures'])
+  motion_cfg = motion_config(cfg, fsm_config)
   safety_config = safety.check_config(safety.SafetyConfig(**cfg['safety']))
   arm = make_robot(cfg)
   scenario_mode = cfg['robot'] == 'scenario'
@@ -183,7 +407,11 @@ def run(ctx) -> int:  # pylint: disable=too-many-locals,too-many-branches,too-ma
   timeouts = {
       'skeleton': float(cfg['skeleton_timeout_s']), 'gesture': float(cfg['gesture_timeout_s'])
   }
-  threshold = float(cfg['contact_threshold_n'])
+  step_args = {
+      'fsm_config': fsm_config, 'motion_cfg': motion_cfg, 'period_s': period,
+      'tolerance_m': float(cfg['arrive_tolerance_m']),
+      'threshold_n': float(cfg['contact_threshold_n'])
+  }
 
   t0 = time.time()
   session = _Session(os.path.join(ctx.run_dir, 'session.json'), t0, cfg['log_window_s'])
@@ -192,19 +420,17 @@ def run(ctx) -> int:  # pylint: disable=too-many-locals,too-many-branches,too-ma
   joint_depth = np.full((messages.BODY_JOINTS,), np.nan, np.float32)
   last = {'skeleton': None, 'gesture': None}
   faulted = set()
-  contact = guiding = stopped = False
-  goal = None  # ('goto', index, pose) | ('task', index)
-  task_elapsed = 0.0
+  contact = False
+  motion = Motion()
   end_at = None
   counts = {'ticks': 0, 'late_ticks': 0, 'events': 0, 'ignored': 0}
   status_seq, status_at = 0, 0.0
   reason = ''
   changed = False  # the phase changed since the last status
 
-  def apply(event, now):
-    nonlocal state, guiding, stopped, goal, task_elapsed, end_at, reason, changed
-    before = state
-    state, actions = fsm.transition(state, event, fsm_config)
+  def record(before, event, after, actions, now):
+    """Counts and logs one transition, ``before`` -> ``after``."""
+    nonlocal end_at, reason, changed
     counts['events'] += 1
     if len(actions) == 1 and isinstance(actions[0], fsm.Ignored):
       counts['ignored'] += 1
@@ -214,32 +440,29 @@ def run(ctx) -> int:  # pylint: disable=too-many-locals,too-many-branches,too-ma
       return
     for action in actions:
       session.actions.append(_action_record(session.rel(now), action))
-      if isinstance(action, fsm.HandGuiding):
-        guiding = action.on
-      elif isinstance(action, fsm.GoTo):
-        goal, stopped = ('goto', action.index, np.asarray(action.pose)), False
-      elif isinstance(action, fsm.ApplyForce):
-        goal, task_elapsed = ('task', state.target), 0.0
-      elif isinstance(action, (fsm.SoftStop, fsm.MonitoredStop)):
-        stopped = True
+      if isinstance(action, (fsm.SoftStop, fsm.MonitoredStop)):
         reason = getattr(action, 'reason', 'soft stop (Stop gesture)')
       elif isinstance(action, fsm.Resume):
-        stopped, reason = False, ''
+        reason = ''
       elif isinstance(action, fsm.End):
-        goal, guiding, end_at = None, False, now + float(cfg['end_linger_s'])
-    if state.phase is fsm.Phase.DONE:
-      goal = None
-    if state.phase is not before.phase:
+        end_at = now + float(cfg['end_linger_s'])
+    if after.phase is not before.phase:
       changed = True
       session.transitions.append({
           't':
               session.rel(now), 'from':
                   before.phase.value, 'to':
-                      state.phase.value,
+                      after.phase.value,
           'event':
               type(event).__name__ + (f' {event.label}' if isinstance(event, fsm.Gesture) else '')
       })
-      log.info('%s -> %s (%s)', before.phase.value, state.phase.value, event)
+      log.info('%s -> %s (%s)', before.phase.value, after.phase.value, event)
+
+  def apply(event, now):
+    nonlocal state, motion
+    before = state
+    state, motion, actions = step_fsm(state, motion, event, fsm_config)
+    record(before, event, state, actions, now)
 
   def fault(source, why, now):
     if source not in faulted:
@@ -317,37 +540,17 @@ def run(ctx) -> int:  # pylint: disable=too-many-locals,too-many-branches,too-ma
             apply(fsm.Initialized(), now)
         force = np.asarray(arm.read_external_force(), np.float64)
         force_n = float(np.linalg.norm(force))
-        if not contact and force_n > threshold:
-          contact = True
-          apply(fsm.ContactStart(), now)
-        elif contact and force_n < threshold / 2:
-          contact = False
-          apply(fsm.ContactEnd(), now)
-        moving = state.phase is fsm.Phase.REPLAY and not stopped
-        if moving and goal is not None and goal[0] == 'goto':
-          if np.linalg.norm(goal[2] - pose) < cfg['arrive_tolerance_m']:
-            apply(fsm.WaypointReached(goal[1]), now)
-        elif moving and goal is not None and goal[0] == 'task':
-          task_elapsed += period
-          if task_elapsed >= fsm_config.task_duration_s:
-            apply(fsm.TaskDone(goal[1]), now)
+        state, motion, contact, steps = robot_step(state, motion, contact, pose, force, **step_args)
+        for before, event, after, actions in steps:
+          record(before, event, after, actions, now)
         # 4. Motion.
-        velocity = np.zeros(3)
-        moving = state.phase is fsm.Phase.REPLAY and not stopped
-        if state.phase is fsm.Phase.TEACH and guiding:
-          velocity = float(cfg['admittance']) * force
-        elif moving and goal is not None and goal[0] == 'goto':
-          velocity = float(cfg['position_gain']) * (goal[2] - pose)
-        speed_cap = float(cfg['max_speed'])
-        norm = float(np.linalg.norm(velocity))
-        if norm > speed_cap:
-          velocity *= speed_cap / norm
+        velocity = motion_velocity(motion, state.phase, pose, force, motion_cfg)
         # 5. Safety.
         box, robot_z = robot_box(pose, camera)
         out = jax.device_get(
             monitor(keypoints, joint_depth, np.asarray(box, np.float32), np.float32(robot_z),
                     velocity.astype(np.float32), safety_config))
-        scaling = float(out.scaling)
+        scaling = applied_scaling(float(out.scaling), motion, state.phase, motion_cfg)
         command = velocity * scaling
         # 6. Robot.
         arm.send_velocity(command)

@@ -10,8 +10,10 @@ The experiment (ch. 3.5):
     starts the Teach phase.
   * TEACH: hand guiding. Record (L) stores the current end-effector pose as
     a waypoint; Replay (A) ends teaching and goes to the first waypoint.
-  * REPLAY: for each waypoint in turn, move there (``Step.GO_TO``), then run
-    the task, 30 N for 2 s along the vertical (``Step.TASK``), then move on.
+  * REPLAY: for each waypoint in turn, move there (``Step.GO_TO``), run the
+    task, 30 N for 2 s along the vertical (``Step.TASK``), go back to the
+    waypoint (``Step.RETURN``: "the robot goes back to its waypoint and
+    moves to the next ones"), then move on.
     Stop (5) soft-stops the robot (STOPPED) until Resume (Y). An external
     force gives a monitored stop that lasts until the contact ends, after
     which the motion resumes by itself (ch. 3.5, Fig. 3.15 at t = 162 s).
@@ -102,6 +104,7 @@ class Phase(enum.Enum):
 class Step(enum.Enum):
   GO_TO = 'go_to'  # moving to waypoint ``target``
   TASK = 'task'  # applying the force task at it
+  RETURN = 'return'  # back to waypoint ``target`` after the task (ch. 3.5)
 
 
 # ----------------------------------------------------------------------------
@@ -195,7 +198,8 @@ class FsmState:
     waypoints: recorded end-effector poses, in recording order.
     target: REPLAY / STOPPED: the index of the waypoint being visited (also
       kept through a monitored stop of a replay).
-    step: REPLAY / STOPPED: moving to the target or doing the task there.
+    step: REPLAY / STOPPED: moving to the target, doing the task there, or
+      going back to it after the task.
     resume_to: MONITORED_STOP: the phase to return to when it ends.
     holds: MONITORED_STOP: its active causes, ``(cause, reason)`` pairs; the
       cause is ``'contact'`` or ``'fault:<source>'``.
@@ -383,20 +387,23 @@ def _teach(state, event, command, config):
 def _replay(state, event, command, config):
   if command == 'stop':
     return dataclasses.replace(state, phase=Phase.STOPPED), (SoftStop(),)
-  if isinstance(event, WaypointReached) and state.step is Step.GO_TO:
+  if isinstance(event, WaypointReached) and state.step in (Step.GO_TO, Step.RETURN):
     if event.index != state.target:
       return _ignore(state, event, f'stale: the target is waypoint {state.target}')
-    return (dataclasses.replace(state, step=Step.TASK), (ApplyForce(config.task_force_n,
-                                                                    config.task_duration_s,
-                                                                    config.task_axis),))
-  if isinstance(event, TaskDone) and state.step is Step.TASK:
-    if event.index != state.target:
-      return _ignore(state, event, f'stale: the task runs at waypoint {state.target}')
-    following = state.target + 1
+    if state.step is Step.GO_TO:
+      return (dataclasses.replace(state, step=Step.TASK), (ApplyForce(config.task_force_n,
+                                                                      config.task_duration_s,
+                                                                      config.task_axis),))
+    following = state.target + 1  # back at the waypoint after its task: the next one
     if following < len(state.waypoints):
       return (dataclasses.replace(state, target=following,
                                   step=Step.GO_TO), (GoTo(following, state.waypoints[following]),))
     return dataclasses.replace(state, phase=Phase.DONE, target=0, step=Step.GO_TO), ()
+  if isinstance(event, TaskDone) and state.step is Step.TASK:
+    if event.index != state.target:
+      return _ignore(state, event, f'stale: the task runs at waypoint {state.target}')
+    return (dataclasses.replace(state, step=Step.RETURN), (GoTo(state.target,
+                                                                state.waypoints[state.target]),))
   return _ignore(
       state, event, f'{_describe(event, command)} does nothing in replay ({state.step.value} '
       f'waypoint {state.target})')

@@ -19,7 +19,9 @@ velocity it sends.
 ``SimulatedArm`` is the built-in implementation: a point-mass end effector
 in 3D whose velocity tracks the command with a first-order lag (time
 constant ``lag_s``, exact discretization) and an acceleration limit, with
-scripted external forces. Its step is the pure ``arm_step``; each step moves
+scripted external forces and, optionally, a work surface (a horizontal
+spring below the arm, ``surface_reaction``: what the force task presses
+on). Its step is the pure ``arm_step``; each step moves
 the velocity towards the command along the straight line between them, so
 the speed never exceeds the larger of the current speed and the commanded
 one, and a stop takes ``stopping_time`` to bring the speed below a
@@ -226,6 +228,17 @@ def stopping_time(speed: float, config: ArmConfig, threshold: float = STOPPED_SP
   return periods * config.period_s
 
 
+def surface_reaction(position, surface_z_m: float, stiffness_n_per_m: float) -> np.ndarray:
+  """The work surface's push [3] (N) on an end effector at ``position`` [3] m; pure.
+
+  The surface is the plane z = ``surface_z_m`` (base frame, z up), a spring
+  of ``stiffness_n_per_m``: below it, it pushes up in proportion to the
+  depth; above it, nothing.
+  """
+  depth = max(float(surface_z_m) - float(np.asarray(position)[2]), 0.0)
+  return np.array([0.0, 0.0, float(stiffness_n_per_m) * depth])
+
+
 # ----------------------------------------------------------------------------
 # The simulated arm: adapter
 # ----------------------------------------------------------------------------
@@ -242,13 +255,22 @@ class SimulatedArm(RobotAdapter):
     forces: scripted external forces, ``[(t_start, t_end, (fx, fy, fz)), ...]``
       in seconds of simulated time and newtons.
     position: the initial end-effector position [3], metres.
+    surface: ``(z_m, stiffness_n_per_m)`` of a work surface below the arm
+      (``surface_reaction``), or None for free space.
   """
 
   def __init__(self, config: ArmConfig = ArmConfig(), forces: Sequence = (),
-               position=(0.0, 0.0, 0.0)):
+               position=(0.0, 0.0, 0.0), surface=None):
     self.config = check_arm_config(config)
     self.schedule = make_schedule(forces)
     self.state = init_arm(position)
+    self.surface = None
+    if surface is not None:
+      z, stiffness = (float(v) for v in surface)
+      if not (math.isfinite(z) and math.isfinite(stiffness) and stiffness > 0):
+        raise ValueError(f'surface = {tuple(surface)!r}: needs a finite height and a positive '
+                         'stiffness (z_m, stiffness_n_per_m)')
+      self.surface = (z, stiffness)
 
   @property
   def period_s(self) -> float:
@@ -273,4 +295,7 @@ class SimulatedArm(RobotAdapter):
     return np.asarray(self.state.velocity)
 
   def read_external_force(self) -> np.ndarray:
-    return np.asarray(_external_force(self.time_s, self.schedule))
+    force = np.asarray(_external_force(self.time_s, self.schedule), np.float64)
+    if self.surface is not None:
+      force = force + surface_reaction(self.read_pose(), *self.surface)
+    return force

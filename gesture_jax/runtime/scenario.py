@@ -94,12 +94,13 @@ class Beat(NamedTuple):
   touch_n: tuple[float, float, float] | None = None
 
 
-# ch. 3.5: teach two waypoints (L, L), replay (A), stop (5) and resume (Y),
+# ch. 3.5: teach two waypoints (L, L) a few cm above the simulated work
+# surface (the config's controller.surface, z = 0.28 m), replay (A), stop (5) and resume (Y),
 # an external contact (a monitored stop that ends with the contact), reteach
 # (7) one waypoint (L), replay it (F) and end (2). The person comes closer
 # during the replay (the robot slows down) and steps back before it ends.
 SESSION = (
-    Beat('L', 'teach', 2.5, 1.0, 1.8, guide_to=(0.60, 0.15, 0.35)),
+    Beat('L', 'teach', 2.5, 1.0, 1.8, guide_to=(0.60, 0.15, 0.31)),
     Beat('L', 'teach', 2.5, 1.0, 1.8, guide_to=(0.45, -0.20, 0.30)),
     Beat('A', 'teach', 0.5, 1.0, 2.0),
     Beat('5', 'replay', 1.0, 1.0, 1.3),
@@ -233,8 +234,9 @@ def operator_force(act: Act, position) -> np.ndarray:
 class ScenarioArm(robot_lib.SimulatedArm):
   """The simulated arm plus the person's hand on it (``set_contact``)."""
 
-  def __init__(self, config: robot_lib.ArmConfig = robot_lib.ArmConfig(), position=ROBOT_START):
-    super().__init__(config, position=position)
+  def __init__(self, config: robot_lib.ArmConfig = robot_lib.ArmConfig(), position=ROBOT_START,
+               surface=None):
+    super().__init__(config, position=position, surface=surface)
     self.contact = np.zeros(3)
 
   def set_contact(self, force) -> None:
@@ -378,7 +380,8 @@ def activations_from_single_frames(log: Mapping, frames: int = 5) -> list[dict]:
 
 def check_session(log: Mapping, *, stop_time_s: float, arm: robot_lib.ArmConfig,
                   expected_phases: Sequence[str] = SESSION_PHASES,
-                  expected_waypoints: Sequence[int] = SESSION_WAYPOINTS) -> dict:
+                  expected_waypoints: Sequence[int] = SESSION_WAYPOINTS,
+                  ssm_in_teach: bool = False) -> dict:
   """The acceptance checks of a finished session; ``{check: (ok, detail)}``.
 
   Args:
@@ -386,6 +389,8 @@ def check_session(log: Mapping, *, stop_time_s: float, arm: robot_lib.ArmConfig,
     stop_time_s: the configured time within which a Stop must stop the arm.
     arm: the arm's dynamics (for the speed allowance after a limit drops).
     expected_phases, expected_waypoints: what the script should produce.
+    ssm_in_teach: the controller's setting; False: hand guiding follows the
+      force (ch. 3.5), so the speed limit is checked outside TEACH only.
   """
   control = log['control']
   t = np.asarray(control['t'], np.float64)
@@ -407,9 +412,13 @@ def check_session(log: Mapping, *, stop_time_s: float, arm: robot_lib.ArmConfig,
   # Commanded: never above the limit. Measured: the arm cannot stop at
   # once when the limit drops, so within the stopping time of the speed it
   # had, the allowance is the highest limit of that window.
-  command_excess = float(np.max(command - limit, initial=0.0))
+  # Hand guiding is exempt unless the controller scaled it too, and so is
+  # the stopping time after it.
+  exempt = np.asarray([p == 'teach' and not ssm_in_teach for p in control['phase']], bool)
+  bound = np.where(exempt, np.inf, limit)
+  command_excess = float(np.max(np.where(exempt, 0.0, command - limit), initial=0.0))
   window = robot_lib.stopping_time(max(float(np.max(speed, initial=0.0)), 1e-3), arm)
-  allowed = np.array([limit[(t >= ti - window) & (t <= ti)].max() for ti in t]) if len(t) else t
+  allowed = np.array([bound[(t >= ti - window) & (t <= ti)].max() for ti in t]) if len(t) else t
   speed_excess = float(np.max(speed - allowed, initial=0.0))
   results['speed_within_limit'] = (command_excess <= 1e-6 and speed_excess <= 1e-6,
                                    f'commanded above limit by {command_excess:.2e} m/s at most, '

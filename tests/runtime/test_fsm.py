@@ -49,6 +49,8 @@ STATES = {
     'go to 0': S(Phase.REPLAY),
     'task at 0': S(Phase.REPLAY, step=Step.TASK),
     'task at 1 (last)': S(Phase.REPLAY, target=1, step=Step.TASK),
+    'returning to 0': S(Phase.REPLAY, step=Step.RETURN),
+    'returning to 1 (last)': S(Phase.REPLAY, target=1, step=Step.RETURN),
     'soft-stopped going to 1': S(Phase.STOPPED, target=1),
     'contact stop going to 1': S(MS, target=1, resume_to=Phase.REPLAY, holds=(CONTACT,)),
     'fault stop in task 0': S(MS, step=Step.TASK, resume_to=Phase.STOPPED, holds=(FAULT,)),
@@ -90,7 +92,8 @@ EXPECTED = {
     },
     'task at 0': {
         '5': (S(Phase.STOPPED, step=Step.TASK), (SoftStop(),)),
-        'task done 0': (S(Phase.REPLAY, target=1), (GoTo(1, W[1]),)),
+        # ch. 3.5: after the task, back to the waypoint first.
+        'task done 0': (S(Phase.REPLAY, step=Step.RETURN), (GoTo(0, W[0]),)),
         'contact': (S(MS, step=Step.TASK, resume_to=Phase.REPLAY,
                       holds=(CONTACT,)), (MonitoredStop('external force'),)),
         'fault': (S(MS, step=Step.TASK, resume_to=Phase.STOPPED,
@@ -100,12 +103,32 @@ EXPECTED = {
     },
     'task at 1 (last)': {
         '5': (S(Phase.STOPPED, target=1, step=Step.TASK), (SoftStop(),)),
-        'task done 1': (S(Phase.DONE), ()),
+        'task done 1': (S(Phase.REPLAY, target=1, step=Step.RETURN), (GoTo(1, W[1]),)),
         'contact': (S(MS, target=1, step=Step.TASK, resume_to=Phase.REPLAY,
                       holds=(CONTACT,)), (MonitoredStop('external force'),)),
         'fault': (S(MS, target=1, step=Step.TASK, resume_to=Phase.STOPPED,
                     holds=(FAULT,)), (MonitoredStop(FAULT[1]),)),
         'fault 2': (S(MS, target=1, step=Step.TASK, resume_to=Phase.STOPPED,
+                      holds=(FAULT2,)), (MonitoredStop(FAULT2[1]),)),
+    },
+    'returning to 0': {
+        'reached 0': (S(Phase.REPLAY, target=1), (GoTo(1, W[1]),)),  # then the next one
+        '5': (S(Phase.STOPPED, step=Step.RETURN), (SoftStop(),)),
+        'contact': (S(MS, step=Step.RETURN, resume_to=Phase.REPLAY,
+                      holds=(CONTACT,)), (MonitoredStop('external force'),)),
+        'fault': (S(MS, step=Step.RETURN, resume_to=Phase.STOPPED,
+                    holds=(FAULT,)), (MonitoredStop(FAULT[1]),)),
+        'fault 2': (S(MS, step=Step.RETURN, resume_to=Phase.STOPPED,
+                      holds=(FAULT2,)), (MonitoredStop(FAULT2[1]),)),
+    },
+    'returning to 1 (last)': {
+        'reached 1': (S(Phase.DONE), ()),
+        '5': (S(Phase.STOPPED, target=1, step=Step.RETURN), (SoftStop(),)),
+        'contact': (S(MS, target=1, step=Step.RETURN, resume_to=Phase.REPLAY,
+                      holds=(CONTACT,)), (MonitoredStop('external force'),)),
+        'fault': (S(MS, target=1, step=Step.RETURN, resume_to=Phase.STOPPED,
+                    holds=(FAULT,)), (MonitoredStop(FAULT[1]),)),
+        'fault 2': (S(MS, target=1, step=Step.RETURN, resume_to=Phase.STOPPED,
                       holds=(FAULT2,)), (MonitoredStop(FAULT2[1]),)),
     },
     'soft-stopped going to 1': {
@@ -213,7 +236,7 @@ def _run(events, state=FsmState(), config=CONFIG):
 def _replay(n):
   events = []
   for i in range(n):
-    events += [fsm.WaypointReached(i), fsm.TaskDone(i)]
+    events += [fsm.WaypointReached(i), fsm.TaskDone(i), fsm.WaypointReached(i)]
   return events
 
 
@@ -223,7 +246,8 @@ def test_thesis_scenario():
   events = ([fsm.Initialized(), g('L', (0.1, 0, 0)),
              g('L',
                (0.2, 0, 0)), g('A')] + _replay(1) + [g('5'), g('Y')] +
-            [fsm.WaypointReached(1), fsm.TaskDone(1)] +
+            [fsm.WaypointReached(1),
+             fsm.TaskDone(1), fsm.WaypointReached(1)] +
             [g('7'), g('L', (0.3, 0, 0)), g('F')] + _replay(1) + [g('2')])
   state, phases, actions = _run(events)
   assert phases == [
@@ -238,9 +262,37 @@ def test_thesis_scenario():
       RecordWaypoint(0, (0.3, 0.0, 0.0))
   ]
   gotos = [a for a in actions if isinstance(a, GoTo)]
-  assert gotos == [GoTo(0, (0.1, 0, 0)), GoTo(1, (0.2, 0, 0)), GoTo(0, (0.3, 0, 0))]
+  # Each waypoint twice: going there, and back there after its task.
+  assert gotos == [
+      GoTo(0, (0.1, 0, 0)),
+      GoTo(0, (0.1, 0, 0)),
+      GoTo(1, (0.2, 0, 0)),
+      GoTo(1, (0.2, 0, 0)),
+      GoTo(0, (0.3, 0, 0)),
+      GoTo(0, (0.3, 0, 0))
+  ]
   assert sum(isinstance(a, ApplyForce) for a in actions) == 3
   assert state.phase is Phase.END and actions[-1] == End()
+
+
+def test_after_the_task_the_robot_returns_to_its_waypoint_then_visits_the_next():
+  """ch. 3.5: "Once the task has been executed, the robot goes back to its waypoint and moves to
+  the next ones"; reaching the waypoint on the way back does not start its task again."""
+  state, steps = STATES['go to 0'], []
+  for event in _replay(2):
+    state, actions = fsm.transition(state, event, CONFIG)
+    steps.append((state.phase, state.target, state.step, actions))
+  assert steps == [
+      (Phase.REPLAY, 0, Step.TASK, DOWN_30N_2S),
+      (Phase.REPLAY, 0, Step.RETURN, (GoTo(0, W[0]),)),
+      (Phase.REPLAY, 1, Step.GO_TO, (GoTo(1, W[1]),)),
+      (Phase.REPLAY, 1, Step.TASK, DOWN_30N_2S),
+      (Phase.REPLAY, 1, Step.RETURN, (GoTo(1, W[1]),)),
+      (Phase.DONE, 0, Step.GO_TO, ()),
+  ]
+  # The task is not done twice: a second TaskDone on the way back is ignored.
+  _, (ignored,) = fsm.transition(S(Phase.REPLAY, step=Step.RETURN), fsm.TaskDone(0), CONFIG)
+  assert isinstance(ignored, Ignored)
 
 
 def test_contact_during_replay_resumes_by_itself_a_fault_needs_resume():

@@ -59,11 +59,20 @@ def test_scenario_end_to_end(tmp_path):
   pids = [n['pids'][0] for n in result['nodes'].values()]
   assert len(set(pids)) == 4 and os.getpid() not in pids
   # The contact stop of the script, and the speed never above the limit
-  # of the distance measured at that period.
+  # of the distance measured at that period, but in hand guiding, where the
+  # velocity follows the force (ch. 3.5).
   control = log['control']
   speed, limit = np.asarray(control['command_speed']), np.asarray(control['limit'])
-  assert np.all(speed <= limit + 1e-6)
+  phase = np.asarray(control['phase'])
+  assert np.all(speed[phase != 'teach'] <= limit[phase != 'teach'] + 1e-6)
   assert 'monitored_stop' in control['phase']
+  # Each waypoint's task pressed on the simulated surface, and the arm went
+  # back to the waypoint after it (ch. 3.5): two GoTo actions per waypoint.
+  gotos = [(a['index'], tuple(a['pose'])) for a in log['actions'] if a['action'] == 'GoTo']
+  assert len(gotos) == 2 * sum(checks['waypoints'][1])
+  assert gotos[0::2] == gotos[1::2]
+  force = np.asarray(control['force'])
+  assert 25.0 < force[phase == 'replay'].max() < 40.0
   assert os.path.getsize(report['timeline']) > 10_000
 
 

@@ -169,12 +169,20 @@ def test_check_session_passes_a_good_log_and_names_each_failure():
   # A single-frame activation (seq 5 is a one-frame false positive).
   bad = dict(good, activations=[{'seq': 5, 'label': 'A'}])
   assert not scenario.check_session(bad, stop_time_s=0.05, arm=arm)['no_single_frame_activation'][0]
-  # Commanded above the limit.
-  over = _log(speed, limit, command=[0.31] + speed[1:], actions=actions, truth=truth)
+  # Commanded above the limit in the replay.
+  replay = ('init', 'replay')
+  over = _log(speed, limit, command=[0.31] + speed[1:], phases=replay, actions=actions, truth=truth)
   assert not scenario.check_session(over, stop_time_s=0.05, arm=arm)['speed_within_limit'][0]
+  # In hand guiding the velocity follows the force (ch. 3.5): exempt, unless
+  # the controller scaled hand guiding too (ssm_in_teach).
+  guided = _log(speed, limit, command=[0.31] + speed[1:], actions=actions, truth=truth)
+  assert scenario.check_session(guided, stop_time_s=0.05, arm=arm)['speed_within_limit'][0]
+  assert not scenario.check_session(guided, stop_time_s=0.05, arm=arm,
+                                    ssm_in_teach=True)['speed_within_limit'][0]
   # Measured above the limit long after it dropped.
   slow_limit = [0.3, 0.3] + [0.02] * 200
-  slow = _log([0.1] * 202, slow_limit, command=[0.0] * 202, actions=actions, truth=truth)
+  slow = _log([0.1] * 202, slow_limit, command=[0.0] * 202, phases=replay, actions=actions,
+              truth=truth)
   assert not scenario.check_session(slow, stop_time_s=0.05, arm=arm)['speed_within_limit'][0]
   # Too slow a stop, wrong phases, wrong waypoints, not ended.
   late = scenario.check_session(good, stop_time_s=0.004, arm=arm)
