@@ -314,7 +314,7 @@ def read_jobs(manual_dir: str, pose_root: str | None = None, *, protocol: str = 
   samples = isogd_layout.read_samples(manual_dir, protocol, seed=seed, exclude=exclude,
                                       num_classes=num_classes, read_subjects=with_ground_truth)
   report = samples.report
-  bad = [{'list_file': p.path, 'line': p.line_number or None, 'text': '', 'reason': p.reason}
+  bad = [{'list_file': p.path, 'line': p.line_number or None, 'text': p.text, 'reason': p.reason}
          for p in report.skipped_lines + report.missing_videos + report.unreadable_videos]
   jobs = {}
   for split, split_samples in samples.splits.items():

@@ -160,17 +160,24 @@ def read_list_file(path: str | os.PathLike, *, on_error: str = 'raise') -> ListF
     raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
   path = os.fspath(path)
   entries, skipped = [], []
-  with open(path) as f:
+  with open(path, encoding='utf-8', errors='replace') as f:
     for number, line in enumerate(f, 1):
       if not line.strip():
         continue
       try:
+        check_text(line)
         entries.append(_parse_list_line(line))
       except ValueError as e:
         if on_error == 'raise':
           raise ValueError(f'{path}:{number}: {e}') from None
         skipped.append(SkippedLine(number, line.rstrip('\n'), str(e)))
   return ListFile(entries, skipped)
+
+
+def check_text(line: str) -> None:
+  """Raises ValueError for a line read with errors='replace' that held bytes other than UTF-8."""
+  if '\ufffd' in line:
+    raise ValueError(f'bytes that are not UTF-8 text in {line.strip()!r}')
 
 
 def write_list_file(path: str | os.PathLike, rows: Iterable[Sequence]) -> None:

@@ -171,6 +171,7 @@ class Problem(NamedTuple):
   path: str
   line_number: int  # 1-based; 0 when the problem is not on one line
   reason: str
+  text: str = ''  # the line as the file has it, where there is one
 
   def __str__(self) -> str:
     where = f'{self.path}:{self.line_number}' if self.line_number else self.path
@@ -237,10 +238,14 @@ def _label_lines(text: str, where: str):
     parts = line.split()
     if not parts:
       continue
-    if len(parts) != 3:
+    if '\ufffd' in line:
+      bad.append(
+          Problem(where, number, f'bytes that are not UTF-8 text in {line.strip()!r}',
+                  line.strip()))
+    elif len(parts) != 3:
       bad.append(
           Problem(where, number, f'expected "<M video> <K video> <label>", got '
-                  f'{line.strip()!r}'))
+                  f'{line.strip()!r}', line.strip()))
     else:
       good.append((number, *parts))
   return good, bad
@@ -253,7 +258,7 @@ def _find_labels(layout: Layout, split: str) -> tuple[str, str] | None:
     if os.path.isdir(source):
       path = os.path.join(source, name)
       if os.path.isfile(path):
-        with open(path) as f:
+        with open(path, encoding='utf-8', errors='replace') as f:
           return path, f.read()
     elif zipfile.is_zipfile(source):
       with zipfile.ZipFile(source) as zf:
@@ -283,10 +288,10 @@ def _labels_of(layout: Layout, split: str, num_classes: int, problems: list) -> 
   good, bad = _label_lines(text, where)
   problems.extend(bad)
   labels = {}
-  for number, rgb, _, label_text in good:
+  for number, rgb, depth, label_text in good:
     label, reason = _parse_label(label_text, num_classes)
     if label is None:
-      problems.append(Problem(where, number, reason))
+      problems.append(Problem(where, number, reason, f'{rgb} {depth} {label_text}'))
     else:
       labels[os.path.normpath(rgb)] = (label, number)
   return labels
@@ -333,7 +338,7 @@ def _read_split(layout: Layout, split: str, num_classes: int, read_subjects: boo
   data_root = layout.data_roots[split]
   prefix = os.path.relpath(data_root, layout.manual_dir)
   prefix = '' if prefix == os.curdir else prefix.replace(os.sep, '/') + '/'
-  with open(path) as f:
+  with open(path, encoding='utf-8', errors='replace') as f:
     text = f.read()
   labels = None
   columns = [len(line.split()) for line in text.splitlines()]
@@ -351,10 +356,14 @@ def _read_split(layout: Layout, split: str, num_classes: int, read_subjects: boo
     parts = line.split()
     if not parts:
       continue
+    if '\ufffd' in line:
+      report.skipped_lines.append(
+          Problem(path, number, f'bytes that are not UTF-8 text in {line.strip()!r}', line.strip()))
+      continue
     if len(parts) not in (2, 3):
       report.skipped_lines.append(
           Problem(path, number, f'expected "<M video> <K video> [<label>]", got '
-                  f'{line.strip()!r}'))
+                  f'{line.strip()!r}', line.strip()))
       continue
     rgb, depth = os.path.normpath(parts[0]), os.path.normpath(parts[1])
     labels_line = 0
@@ -369,10 +378,11 @@ def _read_split(layout: Layout, split: str, num_classes: int, read_subjects: boo
     else:
       label, reason = None, f'no label for {parts[0]} in the {isogd.split_folder(split)} labels file'
     if label is None:
-      report.skipped_lines.append(Problem(path, number, reason))
+      report.skipped_lines.append(Problem(path, number, reason, line.strip()))
       continue
     if rgb in seen:
-      report.skipped_lines.append(Problem(path, number, f'{parts[0]} repeats line {seen[rgb]}'))
+      report.skipped_lines.append(
+          Problem(path, number, f'{parts[0]} repeats line {seen[rgb]}', line.strip()))
       continue
     seen[rgb] = number
     video_id = isogd.video_stem(rgb).replace(os.sep, '/')
@@ -398,7 +408,9 @@ def _drop_bad_videos(samples: list[Sample], layout: Layout, check_videos: str,
         break
     if kind:
       target = report.missing_videos if kind == 'missing' else report.unreadable_videos
-      target.append(Problem(layout.list_files[sample.official_split], sample.list_line, reason))
+      text = f'{sample.rgb} {sample.depth} {sample.label_1based}'
+      target.append(
+          Problem(layout.list_files[sample.official_split], sample.list_line, reason, text))
     else:
       kept.append(sample)
   return kept

@@ -165,6 +165,26 @@ def test_malformed_lines_reported_with_file_and_line(tmp_path):
   assert small.splits['validation'] == [] and small.splits['test'] == []
 
 
+def test_bytes_that_are_not_text_name_the_file_and_line(tmp_path):
+  root = _released(tmp_path, counts=(3, 1, 1))
+  train_list = os.path.join(root, P1, 'train_list.txt')
+  lines = open(train_list, 'rb').read().splitlines()
+  lines[1] = lines[1].replace(b'M_00002', b'M_\xff0002')
+  open(train_list, 'wb').write(b'\n'.join(lines) + b'\n')
+  found = isogd_layout.read_samples(root)
+  assert [s.label_1based for s in found.splits['train']] == [1, 3]
+  [problem] = found.report.skipped_lines
+  assert (problem.path, problem.line_number) == (train_list, 2)
+  assert problem.reason.startswith('bytes that are not UTF-8 text in')
+  assert problem.text == lines[1].decode('utf-8', 'replace')
+  with pytest.raises(ValueError, match=f'{train_list}:2: bytes that are not UTF-8'):
+    isogd.read_list_file(train_list)
+  # Every problem carries its line's text (report.json's bad_lines[].text).
+  open(train_list, 'a').write('train/001/M_00001.avi train/001/K_00001.avi x\n')
+  found = isogd_layout.read_samples(root)
+  assert found.report.skipped_lines[-1].text == 'train/001/M_00001.avi train/001/K_00001.avi x'
+
+
 def test_unreadable_videos_reported_not_fatal(tmp_path):
   root = _released(tmp_path, counts=(4, 1, 1))
   train = os.path.join(root, P1, 'train', '001')
