@@ -67,6 +67,8 @@ FRAME_DIGITS = 12
 _KEYPOINTS_SUFFIX = '_keypoints.json'
 # `<stem>_keypoints.json`; the stem's trailing digits (if any) are the frame number.
 _STEM_RE = re.compile(r'^(?P<prefix>.*?)_?(?P<number>\d+)$')
+# Wrappers that write one file per person: `<stem>_keypoints_<person>.json`.
+_PERSON_FILE_RE = re.compile(r'^(?P<stem>.*)_keypoints_(?P<person>\d+)\.json$')
 # JSON has no NaN or inf; OpenPose (printf) writes `nan`, `-nan`, `inf`, `-inf`.
 _NONFINITE_RE = re.compile(r'(?<=[\[,:\s])-?(?:nan|inf(?:inity)?)(?=[\s,\]}])', re.IGNORECASE)
 
@@ -145,6 +147,9 @@ def parse_frame_filename(name: str) -> tuple[str, int | None] | None:
   name does not end in digits.
   """
   base = os.path.basename(name)
+  per_person = _PERSON_FILE_RE.match(base)
+  if per_person is not None:
+    base = per_person.group('stem') + _KEYPOINTS_SUFFIX
   if not base.endswith(_KEYPOINTS_SUFFIX):
     return None
   stem = base[:-len(_KEYPOINTS_SUFFIX)]
@@ -409,6 +414,35 @@ def _read_text(path: str) -> str:
     raise OpenPoseFormatError(f'{path}: not UTF-8 text: {e}') from None
 
 
+def frame_files(path) -> list[str]:
+  """The files of the frame `path` names: itself, or for `<stem>_keypoints_<N>.json` (one
+  file per person, as some OpenPose wrappers write) every `<stem>_keypoints_<M>.json` beside
+  it, by person number."""
+  path = os.fspath(path)
+  match = _PERSON_FILE_RE.match(os.path.basename(path))
+  if match is None:
+    return [path]
+  folder = os.path.dirname(path)
+  people = []
+  for name in os.listdir(folder or '.'):
+    other = _PERSON_FILE_RE.match(name)
+    if other is not None and other.group('stem') == match.group('stem'):
+      people.append((int(other.group('person')), os.path.join(folder, name)))
+  return [p for _, p in sorted(people)]
+
+
+def read_frame_people(
+    path, thresholds: confidence.Thresholds | None = confidence.Thresholds()) -> FramePeople:
+  """Every person of one frame (`frame_files`: one file, or one file per person)."""
+  found = [parse_people(_read_text(f), f, thresholds) for f in frame_files(path)]
+  if len(found) == 1:
+    return found[0]
+  return FramePeople(
+      *(np.concatenate([getattr(p, k)
+                        for p in found])
+        for k in ('pose', 'hand_left', 'hand_right')), sum(p.nonfinite for p in found))
+
+
 def read_frame(
     path, thresholds: confidence.Thresholds | None = confidence.Thresholds()
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -433,8 +467,12 @@ def read_frame(
     OpenPoseFormatError (a ValueError): malformed JSON, a missing "people"
       list, or a wrong keypoint count; the message names the file.
   """
-  path = os.fspath(path)
-  return parse_frame(_read_text(path), path, thresholds)
+  people = read_frame_people(path, thresholds)
+  best = most_confident(people.pose)
+  if best < 0:
+    hand = np.zeros((skeleton.NUM_HAND_21, 3), np.float32)
+    return np.zeros((skeleton.NUM_BODY_25, 3), np.float32), hand, hand.copy()
+  return people.pose[best], people.hand_left[best], people.hand_right[best]
 
 
 def list_frames(directory, video: str | None = None) -> list[tuple[int, str]]:
@@ -443,7 +481,10 @@ def list_frames(directory, video: str | None = None) -> list[tuple[int, str]]:
   Every naming OpenPose writes is read (`parse_frame_filename`). One folder
   is one sequence: frames are ordered by their number when every file has
   a distinct one, else by name (natural order: 'img2' before 'img10'), and
-  the index is then the position. A folder of OpenPose *video* output
+  the index is then the position. Files named `<stem>_keypoints_<N>.json`
+  (one file per person) are the people of one frame: its entry is the
+  lowest N's file, and `read_frame_people` reads them all (`frame_files`).
+  A folder of OpenPose *video* output
   (`<video>_<12 digits>`) for several videos needs `video`.
 
   Args:
@@ -458,11 +499,21 @@ def list_frames(directory, video: str | None = None) -> list[tuple[int, str]]:
   directory = os.fspath(directory)
   if not os.path.isdir(directory):
     raise ValueError(f'{directory}: no such folder')
-  found = []
-  for name in os.listdir(directory):
+  found, people_of = [], {}
+  for name in sorted(os.listdir(directory)):
     parsed = parse_frame_filename(name)
-    if parsed is not None:
-      found.append((name, *parsed))
+    if parsed is None:
+      continue
+    per_person = _PERSON_FILE_RE.match(name)
+    if per_person is not None:  # one entry per frame: its lowest person number's file
+      frame = per_person.group('stem')
+      person = int(per_person.group('person'))
+      if frame in people_of and people_of[frame][0] < person:
+        continue
+      if frame in people_of:
+        found.remove(people_of[frame][1])
+      people_of[frame] = (person, (name, *parsed))
+    found.append((name, *parsed))
   if video is not None:
     exact = [f for f in found if f[1] == video]
     found = exact or [f for f in found if f[0].startswith(video)]
@@ -484,7 +535,8 @@ def list_frames(directory, video: str | None = None) -> list[tuple[int, str]]:
 
 def _is_video_frame(name: str) -> bool:
   """OpenPose's video naming: the stem ends in exactly 12 digits."""
-  stem = name[:-len(_KEYPOINTS_SUFFIX)]
+  per_person = _PERSON_FILE_RE.match(name)
+  stem = per_person.group('stem') if per_person else name[:-len(_KEYPOINTS_SUFFIX)]
   digits = len(stem) - len(stem.rstrip('0123456789'))
   return digits == FRAME_DIGITS
 
@@ -517,7 +569,7 @@ def read_people(directory, video: str | None = None, *, strict: bool = True,
   poses, lefts, rights, bad, nonfinite = [], [], [], [], []
   for _, path in frames:
     try:
-      people = parse_people(_read_text(path), path, thresholds)
+      people = read_frame_people(path, thresholds)
     except (OpenPoseFormatError, OSError) as e:
       if strict:
         raise OpenPoseFormatError(str(e)) from None

@@ -314,3 +314,30 @@ def test_old_hand_keys_are_read(tmp_path):
   np.testing.assert_allclose(pose[skeleton.NECK], (50.0, 10.0, 0.9))
   np.testing.assert_allclose(left, hand)
   assert not right.any()
+
+
+def _upper_body(x, conf):
+  pose = np.zeros((skeleton.NUM_BODY_25, 3), np.float32)
+  pose[:8] = (x, 100.0, conf)
+  pose[:8, 0] += np.arange(8)
+  return pose
+
+
+def test_one_file_per_person_is_one_frame_of_several_people(tmp_path):
+  # Some wrappers write <image>_keypoints_<N>.json, one file per person N.
+  for t in range(5):
+    openpose.write_people(tmp_path / f'img{t}_keypoints_0.json', _upper_body(10.0 + t, 0.9)[None])
+    if t != 2:  # person 1 is missing in frame 2
+      openpose.write_people(tmp_path / f'img{t}_keypoints_1.json', _upper_body(200.0, 0.5)[None])
+  assert [i for i, _ in openpose.list_frames(tmp_path)] == [0, 1, 2, 3, 4]
+  assert openpose.frame_files(tmp_path / 'img3_keypoints_0.json') == [
+      str(tmp_path / 'img3_keypoints_0.json'),
+      str(tmp_path / 'img3_keypoints_1.json')
+  ]
+  people = openpose.read_people(tmp_path)
+  assert [len(p) for p in people.pose] == [2, 2, 1, 2, 2]
+  assert people.pose[3][1, 0, 0] == 200.0  # person 1 second, by its number
+  seq = openpose.read_sequence(tmp_path)
+  np.testing.assert_array_equal(seq.pose[:, 0, 0], [10, 11, 12, 13, 14])  # one person throughout
+  pose, _, _ = openpose.read_frame(tmp_path / 'img4_keypoints_1.json')
+  assert pose[0, 0] == 14.0  # the most confident over the frame's files
