@@ -67,6 +67,9 @@ def get_config(arg=None):
       'path': '',  # openpose: the folder of JSON frames
       'python': '',  # mediapipe: its venv's python
       'truth_wait_s': 0.1,  # synthetic: how long to wait for a frame's truth
+      # At most this many skeletons a second (0: as fast as the backend); ch. 3.2.3:
+      # OpenPose gave ~5 fps while the gesture pipeline ran at the camera's ~20.
+      'fps': 5.0,
   })
   c.gesture = ml_collections.ConfigDict({
       'kind': 'replay',  # replay (the scene's labels) | static (the CNN of static_run)
@@ -76,6 +79,12 @@ def get_config(arg=None):
       'class_names': list(opensign_io.CLASSES),
       # runtime.debounce: the same label again needs the hand relaxed, or this long.
       'rearm_s': 2.0,
+      # Each camera frame's hands are cut with the latest skeleton (ch. 3.2.3);
+      # one older than this (s, by frame timestamps) is out of date: hands missing.
+      'skeleton_max_age_s': 0.5,
+      # How long a frame waits for its own skeleton when the skeleton node keeps
+      # up with the camera (its last two skeletons were of consecutive frames).
+      'skeleton_wait_s': 0.02,
       # Dynamic gestures (runtime.dynamic_stream): a train-dynamic run and the
       # prepared folder its data came from (its manifest gives the settings).
       'dynamic_run': '',
@@ -127,6 +136,7 @@ def get_config(arg=None):
   if arg == 'scenario':
     pass
   elif arg == 'camera':
+    c.skeleton.fps = 0.0  # MediaPipe's own rate
     c.source.kind = 'webcam'
     c.source.width, c.source.height = 640, 480
     c.skeleton.kind = 'mediapipe'
@@ -135,6 +145,7 @@ def get_config(arg=None):
     c.controller.duration_s = 24 * 3600.0
     c.controller.log_window_s = 600.0
   elif arg == 'replay':
+    c.skeleton.fps = 0.0
     c.source.kind = 'opensign'
     c.skeleton.kind = 'openpose'
     c.gesture.kind = 'static'

@@ -139,7 +139,8 @@ def run_source(ctx: Context) -> int:
     options = {
         k: v for k, v in cfg.items() if k not in ('kind', 'focal_px') and v not in ('', None)
     }
-    with sources.open_source({'kind': cfg['kind'], **options}) as source:
+    with sources.open_source({'kind': cfg['kind'], **options}) as source, \
+         _CameraStream(ctx) as camera:
       ctx.snapshot = lambda: {'server': dict(server.stats), 'source': dict(source.stats)}
       # A file plays at its rate (config fps, else the file's); a webcam's
       # read waits for the camera, so it is not paced again.
@@ -150,13 +151,39 @@ def run_source(ctx: Context) -> int:
         if source.read(alloc=writer.alloc) is None:
           log.info('source: end of stream after %d frames', seq)
           break
-        server.offer(writer.publish(seq, time.time()))
+        buf = writer.publish(seq, time.time())
+        server.offer(buf)
+        camera.send(buf)
         seq += 1
         ctx.write_stats()
         if pace is not None:
           next_t = _pace(next_t, pace, ctx.stop)
     ctx.write_stats(force=True)
   return 0
+
+
+class _CameraStream:
+  """Every camera frame to the gesture node (the ``images`` stream), when it classifies images.
+
+  The gesture pipeline runs at the camera rate, the skeleton at its own
+  (ch. 3.2.3: ~20 fps against ~5 fps), so the gesture node gets every frame
+  from the source, not the skeleton node's.
+  """
+
+  def __init__(self, ctx: Context):
+    self.pub = (transport.Publisher(ctx.addresses['images'], ctx.transport)
+                if needs_images(ctx.config) else None)
+
+  def send(self, buf) -> None:
+    if self.pub is not None:
+      self.pub.send(messages.identify(buf), buf)
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc_info):
+    if self.pub is not None:
+      self.pub.close()
 
 
 def _pace(next_t: float, fps: float, stop: threading.Event) -> float:
@@ -183,7 +210,8 @@ def _synthetic_source(ctx: Context, server, writer, fps: float) -> int:
   seq = rows[-1]['seq'] + 1 if rows else 0  # a restarted source goes on numbering
   person, phase = scenario.init_person(script[0].distance_m if script else 2.0), 'init'
   with transport.Publisher(ctx.addresses['truth'], ctx.transport) as truth_pub, \
-       transport.Subscriber(ctx.addresses['status'], ('status',), ctx.transport) as status_sub:
+       transport.Subscriber(ctx.addresses['status'], ('status',), ctx.transport) as status_sub, \
+       _CameraStream(ctx) as camera:
     ctx.snapshot = lambda: {
         'server': dict(server.stats), 'status': dict(status_sub.stats), 'phase_seen': phase,
         'beat': person.beat
@@ -204,7 +232,9 @@ def _synthetic_source(ctx: Context, server, writer, fps: float) -> int:
         truth_pub.send(
             'gesture',
             messages.encode(messages.GestureMessage(seq, now, truth.label, 1.0, False, truth.side)))
-        server.offer(writer.encode(messages.FrameMessage(seq, now, rgb, depth)))
+        buf = writer.encode(messages.FrameMessage(seq, now, rgb, depth))
+        server.offer(buf)
+        camera.send(buf)
         rows.append({
             't': now, 'seq': seq, 'label': truth.label, 'intended': truth.intended,
             'false_positive': truth.false_positive, 'lost': truth.lost,
@@ -262,16 +292,17 @@ def run_skeleton(ctx: Context) -> int:
   """Frame requests -> keypoints + joint depth -> Skeleton (and Frame) messages."""
   from gesture_jax.runtime import skeletons  # pylint: disable=import-outside-toplevel
   cfg = ctx.config['skeleton']
-  forward = needs_images(ctx.config)
   truth_sub = backend = None
   if cfg['kind'] == 'synthetic':
     truth_sub = transport.Subscriber(ctx.addresses['truth'], ('skeleton', 'gesture'), ctx.transport)
     truth = _BySeq(truth_sub, ('skeleton',))
   else:
-    options = {k: v for k, v in cfg.items() if k not in ('kind', 'truth_wait_s') and v != ''}
+    options = {k: v for k, v in cfg.items() if k not in ('kind', 'truth_wait_s', 'fps') and v != ''}
     backend = skeletons.open_backend({'kind': cfg['kind'], **options})
   counts = {'frames': 0, 'no_person': 0}
-  images = transport.Publisher(ctx.addresses['images'], ctx.transport) if forward else None
+  # skeleton.fps > 0 caps the extraction rate (the thesis's OpenPose gave ~5 fps).
+  fps = float(cfg.get('fps') or 0.0)
+  next_t = time.monotonic()
   reader = frame_ring.FrameReader.for_run(ctx.transport, ctx.run_dir)
   try:
     with transport.FrameClient(ctx.addresses['frames'], ctx.transport) as client, \
@@ -307,17 +338,15 @@ def run_skeleton(ctx: Context) -> int:
         depth = skeletons.joint_depth_at(body, frame.depth)
         if not reader.intact(ref):  # the source rewrote the slot meanwhile (counted)
           continue
-        if images is not None:  # as it came (a reference stays a reference)
-          images.send(messages.identify(buf), buf)
         pub.send(
             'skeleton',
             messages.encode(
                 messages.SkeletonMessage(frame.seq, frame.timestamp, body, left, right,
                                          None if frame.depth is None else depth, track)))
+        if fps > 0:
+          next_t = _pace(next_t, fps, ctx.stop)
   finally:
     reader.close()
-    if images is not None:
-      images.close()
     if truth_sub is not None:
       truth_sub.close()
     if backend is not None:
@@ -331,12 +360,66 @@ def run_skeleton(ctx: Context) -> int:
 # ----------------------------------------------------------------------------
 
 
+def waits_for_own_skeleton(latest_seq: int | None, previous_seq: int | None,
+                           frame_seq: int) -> bool:
+  """Whether frame ``frame_seq`` waits (briefly) for its own skeleton; pure.
+
+  It does when the skeleton node keeps up with the camera: its last two
+  skeletons were of consecutive frames (or fewer than two came yet) and
+  none of this frame's is in. At a lower skeleton rate (ch. 3.2.3: ~5 fps
+  against the camera's ~20) a frame never waits: it takes the latest.
+  """
+  if latest_seq is not None and latest_seq >= frame_seq:
+    return False
+  return latest_seq is None or previous_seq is None or latest_seq - previous_seq == 1
+
+
+def skeleton_for_frame(latest: messages.SkeletonMessage | None, seq: int, timestamp: float,
+                       max_age_s: float) -> messages.SkeletonMessage:
+  """The skeleton a frame's hands are cut with: the latest one, or no one; pure.
+
+  ch. 3.2.3: the hand location is updated at the skeleton's rate while the
+  gesture pipeline runs at the camera's, so a frame uses the latest
+  skeleton. One older than ``max_age_s`` (by the frames' timestamps; ours)
+  is out of date: the frame gets an all-zero body, both hands missing.
+  """
+  if latest is not None and timestamp - latest.timestamp <= max_age_s:
+    return latest
+  return messages.SkeletonMessage(seq, timestamp, np.zeros((messages.BODY_JOINTS, 3), np.float32))
+
+
+class _LatestSkeleton:
+  """The skeleton stream's newest message, waiting ``wait_s`` for a frame's own when it may come."""
+
+  def __init__(self, sub: transport.Subscriber, wait_s: float):
+    self.sub, self.wait_s = sub, float(wait_s)
+    self.latest: messages.SkeletonMessage | None = None
+    self.previous_seq: int | None = None
+
+  def for_frame(self, seq: int) -> tuple[messages.SkeletonMessage | None, bool]:
+    """Takes what arrived; returns the latest skeleton and whether it is frame ``seq``'s own."""
+    latest_seq = None if self.latest is None else self.latest.seq
+    deadline = time.monotonic() + (self.wait_s if waits_for_own_skeleton(
+        latest_seq, self.previous_seq, seq) else 0.0)
+    while True:
+      waiting = self.latest is None or self.latest.seq < seq
+      buf = self.sub.recv(max(0.0, deadline - time.monotonic()) if waiting else 0.0)
+      if buf is None:
+        break
+      message = messages.decode(buf, 'skeleton')
+      self.previous_seq = None if self.latest is None else self.latest.seq
+      self.latest = message
+    return self.latest, self.latest is not None and self.latest.seq == seq
+
+
 class _ReplayLabels:
   """The replay classifier: the scene's label for the signing hand, the rules for the rest.
 
   A hand whose elbow or wrist is not detected is ``missing``; the hand that
   is not signing hangs down (the None rule). The labels then go through the
   same 5-frame activation as the CNN's (``inference.streaming.activation``).
+  Without images, the scene's per-frame truth is the gesture node's clock
+  (``next_tick``): one step per camera frame.
   """
 
   def __init__(self, ctx: Context, class_names):
@@ -349,9 +432,17 @@ class _ReplayLabels:
     self.state = streaming.init_state()
     self.activation = jax.jit(streaming.activation)
 
-  def step(self, skeleton: messages.SkeletonMessage, frame) -> list[tuple[str, float, bool]]:
-    del frame
-    truth = self.truth.get(skeleton.seq, self.wait_s)
+  def next_tick(self, timeout: float) -> messages.GestureMessage | None:
+    """The next frame's truth (the scene publishes one per camera frame), or None."""
+    deadline = time.monotonic() + timeout
+    while (buf := self.sub.recv(max(0.0, deadline - time.monotonic()))) is not None:
+      if messages.identify(buf) == 'gesture':
+        return messages.decode(buf, 'gesture')
+    return None
+
+  def step(self, skeleton: messages.SkeletonMessage, tick) -> list[tuple[str, float, bool]]:
+    truth = tick if isinstance(tick, messages.GestureMessage) else self.truth.get(
+        tick.seq, self.wait_s)
     codes = []
     f = self.frames
     for side, elbow, wrist in zip(f.HANDS, f.ELBOWS, f.WRISTS):
@@ -473,7 +564,14 @@ class _DynamicLabels:
 
 
 def run_gesture(ctx: Context) -> int:
-  """Skeleton (+ Frame) messages -> per-hand labels and activation -> Gesture messages."""
+  """Camera frames + the latest skeleton -> per-hand labels and activation -> Gesture messages.
+
+  One step per camera frame (the ``images`` stream from the source, or the
+  scene's per-frame truth when no image is classified), with the latest
+  skeleton (ch. 3.2.3: the gesture pipeline at ~20 fps, the skeleton at
+  ~5 fps), so the 5-frame activation takes 5 camera frames: 250 ms at
+  20 fps (ch. 3.5).
+  """
   from gesture_jax.runtime import debounce  # pylint: disable=import-outside-toplevel
   cfg = ctx.config['gesture']
   images = None
@@ -483,10 +581,16 @@ def run_gesture(ctx: Context) -> int:
   if needs_images(ctx.config):
     images = transport.Subscriber(ctx.addresses['images'], transport.STREAMS['images'],
                                   ctx.transport)
-    frames = _BySeq(images, transport.STREAMS['images'], keep=4, decode=reader.decode)
+
+    def next_tick(timeout):
+      buf = images.recv(timeout)
+      return None if buf is None else reader.decode(buf)  # None: its ring slot was rewritten
+  else:
+    next_tick = labeller.next_tick
+  max_age_s = float(cfg.get('skeleton_max_age_s', 0.5))
   hands_state = {'left': debounce.init(), 'right': debounce.init(), 'unknown': debounce.init()}
   rearm_s = float(cfg['rearm_s'])
-  counts = {'frames': 0, 'activated': 0, 'debounced': 0, 'unpaired': 0}
+  counts = {'frames': 0, 'activated': 0, 'debounced': 0, 'unpaired': 0, 'no_skeleton': 0}
   try:
     with transport.Subscriber(ctx.addresses['skeleton'], ('skeleton',), ctx.transport) as sub, \
          transport.Publisher(ctx.addresses['gesture'], ctx.transport) as pub:
@@ -494,39 +598,37 @@ def run_gesture(ctx: Context) -> int:
           'subscriber': dict(sub.stats), 'publisher': dict(pub.stats), **counts,
           **({} if images is None else {'images': dict(images.stats), 'reader': dict(reader.stats)})
       }
+      skeletons = _LatestSkeleton(sub, float(cfg.get('skeleton_wait_s', 0.02)))
       while not ctx.stop.is_set():
-        buf = sub.recv(ctx.transport.recv_timeout)
+        tick = next_tick(ctx.transport.recv_timeout)
         ctx.write_stats()
-        if buf is None:
+        if tick is None:
           continue
-        skeleton = messages.decode(buf, 'skeleton')
-        frame = None
-        if images is not None:  # the frame was published just before its skeleton
-          frame = frames.get(skeleton.seq, ctx.transport.send_timeout)
-          if frame is None:
-            counts['unpaired'] += 1
-            continue
-        for hand, (label, score, fired) in zip(('left', 'right'), labeller.step(skeleton, frame)):
+        latest, own = skeletons.for_frame(tick.seq)
+        skeleton = skeleton_for_frame(latest, tick.seq, tick.timestamp, max_age_s)
+        counts['unpaired'] += int(not own)  # labelled with an earlier frame's skeleton
+        counts['no_skeleton'] += int(skeleton is not latest)
+        for hand, (label, score, fired) in zip(('left', 'right'), labeller.step(skeleton, tick)):
           if fired:
-            hands_state[hand], fired = debounce.debounce(hands_state[hand], label,
-                                                         skeleton.timestamp, rearm_s=rearm_s)
+            hands_state[hand], fired = debounce.debounce(hands_state[hand], label, tick.timestamp,
+                                                         rearm_s=rearm_s)
             counts['debounced'] += int(not fired)
           pub.send(
               'gesture',
               messages.encode(
-                  messages.GestureMessage(skeleton.seq, skeleton.timestamp, label,
+                  messages.GestureMessage(tick.seq, tick.timestamp, label,
                                           min(max(score, 0.0), 1.0), fired, hand)))
           counts['activated'] += int(fired)
-        result = None if dynamic is None else dynamic.step(skeleton, frame)
+        result = None if dynamic is None else dynamic.step(skeleton, tick)
         if result is not None:  # a dynamic gesture (hand 'unknown': both hands' motion)
           fired = result.detected
           if fired:
             hands_state['unknown'], fired = debounce.debounce(hands_state['unknown'], result.label,
-                                                              skeleton.timestamp, rearm_s=rearm_s)
+                                                              tick.timestamp, rearm_s=rearm_s)
           pub.send(
               'gesture',
               messages.encode(
-                  messages.GestureMessage(skeleton.seq, skeleton.timestamp, result.label,
+                  messages.GestureMessage(tick.seq, tick.timestamp, result.label,
                                           min(max(result.prob, 0.0), 1.0), fired, 'unknown')))
           counts['dynamic'] = counts.get('dynamic', 0) + 1
           counts['activated'] += int(fired)

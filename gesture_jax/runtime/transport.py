@@ -81,7 +81,7 @@ from gesture_jax.runtime import frame_ring, messages
 STREAMS = {
     'frames': ('frame', 'frame_ref'),
     'skeleton': ('skeleton',),
-    # The skeleton node passes the frames on when the gesture node classifies images.
+    # The source sends every camera frame to the gesture node when it classifies images.
     'images': ('frame', 'frame_ref'),
     'gesture': ('gesture',),
     'status': ('status',),

@@ -88,27 +88,113 @@ def test_gesture_node_rejects_and_counts_bad_messages_and_keeps_serving(tmp_path
   config = _config(run_dir, ['gesture'], '--config.skeleton.truth_wait_s=0.0')
   addrs = transport.addresses({}, run_dir=run_dir)
   with pynng.Pub0(listen=addrs['skeleton']) as pub, \
+       transport.Publisher(addrs['truth']) as truth, \
        transport.Subscriber(addrs['gesture'], ('gesture',)) as sub, _Running(config):
     _wait(lambda: len(pub.pipes) >= 1 and _stats(run_dir, 'gesture'), 60, 'the gesture node')
-    assert sub.wait_for_peers(1, 10)
+    assert sub.wait_for_peers(1, 10) and truth.wait_for_peers(1, 10)
     valid = bytes(_skeleton(7))
+
+    def frame(seq):  # the frame's truth (the scene's clock): the right hand shows L
+      truth.send(
+          'gesture',
+          messages.encode(messages.GestureMessage(seq, time.time(), 'L', 1.0, False, 'right')))
+      return [
+          messages.decode(_wait(lambda: sub.recv(0.5), 10, 'a gesture'), 'gesture')
+          for _ in range(2)
+      ]
+
     for buf in _bad_buffers(valid).values():
       pub.send(buf)
-    pub.send(valid)
-    got = [
-        messages.decode(_wait(lambda: sub.recv(0.5), 10, 'a gesture'), 'gesture') for _ in range(2)
-    ]
+    time.sleep(0.2)
+    # Frame 6 comes before any valid skeleton (the bad ones are read and rejected): no arms.
+    assert [(g.seq, g.label) for g in frame(6)] == [(6, 'missing'), (6, 'missing')]
+    pub.send(bytes(_skeleton(7)))  # stamped now: not older than gesture.skeleton_max_age_s
+    time.sleep(0.2)
+    got = frame(7)
     assert [(g.seq, g.hand) for g in got] == [(7, 'left'), (7, 'right')]
-    # No truth stream: both hands have arms but no scene label -> missing.
-    assert [g.label for g in got] == ['missing', 'missing']
+    # Both arms up (the valid skeleton): the left hand relaxed, the right one signing.
+    assert [g.label for g in got] == ['None', 'L']
 
     def counted():
       stats = _stats(run_dir, 'gesture')['subscriber']
-      return stats if sum(stats[r] for r in transport.REJECT_REASONS) == 4 else None
+      rejected = sum(stats[r] for r in transport.REJECT_REASONS)
+      return stats if rejected == 4 and stats['delivered'] == 1 else None
 
     stats = _wait(counted, 5, 'the rejected messages in nodes/gesture.json')
   assert stats['truncated'] >= 1 and stats['oversized'] == 1 and stats['wrong_schema'] == 1
   assert stats['delivered'] == 1
+
+
+FRAME_S = 0.05  # ch. 3.2.3: the camera and the gesture pipeline at 20 fps
+SKELETON_EVERY = 4  # ch. 3.2.3: the skeleton at 5 fps
+
+
+def _arms():
+  body = np.zeros((25, 3), np.float32)
+  body[[3, 4, 6, 7]] = [[100, 150, 0.9], [110, 100, 0.9], [220, 150, 0.9], [210, 100, 0.9]]
+  return body
+
+
+def test_gesture_node_runs_at_the_camera_rate_and_activates_after_250_ms(tmp_path):
+  """ch. 3.2.3 / 3.5: frames at 20 fps, skeletons at 5 fps; the hands of every frame are labelled
+  with the latest skeleton, and five frames of one sign (250 ms at 20 Hz) activate it."""
+  run_dir = tmp_path / 'run'
+  config = _config(run_dir, ['gesture'])
+  addrs = transport.addresses({}, run_dir=run_dir)
+  sign = range(12, 40)  # the right hand shows L in these frames
+  frames, last_skeleton = 48, 20  # no skeleton after frame 20 (t = 1.0 s)
+  got = {}
+
+  def take(timeout):
+    while (buf := sub.recv(timeout)) is not None:
+      g = messages.decode(buf, 'gesture')
+      got[g.seq, g.hand] = g
+
+  def frame(seq, t):  # the frame's truth (the scene's clock, one message per camera frame)
+    label = 'L' if seq in sign else 'None'
+    truth.send('gesture',
+               messages.encode(messages.GestureMessage(seq, t, label, 1.0, False, 'right')))
+
+  with transport.Publisher(addrs['skeleton']) as skeletons, \
+       transport.Publisher(addrs['truth']) as truth, \
+       transport.Subscriber(addrs['gesture'], ('gesture',)) as sub, _Running(config):
+    _wait(lambda: _stats(run_dir, 'gesture'), 60, 'the gesture node')
+    assert skeletons.wait_for_peers(1, 10) and truth.wait_for_peers(1, 10)
+    assert sub.wait_for_peers(1, 10)
+    # A warm-up frame (numbered apart): the node compiles its step before the clock runs.
+    warm_up = 10**6
+    frame(warm_up, time.time())
+    _wait(lambda: take(0.5) or (warm_up, 'right') in got, 60, 'the warm-up frame')
+    del got[warm_up, 'left'], got[warm_up, 'right']
+    t0 = time.time()
+    for seq in range(frames):
+      t = t0 + seq * FRAME_S
+      frame(seq, t)
+      if seq % SKELETON_EVERY == 0 and seq <= last_skeleton:  # its skeleton comes after it
+        skeletons.send('skeleton', messages.encode(messages.SkeletonMessage(seq, t, _arms())))
+      take(0.0)
+      time.sleep(max(0.0, t + FRAME_S - time.time()))
+    _wait(lambda: take(0.2) or (frames - 1, 'right') in got, 10, "the last frame's gestures")
+    stats = _wait(
+        lambda: (_stats(run_dir, 'gesture') or {}).get('frames') == frames + 1 and _stats(
+            run_dir, 'gesture'), 5, 'the counters')
+  # Every camera frame, both hands: the node runs at 20 fps, not at the skeleton's 5.
+  assert sorted(got) == sorted((seq, hand) for seq in range(frames) for hand in ('left', 'right'))
+  right = [got[seq, 'right'] for seq in range(frames)]
+  fired = [(g.seq, g.label) for g in right if g.activated]
+  # L fires once, at the 5th frame showing it: 250 ms (5 frame periods at 20 Hz) after the
+  # last frame without it, 200 ms after the first with it.
+  assert [s for s, label in fired if label == 'L'] == [16]
+  activation = got[16, 'right'].timestamp
+  assert (activation - got[11, 'right'].timestamp) * 1000 == pytest.approx(250.0, abs=1e-3)
+  assert (activation - got[12, 'right'].timestamp) * 1000 == pytest.approx(200.0, abs=1e-3)
+  # Frames between skeletons used the latest one (labelled L, not missing); once the latest is
+  # older than gesture.skeleton_max_age_s (0.5 s: frame 20's, from frame 31 on), the hands are
+  # missing.
+  assert [g.label for g in right[21:31]] == ['L'] * 10
+  assert [g.label for g in right[31:]] == ['missing'] * (frames - 31)
+  assert stats['unpaired'] >= frames - frames // SKELETON_EVERY - 1
+  assert stats['no_skeleton'] == frames - 31 + 1  # and the warm-up frame
 
 
 def test_skeleton_node_rejects_bad_frames_and_keeps_serving(tmp_path):
