@@ -23,3 +23,6 @@ _LEVEL = os.environ.get('GESTURE_JAX_TEST_XLA_OPT', '0')
 _FLAG = f'--xla_backend_optimization_level={_LEVEL}'
 if 'xla_backend_optimization_level' not in os.environ.get('XLA_FLAGS', ''):
   os.environ['XLA_FLAGS'] = f"{os.environ.get('XLA_FLAGS', '')} {_FLAG}".strip()
+
+# Session fixtures shared by several folders (a tiny static run, a tiny depth run).
+pytest_plugins = ('tests.run_fixtures',)

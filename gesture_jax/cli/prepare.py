@@ -162,7 +162,8 @@ def run(args, overrides=()) -> dict:
   static_run = None if args.no_cnn else args.static_run
   summary = dp.prepare(jobs, args.out, config, static_run=static_run, depth_run=args.depth_run,
                        bad_lines=bad_lines, workers=args.workers, num_shards=args.shards,
-                       overwrite=args.overwrite, dataset=args.dataset, class_names=class_names)
+                       overwrite=args.overwrite, dataset=args.dataset, class_names=class_names,
+                       protocol=protocol)
   splits = ', '.join(f"{k} {v['num_records']}" for k, v in summary['splits'].items())
   report = summary['report']
   print(f'prepared {splits} videos into {summary["out_dir"]} ({summary["shards_written"]} '

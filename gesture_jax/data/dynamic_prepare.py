@@ -823,7 +823,8 @@ def prepare(jobs: Mapping[str, Sequence[VideoJob]], out_dir: str, config: Prepar
             static_run: str | None = None, depth_run: str | None = None,
             models: Models | None = None, bad_lines: Sequence[Mapping] = (), workers: int = 1,
             num_shards: int = 16, overwrite: bool = False, progress: bool = True,
-            dataset: str = 'isogd', class_names: Sequence[str] | None = None) -> dict:
+            dataset: str = 'isogd', class_names: Sequence[str] | None = None,
+            protocol: str = '') -> dict:
   """Prepares every job into ``out_dir`` (resumable; module docstring).
 
   Args:
@@ -843,6 +844,8 @@ def prepare(jobs: Mapping[str, Sequence[VideoJob]], out_dir: str, config: Prepar
     dataset: the data set name for the manifest.
     class_names: the label names in label order, for the manifest's
       ``class_names`` (the training task's label names); None: unnamed.
+    protocol: how the splits were made ('official', 'thesis', 'subject'),
+      for the manifest (a config's ``data.protocol`` is checked against it).
 
   Returns:
     Summary dict: out_dir, splits ({split: num_records, num_shards}),
@@ -929,6 +932,8 @@ def prepare(jobs: Mapping[str, Sequence[VideoJob]], out_dir: str, config: Prepar
   }
   if class_names is not None:
     manifest['class_names'] = [str(c) for c in class_names]
+  if protocol:
+    manifest['protocol'] = protocol
   records_lib.write_manifest(out_dir, manifest)
   shutil.rmtree(os.path.join(out_dir, POSE_CACHE), ignore_errors=True)  # (Served its shards.)
   for b in bad_videos[:20]:

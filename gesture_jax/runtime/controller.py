@@ -24,20 +24,14 @@ One control period (``period_s``, 5 ms as the thesis's FRI loop):
 
 The robot is ``controller.robot``: ``'simulated'`` (``robot.SimulatedArm``),
 ``'scenario'`` (the simulated arm with the scripted person's hands on it,
-``scenario.ScenarioArm``), or ``'<module>:<Class>'``, a ``RobotAdapter``
-subclass of your own built with no arguments (see ``runtime.robot`` on
-binding a real controller).
+``scenario.ScenarioArm``), or ``'<module>:<Class>'``: your ``RobotAdapter``
+subclass, built with no arguments (``runtime.robot`` shows how).
 
-The robot's projection into the camera, for the occlusion rule of
-``safety``, is a box of ``camera.robot_size_m`` around the end effector's
-projection; ``camera.base_in_camera`` places the robot base in the camera
-frame (x right, y down, z forward; the base's x forward, y left, z up).
-
-The session log (``<run_dir>/session.json``, ``timeline`` format: every
-control period, every detection, activations, transitions, actions,
-faults) is written every few seconds and when the node stops; with
-``log_window_s`` > 0 it keeps only that many recent seconds of periods and
-detections, so a cell can run for days in bounded memory.
+The robot's box in the camera (``camera.robot_size_m`` around the end
+effector's projection, base at ``camera.base_in_camera``) is the occlusion
+rule of ``safety``. The session log (``<run_dir>/session.json``,
+``timeline`` format) is written every few seconds and at the end;
+``log_window_s`` > 0 bounds it to that many recent seconds.
 """
 
 from __future__ import annotations

@@ -25,7 +25,10 @@ The curriculum of ch. 4.6.2 / 4.7, all of it in the config:
      id first; labels remapped to 0..K-1 in class-id order, the mapping in
      ``top_k.json``), one phase with everything trainable at
      ``curriculum.pretrain.learning_rate`` (thesis 1e-5) for
-     ``curriculum.pretrain.epochs``. A finished sub-run (its
+     ``curriculum.pretrain.epochs``, validated on a hold-out of
+     ``curriculum.pretrain.validation_split`` (thesis 0.2) of the top-K
+     TRAINING records (`holdout_split`, drawn from ``config.seed``; saved in
+     ``top_k.json``), not on the validation split. A finished sub-run (its
      ``summary.json`` exists) is not redone; an unfinished one resumes.
   2. The main run in ``<workdir>/``: all classes, initialized from the
      sub-run's best checkpoint by ``models.common.merge_params(...,
@@ -88,6 +91,7 @@ TOP5 = 5
 INDEX_FILE = 'record_index.json'
 TOP_K_FILE = 'top_k.json'
 PRETRAIN_PHASE = 'pretrain'
+HOLDOUT_STREAM = 0x686f6c64  # 'hold': the hold-out's random stream of config.seed.
 
 # Every key of each config block, with its default (`base_config`).
 DATA_KEYS = dict(
@@ -96,6 +100,9 @@ DATA_KEYS = dict(
     normalize_embeddings=False,  # Also standardize / min-max the hand embeddings.
     num_classes=0,  # 0 = from the class names, else from the manifest's largest label.
     classes_file='',  # One class name a line; '' = <prepared_dir>/classes.txt if present.
+    # The split protocol the folder must have been prepared with (its manifest's
+    # 'protocol': `prepare --protocol`), e.g. 'thesis'; '' = any.
+    protocol='',
     # A split whose decoded records fit in this many GiB stays in memory after
     # its first epoch (the demo's: ~0.1 GiB; IsoGD's ~12 GiB train split is
     # read from disk each epoch unless this is raised); 0 = always from disk.
@@ -103,10 +110,10 @@ DATA_KEYS = dict(
 )
 MODEL_KEYS = dict(
     streams=cnn_lstm.STREAMS,
-    pose_widths=(256,),  # The author's script: Dense(256) on the pose ...
-    hand_widths=(1024,),  # ... and Dense(1024) on each hand.
+    pose_widths=(256,),  # Dense(256) on the pose (as the author's script) ...
+    hand_widths=(1024,),  # ... and Dense(1024) on each hand (the script has none: ()).
     fusion_widths=(),
-    lstm_widths=(1024, 1024, 1024),  # ch. 4.5.3: 3 stacked LSTMs.
+    lstm_widths=(1024, 1024, 1024),  # ch. 4.5.3: 3 stacked LSTMs (GRUs with cell='gru').
     head_width=1024,
     first_dropout=0.85,  # ch. 4.7.
     dropout_rate=0.5,
@@ -119,12 +126,32 @@ MODEL_KEYS = dict(
     # log-probabilities (``cnn_lstm.CNNLSTM.mirror_labels``, the pairs of
     # ``augment.mirror_swap``); the pose statistics are then symmetrized.
     mirror_average=False,
+    # The author's script's architecture (``cnn_lstm.CNNLSTM``'s attributes;
+    # experiments/dynamic_chalearn.py:author_script sets them); these
+    # defaults are the thesis text's.
+    cell='lstm',
+    reset_after=False,
+    recurrent_activation='sigmoid',
+    recurrent_dropout=0.0,
+    concat_order=(),
+    batch_norm_last=False,
+    fusion_batch_norm=None,  # None: batch_norm.
+    fusion_dropout=None,  # None: dropout_rate.
+    rnn_batch_norm=False,
+    last_state_dropout=True,
+    head_batch_norm=False,
 )
 PRETRAIN_KEYS = dict(
     epochs=10,
     learning_rate=1e-5,  # ch. 4.7: the top-47 run.
     decay=0.0,
     early_stopping_patience=0,  # Validations without improvement; 0 = off.
+    # ch. 4.7: "pre-train our CNN-LSTM with a validation split of 0.2": the
+    # sub-run validates on this fraction of the top-K TRAINING records (a
+    # random subset drawn from config.seed, `holdout_split`) and trains on the
+    # rest; the main validation split is not used. 0 = train on all of them
+    # and validate on the main validation split's top-K records.
+    validation_split=0.2,
 )
 AUGMENT_KEYS = dict(
     # Training videos mirrored left-right with this probability (thesis: Praxis
@@ -211,6 +238,9 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
                                  f'{cnn_lstm.STREAMS}, in that order, got {streams}')
   if not tuple(config.model.get('lstm_widths', MODEL_KEYS['lstm_widths'])):
     raise config_lib.ConfigError('config.model.lstm_widths is empty; at least one LSTM is needed')
+  if config.model.get('cell', 'lstm') not in cnn_lstm.CELLS:
+    raise config_lib.ConfigError(f'config.model.cell must be one of {cnn_lstm.CELLS}, got '
+                                 f'{config.model.cell!r}')
   precision.compute_dtype(config.model.get('dtype', 'float32'), key='model.dtype')
   top_k = config.curriculum.get('top_k', 0)
   if isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 0 or top_k == 1:
@@ -227,6 +257,10 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not lr > 0:
       raise config_lib.ConfigError(f'config.curriculum.pretrain.learning_rate={lr!r} must be a '
                                    'positive number')
+    split = pre.get('validation_split', PRETRAIN_KEYS['validation_split'])
+    if isinstance(split, bool) or not isinstance(split, (int, float)) or not 0 <= split < 1:
+      raise config_lib.ConfigError(f'config.curriculum.pretrain.validation_split={split!r} must '
+                                   'be a number in [0, 1) (the thesis: 0.2)')
     loop.validate_config(pretrain_config(config))
   loop.validate_config(config)
 
@@ -328,6 +362,11 @@ def read_prepared(config: ml_collections.ConfigDict) -> Prepared:
   if pose_dim != cnn_lstm.POSE_DIM:
     raise ValueError(f'{where}: features.pose.shape {list(pose_shape)}, the model reads '
                      f'[T, {cnn_lstm.POSE_DIM}]')
+  wanted, made = data.get('protocol', ''), manifest.get('protocol', '')
+  if wanted and made != wanted:
+    raise config_lib.ConfigError(
+        f'config.data.protocol={wanted!r} but {where} was prepared with protocol '
+        f'{made or "(not recorded)"!r}: prepare the data set again with --protocol {wanted}')
   splits = manifest.get('splits', {})
   for split in ('train', 'validation'):
     if not splits.get(split, {}).get('num_records'):
@@ -534,6 +573,34 @@ def top_k_classes(labels, k: int) -> np.ndarray:
   return np.sort(order[:k])
 
 
+def holdout_split(num_records: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+  """Rows 0..n-1 split into training rows and a seeded random hold-out of `fraction`.
+
+  The sizes are Keras's ``validation_split`` (ch. 4.7: 0.2): the first
+  ``int(n * (1 - fraction))`` rows of a permutation train, the rest
+  validate. The permutation is drawn from `seed` alone (Keras takes the
+  last rows in the arrays' own order, which the author's script shuffled
+  with np.random.seed(7), rnn_skeleton_3.py:256-279); not stratified by class.
+
+  Args:
+    num_records: n.
+    fraction: the held-out fraction, in (0, 1).
+    seed: the run's seed (``config.seed``).
+
+  Returns:
+    (training rows, hold-out rows): int64, ascending, disjoint, together 0..n-1.
+
+  Raises:
+    ValueError: either part would be empty.
+  """
+  order = np.random.default_rng([int(seed), HOLDOUT_STREAM]).permutation(num_records)
+  cut = int(num_records * (1.0 - fraction))
+  if cut < 1 or cut >= num_records:
+    raise ValueError(f'validation split {fraction} of {num_records} records leaves '
+                     f'{cut} to train and {num_records - cut} to validate; both must be >= 1')
+  return np.sort(order[:cut]), np.sort(order[cut:])
+
+
 def label_map(classes: Sequence[int], num_classes: int) -> np.ndarray:
   """[num_classes] int64: the new label (0..K-1, in the order of `classes`) or -1."""
   out = np.full(num_classes, -1, np.int64)
@@ -656,8 +723,8 @@ def _meta(config, prepared: Prepared, consts, model: cnn_lstm.CNNLSTM) -> dict:
 
 
 def build_task(config: ml_collections.ConfigDict, prepared: Prepared, sources: Mapping,
-               indexes: Mapping, classes: Sequence[int] | None = None,
-               init_variables=None) -> loop.Task:
+               indexes: Mapping, classes: Sequence[int] | None = None, init_variables=None,
+               validation_split: float = 0.0) -> loop.Task:
   """The engine Task: all classes, or the subset `classes` (remapped to 0..K-1).
 
   Args:
@@ -667,6 +734,9 @@ def build_task(config: ml_collections.ConfigDict, prepared: Prepared, sources: M
     indexes: {split: SplitIndex} (bad records are left out).
     classes: None, or the class ids of a top-K run.
     init_variables: ``(rng, inputs) -> variables``; default ``cnn_lstm.host_init``.
+    validation_split: > 0: the task's validation split is this fraction of
+      its training records (`holdout_split` of ``config.seed``), which then
+      train on the rest; the prepared validation split is not used.
   """
   if classes is None:
     mapping, names = None, prepared.class_names
@@ -681,6 +751,14 @@ def build_task(config: ml_collections.ConfigDict, prepared: Prepared, sources: M
       raise ValueError(f'{prepared.folder}: no usable {split} records'
                        f'{"" if classes is None else f" of classes {list(classes)}"}')
     splits[split] = SubsetSource(source, np.flatnonzero(keep), mapping)
+  if validation_split:
+    train = splits['train']
+    try:
+      rows, held = holdout_split(len(train), validation_split, config.get('seed', 0))
+    except ValueError as e:
+      raise ValueError(f'{prepared.folder}: {e}') from None
+    splits['train'] = SubsetSource(train.source, train.indices[rows], mapping)
+    splits['validation'] = SubsetSource(train.source, train.indices[held], mapping)
   model = build_model(config, len(names), prepared, classes)
   consts = normalization_consts(prepared, config)
   augment = config.get('augment', {})
@@ -732,24 +810,30 @@ def run_pretraining(config: ml_collections.ConfigDict, workdir: str, prepared: P
   labels = indexes['train'].labels
   classes = top_k_classes(labels, top_k)
   counts = np.bincount(labels[labels >= 0], minlength=prepared.num_classes)
+  pre_config = pretrain_config(config)
+  split = float(config.curriculum.pretrain.get('validation_split', 0.0))
+  task = build_task(pre_config, prepared, sources, indexes, classes=classes, validation_split=split)
   mapping = {
-      'k': top_k, 'classes': [int(c) for c in classes],
+      'k': top_k,
+      'classes': [int(c) for c in classes],
       'class_names': [prepared.class_names[int(c)] for c in classes],
       'train_counts': [int(counts[c]) for c in classes],
-      'new_label': {str(int(c)): i for i, c in enumerate(classes)}
+      'new_label': {str(int(c)): i for i, c in enumerate(classes)},
+      # The hold-out (ch. 4.7), as indices of the prepared training records.
+      'validation_split': split,
+      'holdout_records': task.splits['validation'].indices.tolist() if split else []
   }
   os.makedirs(sub, exist_ok=True)
   map_path = os.path.join(sub, TOP_K_FILE)
   if os.path.isfile(map_path):
     with open(map_path) as f:
       saved = json.load(f)
-    if saved.get('classes') != mapping['classes']:
-      raise ValueError(f'{map_path}: this run pretrained on classes {saved.get("classes")}, the '
-                       f'data now give {mapping["classes"]}; use another --workdir')
+    for key in ('classes', 'validation_split', 'holdout_records'):
+      if key in saved and saved[key] != mapping[key]:
+        raise ValueError(f'{map_path}: this run pretrained with {key} {saved[key]}, the data '
+                         f'and config now give {mapping[key]}; use another --workdir')
   elif distributed.is_main():
     files.write_json(map_path, mapping)
-  pre_config = pretrain_config(config)
-  task = build_task(pre_config, prepared, sources, indexes, classes=classes)
   summary_path = os.path.join(sub, 'summary.json')
   reused = os.path.isfile(summary_path)
   if reused:
@@ -757,8 +841,10 @@ def run_pretraining(config: ml_collections.ConfigDict, workdir: str, prepared: P
     with open(summary_path) as f:
       summary = json.load(f)
   else:
-    log.info('top-%d pretraining on classes %s (%d training records) in %s', top_k,
-             mapping['classes'], len(task.splits['train']), sub)
+    log.info('top-%d pretraining on classes %s (%d training records, %d validation: %s) in %s',
+             top_k, mapping['classes'], len(task.splits['train']), len(task.splits['validation']),
+             f'a {split} hold-out of the training records' if split else 'the validation split',
+             sub)
     summary = loop.train_and_evaluate(pre_config, sub, task, **kwargs)
   state, _ = loop.restore_for_eval(pre_config, sub, task, 'best')
   return {
@@ -961,10 +1047,10 @@ PHASE_NAMES = ('head', 'last_lstm', 'lstms', 'all')
 def set_phases(config: ml_collections.ConfigDict, epochs: Sequence[int]) -> None:
   """The thesis's 4 unfreezing phases (``cnn_lstm.phase_rules``) with these epochs, in place.
 
-  The rules are written for ``len(config.model.lstm_widths)`` LSTMs: call
-  this again after changing the number of LSTMs.
+  The rules are written for ``len(config.model.lstm_widths)`` recurrent
+  layers of ``config.model.cell``: call this again after changing either.
   """
-  rules = cnn_lstm.phase_rules(len(config.model.lstm_widths))
+  rules = cnn_lstm.phase_rules(len(config.model.lstm_widths), config.model.get('cell', 'lstm'))
   config.phase_order = PHASE_NAMES
   config.phases = ml_collections.ConfigDict({
       name: dict(epochs=int(e), rules=tuple(tuple(r) for r in rule))

@@ -10,7 +10,7 @@ from gesture_jax.inference import dynamic
 from gesture_jax.models import cnn_lstm
 from gesture_jax.runtime import dynamic_stream
 
-from .conftest import FOCAL_PX
+from tests.run_fixtures import FOCAL_PX
 
 T, L, FPS, K = 30, 8, 20.0, 7
 NAMES = ('wave', 'push', 'swipe')

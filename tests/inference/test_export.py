@@ -13,7 +13,8 @@ import pytest
 
 from gesture_jax import inference
 from gesture_jax.cli import export as export_cli
-from tests.inference import conftest, fakes
+from tests import run_fixtures
+from tests.inference import fakes
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -29,7 +30,7 @@ def exported(static_run, depth_run, tmp_path_factory):
   out = str(tmp_path_factory.mktemp('export') / 'gestures.gjx')
   args = _parse([
       'export', static_run, '--out', out, '--depth-run', depth_run, '--focal-px',
-      str(conftest.FOCAL_PX)
+      str(run_fixtures.FOCAL_PX)
   ])
   return out, args.func(args)
 
@@ -40,7 +41,7 @@ def in_process(static_run, depth_run):
       static=inference.load_static_classifier(static_run),
       depth=inference.load_depth_estimators(depth_run),
       frames=inference.load_frame_predictor(static_run, depth_run,
-                                            focal_px=conftest.FOCAL_PX), manifest={})
+                                            focal_px=run_fixtures.FOCAL_PX), manifest={})
 
 
 def _inputs(n, seed=0):
@@ -69,7 +70,7 @@ def _assert_same(a, b, what):
 def test_manifest_documents_the_functions(exported):
   path, manifest = exported
   assert manifest['class_names'][-1] == 'None' and manifest['input_size'] == 64
-  assert manifest['focal_px'] == conftest.FOCAL_PX and manifest['platforms'] == ['cpu', 'cuda']
+  assert manifest['focal_px'] == run_fixtures.FOCAL_PX and manifest['platforms'] == ['cpu', 'cuda']
   functions = manifest['functions']
   assert set(functions) == {
       'static', 'depth', 'frames_depth_map', 'frames_estimated', 'step_depth_map', 'step_estimated'
@@ -193,4 +194,4 @@ def test_command_line_errors_before_any_work(static_run, tmp_path, capsys):
     assert message in err and len(err.splitlines()) == 1, err
   assert not os.path.exists(tmp_path / 'x.gjx')
   # Without --focal-px: the camera of the data set the run was trained on.
-  assert export_cli.focal_from_run(static_run) == conftest.FOCAL_PX
+  assert export_cli.focal_from_run(static_run) == run_fixtures.FOCAL_PX

@@ -15,7 +15,8 @@ from gesture_jax.data.synthetic import static_hands
 from gesture_jax.inference import frames
 from gesture_jax.pose import features, hands
 from gesture_jax.train import checkpoint as ckpt_lib
-from tests.inference import conftest, fakes
+from tests import run_fixtures
+from tests.inference import fakes
 
 
 def _crops(n, size, seed=0):
@@ -137,7 +138,7 @@ def test_checkpoint_of_another_model_names_the_parameters(static_run, tmp_path):
 def test_frame_predictor_agrees_with_opencv_crops(static_run, depth_run):
   classify = inference.load_static_classifier(static_run)
   estimate = inference.load_depth_estimators(depth_run)
-  predict = inference.load_frame_predictor(static_run, depth_run, focal_px=conftest.FOCAL_PX)
+  predict = inference.load_frame_predictor(static_run, depth_run, focal_px=run_fixtures.FOCAL_PX)
   rng = np.random.default_rng(0)
   rgb = rng.integers(0, 256, (2, 120, 160, 3)).astype(np.uint8)
   rgb = np.asarray(jax.image.resize(rgb.astype(np.float32), (2, 120, 160, 3), 'linear'))
@@ -159,5 +160,5 @@ def test_frame_predictor_agrees_with_opencv_crops(static_run, depth_run):
   out = predict(rgb, kp)
   _, left, right = estimate(kp)
   np.testing.assert_allclose(out.wrist_depth, np.stack([left, right], 1), rtol=1e-6)
-  np.testing.assert_allclose(out.side, conftest.FOCAL_PX * 0.25 / out.wrist_depth, rtol=1e-5)
+  np.testing.assert_allclose(out.side, run_fixtures.FOCAL_PX * 0.25 / out.wrist_depth, rtol=1e-5)
   assert set(out.label.ravel().tolist()) <= set(range(10)) | {frames.NO_DEPTH}

@@ -19,7 +19,7 @@ from gesture_jax.data.synthetic import canvas, static_hands
 from gesture_jax.inference import frame_predictor
 from gesture_jax.runtime import messages, supervisor, transport
 
-from .conftest import FOCAL_PX
+from tests.run_fixtures import FOCAL_PX
 
 pytestmark = pytest.mark.slow
 

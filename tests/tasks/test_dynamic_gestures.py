@@ -104,6 +104,22 @@ def test_top_k_classes_ties_and_label_remapping():
     dg.top_k_classes(labels, 6)
 
 
+def test_holdout_split_sizes_as_keras_validation_split_and_seeded():
+  # Keras's validation_split: the first int(n x (1 - f)) rows train, the rest validate.
+  for n, f, sizes in ((10, 0.2, (8, 2)), (12210, 0.2, (9768, 2442)), (7, 0.5, (3, 4))):
+    rows, held = dg.holdout_split(n, f, seed=0)
+    assert (len(rows), len(held)) == sizes
+    assert np.array_equal(np.sort(np.concatenate([rows, held])), np.arange(n))
+    assert np.all(np.diff(rows) > 0) and np.all(np.diff(held) > 0)
+  again = dg.holdout_split(100, 0.2, seed=3)
+  assert all(np.array_equal(a, b) for a, b in zip(again, dg.holdout_split(100, 0.2, seed=3)))
+  assert not np.array_equal(again[1], dg.holdout_split(100, 0.2, seed=4)[1])
+  # A random subset, not the last rows.
+  assert not np.array_equal(again[1], np.arange(80, 100))
+  with pytest.raises(ValueError, match='leaves 0 to train and 1 to validate'):
+    dg.holdout_split(1, 0.2, seed=0)
+
+
 def test_top5_accuracy_hand_computed():
   logits = np.array(
       [
@@ -300,12 +316,18 @@ def test_train_dynamic_curriculum_end_to_end_and_pretraining_not_redone(
   assert cur['train_counts'] == [5, 5] and not cur['pretrain_reused']
   pre_dir = os.path.join(workdir, 'pretrain_top2')
   with open(os.path.join(pre_dir, 'top_k.json')) as f:
-    assert json.load(f)['new_label'] == {'1': 0, '2': 1}
+    top_k = json.load(f)
+  assert top_k['new_label'] == {'1': 0, '2': 1}
   with open(os.path.join(pre_dir, 'summary.json')) as f:
     pre_summary = json.load(f)
   assert pre_summary['classes'] == ['class_1', 'class_2']
-  # The sub-run saw only records of classes 1 and 2: 10 training (1 step of 8), 4 validation.
-  assert pre_summary['validation']['num_examples'] == 4 and pre_summary['final_step'] == 1
+  # The sub-run saw only the 10 training records of classes 1 and 2 (ch. 4.7): a 0.2 hold-out
+  # of them (2) validates, 8 train (1 step of 8); the validation split is not used.
+  train_labels = dr.read_split(folder, 'train')['label']
+  held = top_k['holdout_records']
+  assert top_k['validation_split'] == 0.2 and len(held) == 2
+  assert set(train_labels[held]) <= {1, 2}
+  assert pre_summary['validation']['num_examples'] == 2 and pre_summary['final_step'] == 1
   assert summary['num_classes'] == 5 and summary['num_test'] == 10
   test = summary['test']
   assert test['top5_accuracy'] == 1.0  # 5 classes: every label is within the top 5.
