@@ -59,10 +59,17 @@ def static_run(tmp_path_factory) -> str:
   raw = str(root / 'raw')
   static_hands.generate_static_dataset(raw, subjects=3, frames_per_class=2, seed=0, width=160,
                                        height=120, focal_px=FOCAL_PX, progress=False)
-  config = config_lib.load_config('static_synthetic:tiny', [
-      f'--config.data.manual_dir={raw}', f'--config.data.data_dir={root / "tfds"}',
-      '--config.phases.all.epochs=1'
-  ])
+  config = config_lib.load_config(
+      'static_synthetic:tiny',
+      [
+          f'--config.data.manual_dir={raw}',
+          f'--config.data.data_dir={root / "tfds"}',
+          '--config.phases.all.epochs=1',
+          # float32 on every CPU: 'auto' is bfloat16 where the CPU has bf16 units, and the tests
+          # comparing one frame's embedding with a batch's (batch-dependent bf16 rounding, ~0.2 %)
+          # are about the pipelines, not the dtype (tests/test_precision.py covers that).
+          '--config.model.dtype=float32'
+      ])
   static_gestures.train_static(config, str(root / 'run'))
   return str(root / 'run')
 

@@ -71,6 +71,8 @@ ROBOT_START = (0.45, 0.0, 0.40)  # m, base frame
 GUIDE_STIFFNESS = 200.0  # N/m
 GUIDE_MAX_FORCE = 25.0  # N
 
+SPEED_TOLERANCE = 1e-6  # m/s: the speed check's rounding allowance (ours).
+
 
 class Beat(NamedTuple):
   """One step of the person's script.
@@ -417,10 +419,14 @@ def check_session(log: Mapping, *, stop_time_s: float, arm: robot_lib.ArmConfig,
   exempt = np.asarray([p == 'teach' and not ssm_in_teach for p in control['phase']], bool)
   bound = np.where(exempt, np.inf, limit)
   command_excess = float(np.max(np.where(exempt, 0.0, command - limit), initial=0.0))
-  window = robot_lib.stopping_time(max(float(np.max(speed, initial=0.0)), 1e-3), arm)
+  # The window: until the excess over the new limit has decayed below the
+  # check's tolerance (the arm's lag never quite reaches it).
+  window = robot_lib.stopping_time(max(float(np.max(speed, initial=0.0)), 1e-3), arm,
+                                   threshold=SPEED_TOLERANCE)
   allowed = np.array([bound[(t >= ti - window) & (t <= ti)].max() for ti in t]) if len(t) else t
   speed_excess = float(np.max(speed - allowed, initial=0.0))
-  results['speed_within_limit'] = (command_excess <= 1e-6 and speed_excess <= 1e-6,
+  results['speed_within_limit'] = (command_excess <= SPEED_TOLERANCE and
+                                   speed_excess <= SPEED_TOLERANCE,
                                    f'commanded above limit by {command_excess:.2e} m/s at most, '
                                    f'measured above the allowance by {speed_excess:.2e} m/s')
   # The stop time on the robot's clock (control periods), from the period

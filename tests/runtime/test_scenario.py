@@ -184,6 +184,16 @@ def test_check_session_passes_a_good_log_and_names_each_failure():
   slow = _log([0.1] * 202, slow_limit, command=[0.0] * 202, phases=replay, actions=actions,
               truth=truth)
   assert not scenario.check_session(slow, stop_time_s=0.05, arm=arm)['speed_within_limit'][0]
+  # The simulated arm slowing down to a dropped limit, at its own lag: within the allowance all
+  # the way down to the check's tolerance (its excess decays for longer than the stop to 1e-3).
+  commands = np.zeros((300, 3), np.float32)
+  commands[:100, 0], commands[100:, 0] = 0.3, 0.02
+  states = robot.simulate(robot.init_arm(), commands, arm)
+  lagging = np.linalg.norm(np.asarray(states.velocity, np.float64), axis=-1)
+  assert lagging[100 + round(robot.stopping_time(0.3, arm) / arm.period_s)] - 0.02 > 1e-5
+  decel = _log(lagging, [0.3] * 100 + [0.02] * 200, command=np.linalg.norm(commands, axis=-1),
+               phases=replay, actions=actions, truth=truth)
+  assert scenario.check_session(decel, stop_time_s=0.05, arm=arm)['speed_within_limit'][0]
   # Too slow a stop, wrong phases, wrong waypoints, not ended.
   late = scenario.check_session(good, stop_time_s=0.004, arm=arm)
   assert not late['stop_time'][0] and not late['phases'][0] and late['waypoints'][0]
