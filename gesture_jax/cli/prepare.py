@@ -66,6 +66,10 @@ def add_parser(sub) -> None:
                  help='camera focal length in pixels (synthetic: from info.json; IsoGD: 262.5)')
   p.add_argument('--fps', type=float, default=None,
                  help='frame rate for videos whose container holds none (default 10)')
+  p.add_argument(
+      '--min-detected-frames', type=int, default=1,
+      help='skip a video whose person is detected in fewer frames (report.json: '
+      'no_person, few_detections)')
   p.add_argument('--workers', type=int, default=1, help='worker processes')
   p.add_argument('--shards', type=int, default=16, help='shards per split')
   p.add_argument(
@@ -158,7 +162,7 @@ def run(args, overrides=()) -> dict:
                                    with_ground_truth=synthetic)
   depth_source = ('estimators' if args.depth_run else 'ground_truth' if synthetic else 'reference')
   config = dp.PrepareConfig(focal_px=focal or dp.ISOGD_FOCAL_PX, depth_source=depth_source,
-                            fps_fallback=fps)
+                            fps_fallback=fps, min_detected_frames=args.min_detected_frames)
   static_run = None if args.no_cnn else args.static_run
   summary = dp.prepare(jobs, args.out, config, static_run=static_run, depth_run=args.depth_run,
                        bad_lines=bad_lines, workers=args.workers, num_shards=args.shards,
@@ -166,6 +170,7 @@ def run(args, overrides=()) -> dict:
                        protocol=protocol)
   splits = ', '.join(f"{k} {v['num_records']}" for k, v in summary['splits'].items())
   report = summary['report']
+  check_not_empty(summary, {k: len(v) for k, v in jobs.items()}, f'prepare {args.dataset}', 'videos')
   print(f'prepared {splits} videos into {summary["out_dir"]} ({summary["shards_written"]} '
         f'shards written, {summary["shards_skipped"]} already done; depth: {depth_source}; '
         f'embeddings: {"none" if static_run is None else static_run})')
@@ -173,6 +178,27 @@ def run(args, overrides=()) -> dict:
     print(f"skipped {report['num_bad_lines']} list lines and {report['num_bad_videos']} videos "
           f"({report['bad_video_reasons']}); see {os.path.join(summary['out_dir'], 'report.json')}")
   return summary
+
+
+def check_not_empty(summary: dict, jobs: dict, what: str, items: str) -> None:
+  """Raises when every sample was skipped or a split that had samples ended empty.
+
+  The folder stays as written (its report.json names every skipped sample);
+  the command exits non-zero with the reasons' counts.
+  """
+  records = {k: v['num_records'] for k, v in summary['splits'].items()}
+  empty = [k for k, n in jobs.items() if n and not records.get(k)]
+  if not empty:
+    return
+  reasons = summary['report']['bad_video_reasons']
+  counted = ', '.join(f'{r} {n}' for r, n in reasons.items()) or 'none skipped'
+  where = os.path.join(summary['out_dir'], 'report.json')
+  if not any(records.values()):
+    raise ValueError(f'{what}: all {sum(jobs.values())} {items} were skipped ({counted}); '
+                     f'{where} names each')
+  raise ValueError(f'{what}: split {", ".join(empty)} ended empty: its '
+                   f'{sum(jobs[k] for k in empty)} {items} were skipped ({counted}); {where} '
+                   'names each')
 
 
 def run_index(args) -> dict:
@@ -185,7 +211,8 @@ def run_index(args) -> dict:
   index = clip_index.read_index(args.index, args.pose_dir)
   depth_source = 'estimators' if args.depth_run else 'reference'
   config = dp.PrepareConfig(focal_px=args.focal_px or dp.ISOGD_FOCAL_PX, depth_source=depth_source,
-                            fps_fallback=args.fps or dp.ISOGD_FPS)
+                            fps_fallback=args.fps or dp.ISOGD_FPS,
+                            min_detected_frames=args.min_detected_frames)
   static_run = None if args.no_cnn else args.static_run
   summary = clip_index.prepare_clips(index, args.out, config, seed=args.seed, fps=args.fps,
                                      static_run=static_run, depth_run=args.depth_run,
@@ -193,6 +220,7 @@ def run_index(args) -> dict:
                                      overwrite=args.overwrite)
   splits = ', '.join(f"{k} {v['num_records']}" for k, v in summary['splits'].items())
   report = summary['report']
+  check_not_empty(summary, summary['num_jobs'], 'prepare index', 'clips')
   print(f'prepared {splits} clips of {len(summary["class_names"])} classes into '
         f'{summary["out_dir"]} (depth: {depth_source}; embeddings: '
         f'{"none, pose only" if static_run is None else static_run})')

@@ -277,7 +277,8 @@ def prepare_clips(index: ClipIndex, out_dir: str, config: dp.PrepareConfig, *, s
       depth_run, workers, num_shards, overwrite, progress, models).
 
   Returns:
-    ``prepare``'s summary plus 'class_names' and 'subjects'.
+    ``prepare``'s summary plus 'class_names', 'subjects' and 'num_jobs'
+    ({split: clips}).
   """
   try:
     built = clip_jobs(index.clips, seed=seed, fps=fps)
@@ -287,4 +288,7 @@ def prepare_clips(index: ClipIndex, out_dir: str, config: dp.PrepareConfig, *, s
                        class_names=built.class_names, **prepare_kw)
   write_names(os.path.join(summary['out_dir'], CLASSES_FILE), built.class_names)
   write_names(os.path.join(summary['out_dir'], SUBJECTS_FILE), built.subjects)
-  return {**summary, 'class_names': list(built.class_names), 'subjects': list(built.subjects)}
+  return {
+      **summary, 'class_names': list(built.class_names), 'subjects': list(built.subjects),
+      'num_jobs': {k: len(v) for k, v in built.jobs.items()}
+  }

@@ -152,6 +152,9 @@ class PrepareConfig:
       (module docstring, step 2).
     scale_normalization: step 5's scale normalization (False: the pose
       vectors of the image coordinates as they are; an ablation).
+    min_detected_frames: a video with fewer frames in which the person's
+      upper body is detected is skipped ('no_person' when none, else
+      'few_detections'; ours: the thesis kept every video).
   """
   length: int = sequences.SEQUENCE_LENGTH
   filter_window: int = 7
@@ -165,6 +168,7 @@ class PrepareConfig:
   mirror_left: bool = False
   max_frame_mismatch: int = 2
   scale_normalization: bool = True
+  min_detected_frames: int = 1
 
   def __post_init__(self):
     if self.depth_source not in DEPTH_SOURCES:
@@ -174,6 +178,8 @@ class PrepareConfig:
     if self.length < 1 or self.filter_window < 1 or self.filter_window % 2 == 0:
       raise ValueError(f'need length >= 1 and an odd filter_window >= 1, got {self.length}, '
                        f'{self.filter_window}')
+    if self.min_detected_frames < 1:
+      raise ValueError(f'min_detected_frames must be >= 1, got {self.min_detected_frames}')
     if self.max_frame_mismatch < 0:
       raise ValueError(f'max_frame_mismatch must be >= 0, got {self.max_frame_mismatch}')
     if not (self.fps_fallback > 0 and self.focal_px > 0 and self.reference_depth_m > 0):
@@ -478,6 +484,24 @@ def match_video_frames(job: VideoJob, config: PrepareConfig, seq, index: np.ndar
   return seq, index
 
 
+def check_detected(job: VideoJob, pose: np.ndarray, minimum: int) -> None:
+  """Raises SkippedVideo when fewer than `minimum` frames of `pose` [T, 25, 3] show the person.
+
+  A frame shows the person when any of the upper body's 8 joints (nose to
+  left wrist) has a confidence above 0: OpenPose's ``{"people": []}`` and an
+  all-zero person are not detections.
+  """
+  detected = int(np.sum(np.any(pose[:, :8, 2] > 0, axis=-1)))
+  if detected == 0:
+    raise SkippedVideo('no_person', f'{job.pose_dir}: no person detected in any of its '
+                       f'{len(pose)} frames')
+  if detected < minimum:
+    raise SkippedVideo(
+        'few_detections', f'{job.pose_dir}: the person is detected in '
+        f'{detected} of {len(pose)} frames, fewer than min_detected_frames '
+        f'{minimum}')
+
+
 def pose_part(job: VideoJob, config: PrepareConfig, models: Models,
               decode: bool = False) -> tuple[PosePart, np.ndarray | None]:
   """Steps 1-6 of one video but the CNN: (its `PosePart`, RGB frames if `decode`, else None).
@@ -506,6 +530,7 @@ def pose_part(job: VideoJob, config: PrepareConfig, models: Models,
   if fps <= 0:
     fps = float(job.fps or config.fps_fallback)
     notes.append(f'{job.rgb_path}: no frame rate in the container, used {fps} fps')
+  check_detected(job, seq.pose, config.min_detected_frames)
   from gesture_jax import batching
   t = len(index)
   padded = batching.bucket_size(t, minimum=16)  # a few compiled programs for all lengths

@@ -232,3 +232,80 @@ def test_filter_padded_equals_filter_sequence(t):
   got = np.asarray(dp.filter_padded(padded, t, 7))[:t]
   want = np.asarray(skeleton.clean_keypoints(filtering.filter_sequence(x, 7)))
   np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+
+
+def _blank(folder, keep=0, zeros=False):
+  """Every keypoint file of `folder` after the first `keep`: no people, or an all-zero person."""
+  for k, name in enumerate(sorted(os.listdir(folder))):
+    if k < keep:
+      continue
+    path = os.path.join(folder, name)
+    with open(path) as f:
+      doc = json.load(f)
+    if zeros:
+      for person in doc['people']:
+        for key in person:
+          if key.endswith('_2d'):
+            person[key] = [0.0] * len(person[key])
+    else:
+      doc['people'] = []
+    with open(path, 'w') as f:
+      json.dump(doc, f)
+
+
+@pytest.fixture
+def world_copy(world, tmp_path):
+  import shutil
+  root = str(tmp_path / 'world')
+  shutil.copytree(world[0], root)
+  return root
+
+
+def _prepare(root, out, *extra):
+  from gesture_jax.cli import main as cli_main
+  return cli_main([
+      'prepare', 'synthetic', '--manual-dir', root, '--out', out, '--no-cnn', '--shards', '1',
+      '--focal-px',
+      str(FOCAL), *extra
+  ])
+
+
+def test_videos_without_a_detected_person_are_skipped_and_counted(world_copy, tmp_path):
+  jobs = dp.read_jobs(world_copy, with_ground_truth=True)[0]
+  folders = [j.pose_dir for j in jobs['train']]
+  _blank(folders[0])  # {"people": []} in every frame
+  _blank(folders[1], zeros=True)  # an all-zero person in every frame
+  _blank(folders[2], keep=2)  # detected in 2 frames
+  out = str(tmp_path / 'out')
+  assert _prepare(world_copy, out, '--min-detected-frames', '3') == 0
+  with open(os.path.join(out, dr.REPORT)) as f:
+    report = json.load(f)
+  assert report['bad_video_reasons'] == {'bad_video': 1, 'few_detections': 1, 'no_person': 2}
+  skipped = {b['video_id']: b for b in report['bad_videos']}
+  assert skipped[jobs['train'][2].video_id]['message'].endswith('detected in 2 of ' +
+                                                                str(len(os.listdir(folders[2]))) +
+                                                                ' frames, fewer than '
+                                                                'min_detected_frames 3')
+  manifest = dr.read_manifest(out)
+  assert manifest['splits']['train']['num_records'] == len(folders) - 3
+  # The same videos with the default minimum (1): only the never-detected ones are skipped.
+  again = str(tmp_path / 'again')
+  assert _prepare(world_copy, again) == 0
+  with open(os.path.join(again, dr.REPORT)) as f:
+    assert json.load(f)['bad_video_reasons'] == {'bad_video': 1, 'no_person': 2}
+
+
+def test_an_empty_result_exits_nonzero_with_the_reasons(world_copy, tmp_path, capsys):
+  out = str(tmp_path / 'out')
+  assert _prepare(world_copy, out, '--pose-dir', str(tmp_path / 'nope')) == 2
+  err = capsys.readouterr().err
+  jobs = dp.read_jobs(world_copy, with_ground_truth=True)[0]
+  assert f'all {sum(map(len, jobs.values()))} videos were skipped (' in err
+  assert 'keypoints ' in err
+  assert os.path.isfile(os.path.join(out, dr.REPORT))  # what was written stays
+  # One split empty: every test video's person lost.
+  for job in jobs['test']:
+    _blank(job.pose_dir)
+  assert _prepare(world_copy, str(tmp_path / 'out2')) == 2
+  err = capsys.readouterr().err
+  assert 'split test ended empty' in err and 'no_person' in err
