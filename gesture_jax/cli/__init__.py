@@ -39,6 +39,13 @@ CONFIG_COMMANDS = ('train', 'demo', 'train-depth', 'train-dynamic', 'runtime')
 USER_ERRORS = (ConfigError, FileNotFoundError, NotADirectoryError, PermissionError, FileExistsError,
                ValueError)
 
+# What Ctrl-C left behind, by command (the jobs resume; a robot session does not).
+RESUME = 're-run the same command to resume'
+INTERRUPTED = {
+    'runtime': ('every node was stopped and the session log written; a new run starts a new '
+                'session (the robot does not resume by itself)'),
+}
+
 
 def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(
@@ -74,7 +81,7 @@ def main(argv=None) -> int:
     print(f'gesture-jax {args.command}: error: {e}', file=sys.stderr)
     return 2
   except KeyboardInterrupt:
-    print(f'gesture-jax {args.command}: interrupted; re-run the same command to resume',
+    print(f'gesture-jax {args.command}: interrupted; {INTERRUPTED.get(args.command, RESUME)}',
           file=sys.stderr)
     return 130
   return 0

@@ -168,16 +168,23 @@ def run(args, overrides=()) -> dict:
                        bad_lines=bad_lines, workers=args.workers, num_shards=args.shards,
                        overwrite=args.overwrite, dataset=args.dataset, class_names=class_names,
                        protocol=protocol)
-  splits = ', '.join(f"{k} {v['num_records']}" for k, v in summary['splits'].items())
-  report = summary['report']
   check_not_empty(summary, {k: len(v) for k, v in jobs.items()}, f'prepare {args.dataset}', 'videos')
-  print(f'prepared {splits} videos into {summary["out_dir"]} ({summary["shards_written"]} '
-        f'shards written, {summary["shards_skipped"]} already done; depth: {depth_source}; '
-        f'embeddings: {"none" if static_run is None else static_run})')
-  if report['num_bad_lines'] or report['num_bad_videos']:
-    print(f"skipped {report['num_bad_lines']} list lines and {report['num_bad_videos']} videos "
-          f"({report['bad_video_reasons']}); see {os.path.join(summary['out_dir'], 'report.json')}")
+  print(f'prepared {_split_counts(summary)} videos into {summary["out_dir"]} '
+        f'({summary["shards_written"]} shards written, {summary["shards_skipped"]} already done; '
+        f'depth: {depth_source}; embeddings: {"none" if static_run is None else static_run})')
+  _print_skipped(summary, 'list lines', 'videos')
   return summary
+
+
+def _split_counts(summary: dict) -> str:
+  return ', '.join(f"{k} {v['num_records']}" for k, v in summary['splits'].items())
+
+
+def _print_skipped(summary: dict, lines: str, items: str) -> None:
+  report = summary['report']
+  if report['num_bad_lines'] or report['num_bad_videos']:
+    print(f"skipped {report['num_bad_lines']} {lines} and {report['num_bad_videos']} {items} "
+          f"({report['bad_video_reasons']}); see {os.path.join(summary['out_dir'], 'report.json')}")
 
 
 def check_not_empty(summary: dict, jobs: dict, what: str, items: str) -> None:
@@ -218,13 +225,9 @@ def run_index(args) -> dict:
                                      static_run=static_run, depth_run=args.depth_run,
                                      workers=args.workers, num_shards=args.shards,
                                      overwrite=args.overwrite)
-  splits = ', '.join(f"{k} {v['num_records']}" for k, v in summary['splits'].items())
-  report = summary['report']
   check_not_empty(summary, summary['num_jobs'], 'prepare index', 'clips')
-  print(f'prepared {splits} clips of {len(summary["class_names"])} classes into '
+  print(f'prepared {_split_counts(summary)} clips of {len(summary["class_names"])} classes into '
         f'{summary["out_dir"]} (depth: {depth_source}; embeddings: '
         f'{"none, pose only" if static_run is None else static_run})')
-  if report['num_bad_lines'] or report['num_bad_videos']:
-    print(f"skipped {report['num_bad_lines']} index rows and {report['num_bad_videos']} clips "
-          f"({report['bad_video_reasons']}); see {os.path.join(summary['out_dir'], 'report.json')}")
+  _print_skipped(summary, 'index rows', 'clips')
   return summary

@@ -184,34 +184,6 @@ def joint_depth_at(body: np.ndarray, depth: np.ndarray | None,
   mean = hands.wrist_depth(depth, xy, patch=int(window))
   out[inside] = mean[inside]
   return out
-  depth = np.asarray(depth)
-  if depth.ndim != 2:
-    raise ValueError(f'joint_depth_at: depth must be [H, W], got {depth.shape}')
-  height, width = depth.shape
-  x, y, conf = body[:, 0], body[:, 1], body[:, 2]
-  with np.errstate(invalid='ignore'):
-    detected = np.all(np.isfinite(body), axis=1) & (conf > 0) & ~((x == 0) & (y == 0))
-    col = np.floor(np.where(detected, x, -1.0) + 0.5)
-    row = np.floor(np.where(detected, y, -1.0) + 0.5)
-    inside = detected & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-  col = np.where(inside, col, 0).astype(np.int64)
-  row = np.where(inside, row, 0).astype(np.int64)
-  offsets = np.arange(window) - window // 2
-  rows = row[:, None, None] + offsets[None, :, None]  # [J, w, 1]
-  cols = col[:, None, None] + offsets[None, None, :]  # [J, 1, w]
-  on_image = (rows >= 0) & (rows < height) & (cols >= 0) & (cols < width)  # [J, w, w]
-  values = depth[np.clip(rows, 0, height - 1), np.clip(cols, 0, width - 1)].astype(np.float64)
-  with np.errstate(invalid='ignore'):
-    valid = on_image & np.isfinite(values) & (values > 0)
-  values = np.where(valid, values, np.inf).reshape(len(body), -1)
-  values.sort(axis=1)  # valid values first, in order
-  count = valid.reshape(len(body), -1).sum(axis=1)
-  found = inside & (count > 0)
-  k = np.maximum(count, 1)
-  lower = np.take_along_axis(values, ((k - 1) // 2)[:, None], axis=1)[:, 0]
-  upper = np.take_along_axis(values, (k // 2)[:, None], axis=1)[:, 0]
-  out[found] = ((lower + upper) / 2)[found]
-  return out
 
 
 # ----------------------------------------------------------------------------

@@ -337,6 +337,8 @@ def test_ctrl_c_stops_every_node(tmp_path):
   proc.send_signal(signal.SIGINT)
   out, _ = proc.communicate(timeout=60)
   assert proc.returncode == 130, out.decode()[-2000:]
+  # A robot session does not resume: the message says so (not "re-run ... to resume").
+  assert 'a new run starts a new session' in out.decode() and 'to resume' not in out.decode()
   assert not [pid for pid in pids if _alive(pid)]
   record = json.load(open(run_dir / 'supervisor.json'))
   assert record['stopped_by'] == 'interrupted'
