@@ -25,14 +25,16 @@ folder; tcp addresses must be loopback unless ``transport.allow_remote``.
 import ml_collections
 
 from gesture_jax.data import opensign_io
-from gesture_jax.runtime import fsm, robot, safety, scenario
+from gesture_jax.runtime import fsm, messages, robot, safety, scenario
 
 
 def get_config(arg=None):
   arg = arg or 'scenario'
   c = ml_collections.ConfigDict()
   c.run_dir = ''  # set by the command line (--out)
-  c.addresses = ml_collections.ConfigDict()  # stream -> address; default ipc in run_dir
+  # Stream -> address ('' = ipc://<run_dir>/<stream>.ipc), e.g.
+  # --config.addresses.gesture=tcp://127.0.0.1:5599.
+  c.addresses = ml_collections.ConfigDict({s: '' for s in messages.STREAMS})
   c.transport = ml_collections.ConfigDict({
       'recv_timeout': 0.5,
       'send_timeout': 0.1,

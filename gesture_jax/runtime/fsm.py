@@ -24,10 +24,11 @@ Additions for an unattended runtime (SPEC 7 fail-safe, not in the thesis):
   * ``Fault(source, reason)`` (a message timeout, a dead node) gives a
     monitored stop in every phase but END. The stop lasts while any of its
     causes (faults by source, the contact) is active. When the last one
-    clears, the machine returns where it was, except that a replay
-    interrupted by a fault comes back soft-stopped: after a protective stop
-    the operator restarts the motion deliberately (Resume), while a contact
-    stop resumes by itself as in the thesis.
+    clears, the machine returns where it was, except that a replay or a
+    teach interrupted by a fault comes back soft-stopped: after a protective
+    stop the operator restarts the motion deliberately (Resume continues the
+    replay, or the hand guiding), while a contact stop resumes by itself as
+    in the thesis.
   * Stop (5) during a monitored stop of a replay turns the eventual return
     into STOPPED.
   * Repeat (F) in TEACH replays like Replay (A): the runtime's scripted
@@ -203,6 +204,8 @@ class FsmState:
     resume_to: MONITORED_STOP: the phase to return to when it ends.
     holds: MONITORED_STOP: its active causes, ``(cause, reason)`` pairs; the
       cause is ``'contact'`` or ``'fault:<source>'``.
+    stopped_in: STOPPED (and a monitored stop returning to it): the phase
+      Resume continues, REPLAY, or TEACH after a fault during teach.
   """
   phase: Phase = Phase.INIT
   waypoints: tuple[Pose, ...] = ()
@@ -210,6 +213,7 @@ class FsmState:
   step: Step = Step.GO_TO
   resume_to: Phase | None = None
   holds: tuple[tuple[str, str], ...] = ()
+  stopped_in: Phase = Phase.REPLAY
 
 
 # Events.
@@ -412,7 +416,7 @@ def _replay(state, event, command, config):
 def _stopped(state, event, command, config):
   del config
   if command == 'resume':
-    return dataclasses.replace(state, phase=Phase.REPLAY), (Resume(),)
+    return dataclasses.replace(state, phase=state.stopped_in, stopped_in=Phase.REPLAY), (Resume(),)
   return _ignore(
       state, event, f'{_describe(event, command)} does nothing while soft-stopped '
       '(Resume continues)')
@@ -451,9 +455,12 @@ def _add_hold(state, event, cause, reason):
   else:
     holds = ((cause, reason),)
     resume_to = state.phase
-  if cause != 'contact' and resume_to is Phase.REPLAY:
-    resume_to = Phase.STOPPED  # after a fault, the operator restarts the motion
-  new = dataclasses.replace(state, phase=Phase.MONITORED_STOP, resume_to=resume_to, holds=holds)
+  stopped_in = state.stopped_in
+  if cause != 'contact' and resume_to in (Phase.REPLAY, Phase.TEACH):
+    # After a fault the operator restarts the motion, hand guiding included.
+    resume_to, stopped_in = Phase.STOPPED, resume_to
+  new = dataclasses.replace(state, phase=Phase.MONITORED_STOP, resume_to=resume_to, holds=holds,
+                            stopped_in=stopped_in)
   return new, (MonitoredStop(_reasons(holds)),)
 
 

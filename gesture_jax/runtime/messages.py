@@ -118,6 +118,19 @@ RING_NAME = re.compile(r'gesture_jax-[A-Za-z0-9_.-]{1,200}')
 # Messages
 # ----------------------------------------------------------------------------
 
+# The streams between the runtime's nodes and the kinds of message each carries.
+STREAMS = {
+    'frames': ('frame', 'frame_ref'),
+    'skeleton': ('skeleton',),
+    # The source sends every camera frame to the gesture node when it classifies images.
+    'images': ('frame', 'frame_ref'),
+    'gesture': ('gesture',),
+    'status': ('status',),
+    'command': ('command',),
+    # The synthetic scene's ground truth (runtime.scenario).
+    'truth': ('skeleton', 'gesture'),
+}
+
 
 class FrameMessage(NamedTuple):
   seq: int

@@ -77,18 +77,7 @@ import pynng
 
 from gesture_jax.runtime import frame_ring, messages
 
-# The streams between the nodes and the kinds of message each carries.
-STREAMS = {
-    'frames': ('frame', 'frame_ref'),
-    'skeleton': ('skeleton',),
-    # The source sends every camera frame to the gesture node when it classifies images.
-    'images': ('frame', 'frame_ref'),
-    'gesture': ('gesture',),
-    'status': ('status',),
-    'command': ('command',),
-    # The synthetic scene's ground truth (runtime.scenario).
-    'truth': ('skeleton', 'gesture'),
-}
+STREAMS = messages.STREAMS  # The streams between the nodes and the kinds each carries.
 # Why a received buffer was rejected (the order of messages.decode's checks).
 REJECT_REASONS = ('oversized', 'truncated', 'wrong_schema', 'malformed')
 SCHEMES = ('ipc', 'inproc', 'tcp')
@@ -212,9 +201,13 @@ def addresses(config: Mapping[str, str] | None, *, run_dir: str | pathlib.Path,
               allow_remote: bool = False) -> dict[str, str]:
   """The address of each of ``STREAMS``: from ``config``, else ipc under ``run_dir``.
 
+  The streams join processes, so an address must reach across them:
+  ``inproc://`` (one process only) and tcp port 0 (a port the system picks,
+  which the other side cannot know) are refused.
+
   Args:
     config: stream name -> address, for the streams that are not the
-      default ``ipc://<run_dir>/<stream>.ipc``.
+      default ``ipc://<run_dir>/<stream>.ipc`` ('' or None: the default).
     run_dir: the run directory; created if missing.
     allow_remote: passed to ``check_address``.
 
@@ -223,9 +216,9 @@ def addresses(config: Mapping[str, str] | None, *, run_dir: str | pathlib.Path,
 
   Raises:
     ValueError: an unknown stream name, or an address ``check_address``
-      refuses.
+      refuses or that does not cross processes (naming the stream).
   """
-  config = dict(config or {})
+  config = {k: (None if v in ('', None) else v) for k, v in dict(config or {}).items()}
   unknown = sorted(set(config) - set(STREAMS))
   if unknown:
     raise ValueError(f'unknown streams {unknown} in the addresses (streams: {", ".join(STREAMS)})')
@@ -236,8 +229,22 @@ def addresses(config: Mapping[str, str] | None, *, run_dir: str | pathlib.Path,
     if address is None:
       run_dir.mkdir(parents=True, exist_ok=True)
       address = f'ipc://{run_dir / stream}.ipc'
-    result[stream] = check_address(address, allow_remote)
+    try:
+      result[stream] = _check_across_processes(check_address(address, allow_remote))
+    except ValueError as e:
+      raise ValueError(f'addresses.{stream}: {e}') from None
   return result
+
+
+def _check_across_processes(address: str) -> str:
+  scheme, location = address.split('://', 1)
+  if scheme == 'inproc':
+    raise ValueError(f'address {address!r} only joins threads of one process; the runtime\'s '
+                     'nodes are processes: use ipc:// or tcp://127.0.0.1:<port>')
+  if scheme == 'tcp' and int(location.rpartition(':')[2]) == 0:
+    raise ValueError(f'address {address!r}: port 0 lets the system pick a port the other nodes '
+                     'cannot know; give a port in [1, 65535]')
+  return address
 
 
 # ----------------------------------------------------------------------------

@@ -146,6 +146,22 @@ def test_in_teach_the_velocity_follows_the_force_by_default():
   assert rows[-1]['speed'] == pytest.approx(0.2, rel=1e-3)
 
 
+def test_after_a_fault_in_teach_hand_guiding_waits_for_resume():
+  """The README's rule for every fault: soft-stopped once it clears, until Resume (Y)."""
+  state, motion = fsm.FsmState(fsm.Phase.TEACH), controller.Motion(guiding=True)
+  for event in (fsm.Fault('skeleton', 'no skeleton for 0.5 s'), fsm.FaultCleared('skeleton')):
+    state, motion = controller.step_fsm(state, motion, event, FSM_CONFIG)[:2]
+  assert state.phase is fsm.Phase.STOPPED
+  pull = [(0.0, 100.0, (20.0, 0.0, 0.0))]
+  arm = robot.SimulatedArm(position=START, forces=pull)
+  _, rows = _session(state, motion, 0.5, config=controller.MotionConfig(), arm=arm)
+  assert all(not row['command'].any() for row in rows) and rows[-1]['speed'] == 0.0
+  state, motion = controller.step_fsm(state, motion, fsm.Gesture('Y'), FSM_CONFIG)[:2]
+  assert state.phase is fsm.Phase.TEACH
+  _, rows = _session(state, motion, 0.5, config=controller.MotionConfig(), arm=arm)
+  np.testing.assert_allclose(rows[-1]['command'], [0.2, 0.0, 0.0], atol=1e-7)
+
+
 def test_the_strict_option_scales_hand_guiding_by_separation_monitoring():
   rows = _guided(controller.MotionConfig(ssm_in_teach=True))
   np.testing.assert_allclose([np.linalg.norm(row['command']) for row in rows], 0.02, rtol=1e-5)

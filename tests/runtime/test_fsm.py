@@ -37,9 +37,11 @@ EVENTS = {
 }
 
 
-def S(phase, waypoints=W, target=0, step=Step.GO_TO, resume_to=None, holds=()):
-  return FsmState(phase, waypoints, target, step, resume_to, holds)
+def S(phase, waypoints=W, target=0, step=Step.GO_TO, resume_to=None, holds=(), stopped_in=None):
+  return FsmState(phase, waypoints, target, step, resume_to, holds, stopped_in or Phase.REPLAY)
 
+
+T = Phase.TEACH
 
 MS = Phase.MONITORED_STOP
 STATES = {
@@ -54,7 +56,8 @@ STATES = {
     'soft-stopped going to 1': S(Phase.STOPPED, target=1),
     'contact stop going to 1': S(MS, target=1, resume_to=Phase.REPLAY, holds=(CONTACT,)),
     'fault stop in task 0': S(MS, step=Step.TASK, resume_to=Phase.STOPPED, holds=(FAULT,)),
-    'fault stop in teach': S(MS, resume_to=Phase.TEACH, holds=(FAULT,)),
+    'fault stop in teach': S(MS, resume_to=Phase.STOPPED, holds=(FAULT,), stopped_in=T),
+    'soft-stopped in teach': S(Phase.STOPPED, stopped_in=T),
     'contact + fault stop': S(MS, target=1, resume_to=Phase.STOPPED, holds=(CONTACT, FAULT)),
     'done': S(Phase.DONE),
     'end': S(Phase.END),
@@ -72,15 +75,20 @@ EXPECTED = {
     },
     'teach, none': {
         'L': (S(Phase.TEACH, (P,)), (RecordWaypoint(0, P),)),
-        'fault': (S(MS, (), resume_to=Phase.TEACH, holds=(FAULT,)), (MonitoredStop(FAULT[1]),)),
-        'fault 2': (S(MS, (), resume_to=Phase.TEACH, holds=(FAULT2,)), (MonitoredStop(FAULT2[1]),)),
+        # A fault during teach comes back soft-stopped (Resume continues the hand guiding).
+        'fault': (S(MS, (), resume_to=Phase.STOPPED, holds=(FAULT,),
+                    stopped_in=T), (MonitoredStop(FAULT[1]),)),
+        'fault 2': (S(MS, (), resume_to=Phase.STOPPED, holds=(FAULT2,),
+                      stopped_in=T), (MonitoredStop(FAULT2[1]),)),
     },
     'teach, 2': {
         'L': (S(Phase.TEACH, W + (P,)), (RecordWaypoint(2, P),)),
         'A': (S(Phase.REPLAY), (HandGuiding(False), GoTo(0, W[0]))),
         'F': (S(Phase.REPLAY), (HandGuiding(False), GoTo(0, W[0]))),
-        'fault': (S(MS, resume_to=Phase.TEACH, holds=(FAULT,)), (MonitoredStop(FAULT[1]),)),
-        'fault 2': (S(MS, resume_to=Phase.TEACH, holds=(FAULT2,)), (MonitoredStop(FAULT2[1]),)),
+        'fault': (S(MS, resume_to=Phase.STOPPED, holds=(FAULT,),
+                    stopped_in=T), (MonitoredStop(FAULT[1]),)),
+        'fault 2': (S(MS, resume_to=Phase.STOPPED, holds=(FAULT2,),
+                      stopped_in=T), (MonitoredStop(FAULT2[1]),)),
     },
     'go to 0': {
         '5': (S(Phase.STOPPED), (SoftStop(),)),
@@ -156,11 +164,20 @@ EXPECTED = {
                     (MonitoredStop('no skeleton for 0.5 s; gesture node died'),)),
     },
     'fault stop in teach': {
-        'fault cleared': (S(Phase.TEACH), (Resume(),)),
-        'contact': (S(MS, resume_to=Phase.TEACH, holds=(FAULT, CONTACT)),
-                    (MonitoredStop('no skeleton for 0.5 s; external force'),)),
-        'fault 2': (S(MS, resume_to=Phase.TEACH, holds=(FAULT, FAULT2)),
-                    (MonitoredStop('no skeleton for 0.5 s; gesture node died'),)),
+        'fault cleared': (S(Phase.STOPPED, stopped_in=T), (SoftStop(),)),
+        'contact': (S(MS, resume_to=Phase.STOPPED, holds=(FAULT, CONTACT),
+                      stopped_in=T), (MonitoredStop('no skeleton for 0.5 s; external force'),)),
+        'fault 2': (S(MS, resume_to=Phase.STOPPED, holds=(FAULT, FAULT2),
+                      stopped_in=T), (MonitoredStop('no skeleton for 0.5 s; gesture node died'),)),
+    },
+    'soft-stopped in teach': {
+        'Y': (S(Phase.TEACH), (Resume(),)),  # the hand guiding again, waypoints kept
+        'contact': (S(MS, resume_to=Phase.STOPPED, holds=(CONTACT,),
+                      stopped_in=T), (MonitoredStop('external force'),)),
+        'fault': (S(MS, resume_to=Phase.STOPPED, holds=(FAULT,),
+                    stopped_in=T), (MonitoredStop(FAULT[1]),)),
+        'fault 2': (S(MS, resume_to=Phase.STOPPED, holds=(FAULT2,),
+                      stopped_in=T), (MonitoredStop(FAULT2[1]),)),
     },
     'contact + fault stop': {
         'contact end': (S(MS, target=1, resume_to=Phase.STOPPED,

@@ -318,6 +318,33 @@ def test_addresses(tmp_path):
     transport.addresses({'status': 'tcp://0.0.0.0:7002'}, run_dir=run_dir)
   assert transport.addresses({'status': 'tcp://0.0.0.0:7002'}, run_dir=run_dir,
                              allow_remote=True)['status'] == 'tcp://0.0.0.0:7002'
+  # '' is the default; the streams join processes: inproc and port 0 cannot.
+  assert transport.addresses({'gesture': ''},
+                             run_dir=run_dir) == transport.addresses({}, run_dir=run_dir)
+  with pytest.raises(ValueError, match=r"addresses.gesture: .*only joins threads of one process"):
+    transport.addresses({'gesture': 'inproc://g'}, run_dir=run_dir)
+  with pytest.raises(ValueError, match=r'addresses.status: .*port 0 lets the system pick'):
+    transport.addresses({'status': 'tcp://127.0.0.1:0'}, run_dir=run_dir)
+
+
+def test_every_stream_address_is_overridable_from_the_command_line(tmp_path, capsys):
+  from gesture_jax import config as config_lib
+  from gesture_jax.cli import main as cli_main
+  from gesture_jax.runtime import supervisor
+  config = config_lib.load_config('runtime:scenario',
+                                  ['--config.addresses.gesture=tcp://127.0.0.1:5599'])
+  assert set(config.addresses) == set(transport.STREAMS)
+  config.run_dir = str(tmp_path / 'run')
+  checked = supervisor.check_config(config.to_dict())
+  assert transport.addresses(checked['addresses'],
+                             run_dir=checked['run_dir'])['gesture'] == 'tcp://127.0.0.1:5599'
+  # Refused before any node starts: exit status 2 and one line naming the stream.
+  code = cli_main([
+      'runtime', 'scenario', '--out',
+      str(tmp_path / 'bad'), '--config.addresses.gesture=inproc://gesture'
+  ])
+  assert code == 2
+  assert 'addresses.gesture: ' in capsys.readouterr().err
 
 
 def test_config_from_mapping():
