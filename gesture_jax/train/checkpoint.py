@@ -318,7 +318,7 @@ def short_cause(error: BaseException, root: str | None = None, limit: int = 240)
   Args:
     error: the exception.
     root: a folder whose absolute path is cut from the file names in the text.
-    limit: the most characters kept.
+    limit: the most characters kept (the start and the end of a longer text).
   """
   while error.__cause__ is not None:
     error = error.__cause__
@@ -328,7 +328,9 @@ def short_cause(error: BaseException, root: str | None = None, limit: int = 240)
   text = re.sub(r' in OCDBT database at local file "[^"]*"', '', text)
   if root:
     text = text.replace(os.path.join(os.path.abspath(root), ''), '')
-  text = text if len(text) <= limit else text[:limit - 3] + '...'
+  if len(text) > limit:  # keep the end too: the innermost detail closes the text
+    head = limit // 4
+    text = f'{text[:head]} ... {text[head + 5 - limit:]}'
   return f'{type(error).__name__}: {text}' if text else type(error).__name__
 
 

@@ -168,6 +168,10 @@ def test_short_cause_is_the_innermost_first_line():
   assert ckpt_lib.short_cause(
       error, '/r/8') == ('OSError: Error reading "a/0": Error decoding local file "state/d/x"')
   assert len(ckpt_lib.short_cause(ValueError('z' * 1000))) == len('ValueError: ') + 240
+  # A long text keeps its start and its end (where TensorStore puts the innermost detail).
+  long = ckpt_lib.short_cause(ValueError('context ' + 'z' * 1000 + ' the detail'))
+  assert long.startswith('ValueError: context zz') and long.endswith('zz the detail')
+  assert ' ... ' in long and len(long) == len('ValueError: ') + 240
 
 
 @pytest.mark.parametrize('mode', ['max', 'min'])
