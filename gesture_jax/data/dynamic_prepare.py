@@ -736,9 +736,9 @@ def run_shard(task: ShardTask, out_dir: str, config: PrepareConfig, models: Mode
   path = records_lib.shard_path(out_dir, task.split, task.index, task.num_shards)
   records_lib.write_shard(path, recs, config.emb_dtype)
   info = {
-      'fingerprint': task.fingerprint, 'pose_fingerprint': task.pose_fingerprint,
-      'split': task.split, 'index': task.index, 'num_shards': task.num_shards,
-      'num_records': len(recs), 'label_counts': {
+      **records_lib.shard_checksum(path, len(recs)), 'fingerprint': task.fingerprint,
+      'pose_fingerprint': task.pose_fingerprint, 'split': task.split, 'index': task.index,
+      'num_shards': task.num_shards, 'num_records': len(recs), 'label_counts': {
           str(k): v for k, v in sequences.label_counts(r['label'] for r in recs).items()
       }, 'bad_videos': bad, 'notes': notes
   }
@@ -823,6 +823,18 @@ def _check_resumable(out_dir: str, tasks: Sequence[ShardTask], overwrite: bool) 
                               'or shard counts; pass --overwrite to replace it')
 
 
+def _finished(out_dir: str, task: ShardTask) -> bool:
+  """Whether the task's shard is done with these settings and intact (else it is redone)."""
+  path = records_lib.shard_path(out_dir, task.split, task.index, task.num_shards)
+  info = records_lib.read_done(path) or {}
+  if info.get('fingerprint') != task.fingerprint:
+    return False
+  problem = records_lib.shard_problem(path, info)
+  if problem:
+    log.warning('%s: damaged (%s) although marked done; preparing it again', path, problem)
+  return not problem
+
+
 def _fingerprint(config: PrepareConfig, embedder: str | None, depth: str | None) -> str:
   doc = json.dumps(
       {
@@ -894,11 +906,7 @@ def prepare(jobs: Mapping[str, Sequence[VideoJob]], out_dir: str, config: Prepar
   fingerprint = _fingerprint(config, emb_source, depth_source)
   tasks = plan_shards(jobs, num_shards, fingerprint, _fingerprint(config, None, depth_source))
   _check_resumable(out_dir, tasks, overwrite)
-  todo = [
-      t for t in tasks
-      if (records_lib.read_done(records_lib.shard_path(out_dir, t.split, t.index, t.num_shards)) or
-          {}).get('fingerprint') != t.fingerprint
-  ]
+  todo = [t for t in tasks if not _finished(out_dir, t)]
   start = time.perf_counter()
   _run_tasks(run_shard, todo, out_dir, config, models, workers, (static_run, depth_run), 'prepare',
              progress)
@@ -923,9 +931,14 @@ def prepare(jobs: Mapping[str, Sequence[VideoJob]], out_dir: str, config: Prepar
       counts.update({int(k): v for k, v in info['label_counts'].items()})
       bad_videos += info['bad_videos']
       notes += info['notes']
+    names = [records_lib.shard_name(split, i['index'], i['num_shards']) for i in mine]
     split_info[split] = {
         'num_records': sum(i['num_records'] for i in mine), 'num_shards': len(mine),
-        'shards': [records_lib.shard_name(split, i['index'], i['num_shards']) for i in mine]
+        'shards': names, 'checksums': {
+            name: {k: i[k] for k in ('num_records', 'bytes', 'sha256')}
+                  if 'sha256' in i else records_lib.shard_checksum(os.path.join(
+                      out_dir, name), i['num_records']) for name, i in zip(names, mine)
+        }
     }
     label_counts[split] = {str(k): counts[k] for k in sorted(counts)}
   stats_path = os.path.join(out_dir, records_lib.STATS)

@@ -53,11 +53,13 @@ returns them as float32.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import re
 import threading
 from collections.abc import Iterator, Mapping, Sequence
+from typing import NamedTuple
 
 import numpy as np
 from flax import serialization
@@ -184,6 +186,61 @@ def read_shard(path: str | os.PathLike) -> list[dict]:
 
 def done_path(shard: str) -> str:
   return shard + DONE_SUFFIX
+
+
+def file_digest(path: str | os.PathLike) -> str:
+  """The sha256 hex digest of a file's bytes (read in 4 MiB pieces)."""
+  digest = hashlib.sha256()
+  with open(path, 'rb') as f:
+    for block in iter(lambda: f.read(1 << 22), b''):
+      digest.update(block)
+  return digest.hexdigest()
+
+
+def shard_checksum(path: str | os.PathLike, num_records: int) -> dict:
+  """What the manifest records of a shard: its record count, size and sha256."""
+  return {
+      'num_records': int(num_records), 'bytes': os.path.getsize(path), 'sha256': file_digest(path)
+  }
+
+
+def shard_problem(path: str | os.PathLike, recorded: Mapping) -> str:
+  """'' when the shard at `path` is the one `recorded` (`shard_checksum`) describes, else how not.
+
+  A record without a checksum (written before checksums were) accepts any file.
+  """
+  if not os.path.isfile(path):
+    return 'missing'
+  if 'sha256' not in recorded:
+    return ''
+  size = os.path.getsize(path)
+  if size != int(recorded['bytes']):
+    return f'{size} bytes, {recorded["bytes"]} when it was written'
+  if file_digest(path) != recorded['sha256']:
+    return 'its bytes differ from its checksum'
+  return ''
+
+
+class DamagedShard(NamedTuple):
+  path: str
+  problem: str
+  num_records: int  # what it held when it was written
+
+
+def check_shards(folder: str | os.PathLike, split: str, manifest: Mapping) -> list[DamagedShard]:
+  """The shards of `split` that are not as the manifest records them (missing, resized, altered).
+
+  A manifest without shard checksums (a folder prepared before they were
+  written) checks nothing.
+  """
+  recorded = manifest.get('splits', {}).get(split, {}).get('checksums') or {}
+  damaged = []
+  for name, want in sorted(recorded.items()):
+    path = os.path.join(os.fspath(folder), name)
+    problem = shard_problem(path, want)
+    if problem:
+      damaged.append(DamagedShard(path, problem, int(want.get('num_records', 0))))
+  return damaged
 
 
 def write_done(shard: str, info: Mapping) -> None:
@@ -323,6 +380,7 @@ class RecordSource:
     fields: record fields to return (numeric ones; default `TRAIN_FIELDS`).
     length: the steps per record (default: the manifest's, else 40).
     emb_dim: the embedding width (default: the manifest's).
+    shards: the shard files to read (default: every shard of `split`).
     cache_bytes: when the split's decoded records fit in this many bytes
       (float32 pose and embeddings), each is kept in memory after its first
       read, so later epochs skip reading and decoding (the demo's 288
@@ -334,7 +392,8 @@ class RecordSource:
   """
 
   def __init__(self, folder: str | os.PathLike, split: str, fields: Sequence[str] = TRAIN_FIELDS,
-               length: int | None = None, emb_dim: int | None = None, cache_bytes: int = 0):
+               length: int | None = None, emb_dim: int | None = None, cache_bytes: int = 0,
+               shards: Sequence[str] | None = None):
     from array_record.python import array_record_module
     self.folder, self.split = os.fspath(folder), split
     unknown = sorted(set(fields) - set(ARRAY_FIELDS) - set(SCALAR_FIELDS))
@@ -342,7 +401,8 @@ class RecordSource:
       raise ValueError(f'RecordSource: unknown fields {unknown}; records have '
                        f'{sorted((*ARRAY_FIELDS, *SCALAR_FIELDS))}')
     self.fields = tuple(fields)
-    self.shards = list_shards(self.folder, split)
+    self.shards = list_shards(self.folder, split) if shards is None else list(shards)
+    self.skipped_shards: list[dict] = []  # damaged shards left out (the caller's note)
     if not self.shards:
       raise FileNotFoundError(f'{self.folder}: no {split!r} shards ({split}-*-of-*{SHARD_SUFFIX})')
     if length is None or emb_dim is None:
@@ -472,7 +532,10 @@ class RecordSource:
     self._readers = []
 
   def __del__(self):
-    self.close()
+    try:
+      self.close()
+    except Exception:  # pylint: disable=broad-except  (a reader of a damaged file, at exit)
+      pass
 
 
 def _record_problem(record: Mapping) -> str:

@@ -100,6 +100,9 @@ DATA_KEYS = dict(
     normalize_embeddings=False,  # Also standardize / min-max the hand embeddings.
     num_classes=0,  # 0 = from the class names, else from the manifest's largest label.
     classes_file='',  # One class name a line; '' = <prepared_dir>/classes.txt if present.
+    # A shard that is not as prepare wrote it (missing, truncated, altered) stops
+    # the run; True trains without it, counted in summary.json (damaged_shards).
+    skip_damaged_shards=False,
     # The split protocol the folder must have been prepared with (its manifest's
     # 'protocol': `prepare --protocol`), e.g. 'thesis'; '' = any.
     protocol='',
@@ -493,8 +496,28 @@ def _folder_fingerprint(prepared: Prepared) -> str:
   return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def open_splits(prepared: Prepared, workdir: str | None = None, cache_gib: float = 0.0):
+def _intact_shards(prepared: Prepared, split: str, skip_damaged: bool) -> tuple[list, list]:
+  """(the split's shards to read, the damaged ones left out as dicts); raises on damage."""
+  damaged = records_lib.check_shards(prepared.folder, split, prepared.manifest)
+  if damaged and not skip_damaged:
+    first, lost = damaged[0], sum(d.num_records for d in damaged)
+    raise records_lib.RecordError(
+        f'{first.path}: damaged shard ({first.problem}; {len(damaged)} damaged {split} '
+        f'shard(s), {lost} records): run the `gesture-jax prepare` command that made '
+        f'{prepared.folder} again (it redoes damaged shards), or pass '
+        '--config.data.skip_damaged_shards=True to train without them')
+  bad = {d.path for d in damaged}
+  for d in damaged:
+    log.warning('%s: damaged (%s); its %d records are left out', d.path, d.problem, d.num_records)
+  kept = [p for p in records_lib.list_shards(prepared.folder, split) if p not in bad]
+  return kept, [d._asdict() for d in damaged]
+
+
+def open_splits(prepared: Prepared, workdir: str | None = None, cache_gib: float = 0.0,
+                skip_damaged: bool = False):
   """Random-access sources and record indices of the prepared splits.
+
+  Every shard is checked against the manifest's checksums first.
 
   Args:
     prepared: the checked folder.
@@ -502,17 +525,23 @@ def open_splits(prepared: Prepared, workdir: str | None = None, cache_gib: float
       folder is scanned again); None scans without a cache.
     cache_gib: splits whose decoded records fit are kept in memory
       (``RecordSource``'s cache_bytes).
+    skip_damaged: leave damaged shards out (noted in each source's
+      ``skipped_shards``) instead of raising.
 
   Returns:
     ({split: RecordSource}, {split: SplitIndex}).
+
+  Raises:
+    RecordError: a damaged shard (without `skip_damaged`), naming it.
   """
-  sources = {
-      s:
-          records_lib.RecordSource(prepared.folder, s, length=prepared.length,
-                                   emb_dim=prepared.emb_dim, cache_bytes=int(cache_gib * 2**30))
-      for s in SPLITS
-      if records_lib.list_shards(prepared.folder, s)
-  }
+  sources = {}
+  for s in SPLITS:
+    shards, skipped = _intact_shards(prepared, s, skip_damaged)
+    if shards:
+      sources[s] = records_lib.RecordSource(prepared.folder, s, length=prepared.length,
+                                            emb_dim=prepared.emb_dim,
+                                            cache_bytes=int(cache_gib * 2**30), shards=shards)
+      sources[s].skipped_shards = skipped
   fingerprint = _folder_fingerprint(prepared)
   path = None if workdir is None else os.path.join(workdir, INDEX_FILE)
   if path and os.path.isfile(path):
@@ -771,10 +800,12 @@ def build_task(config: ml_collections.ConfigDict, prepared: Prepared, sources: M
   return loop.Task(
       model=model, splits=splits,
       preprocess=dynamic_batches.make_preprocess(model.streams, mirror_prob,
-                                                 float(augment.get('time_warp',
-                                                                   0.0))), class_names=names,
-      consts=consts, init_variables=init_variables, meta=_meta(config, prepared, consts, model),
-      summary={'bad_records': {s: len(v.bad) for s, v in indexes.items()}})
+                                                 float(augment.get('time_warp', 0.0))),
+      class_names=names, consts=consts, init_variables=init_variables,
+      meta=_meta(config, prepared, consts, model), summary={
+          'bad_records': {s: len(v.bad) for s, v in indexes.items()},
+          'damaged_shards': {s: v.skipped_shards for s, v in sources.items() if v.skipped_shards}
+      })
 
 
 def pretrain_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
@@ -933,7 +964,8 @@ def train_dynamic(config: ml_collections.ConfigDict, workdir: str, **kwargs) -> 
   """
   prepared = validate(config, workdir)
   sources, indexes = open_splits(prepared, workdir,
-                                 cache_gib=config.data.get('cache_gib', DATA_KEYS['cache_gib']))
+                                 cache_gib=config.data.get('cache_gib', DATA_KEYS['cache_gib']),
+                                 skip_damaged=bool(config.data.get('skip_damaged_shards', False)))
   top_k = int(config.curriculum.top_k)
   curriculum = {'top_k': top_k}
   init_variables = None
@@ -983,7 +1015,8 @@ def evaluate_run(workdir: str, which: str = 'best',
   """
   config = read_run_config(workdir)
   prepared = read_prepared(config)
-  sources, indexes = open_splits(prepared, workdir)
+  sources, indexes = open_splits(prepared, workdir,
+                                 skip_damaged=bool(config.data.get('skip_damaged_shards', False)))
   task = build_task(config, prepared, sources, indexes)
   state, meta = loop.restore_for_eval(config, workdir, task, which)
   result = loop.evaluate_splits(config, workdir, task, state, splits=splits)

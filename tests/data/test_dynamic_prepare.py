@@ -309,3 +309,64 @@ def test_an_empty_result_exits_nonzero_with_the_reasons(world_copy, tmp_path, ca
   assert _prepare(world_copy, str(tmp_path / 'out2')) == 2
   err = capsys.readouterr().err
   assert 'split test ended empty' in err and 'no_person' in err
+
+
+def test_a_damaged_shard_is_named_skipped_on_request_and_redone_on_resume(
+    world_copy, tmp_path, caplog, capfd):
+  from gesture_jax.configs import dynamic_skeletons
+  from gesture_jax.tasks import dynamic_gestures as dg
+  out = str(tmp_path / 'out')
+  assert _prepare(world_copy, out, '--shards', '2') == 0
+  manifest = dr.read_manifest(out)
+  recorded = manifest['splits']['train']['checksums']
+  shards = dr.list_shards(out, 'train')
+  assert sorted(recorded) == [os.path.basename(p) for p in shards]
+  assert [recorded[os.path.basename(p)]['sha256'] for p in shards
+         ] == [dr.file_digest(p) for p in shards]
+  config = dynamic_skeletons.get_config('tiny')
+  config.data.prepared_dir = out
+  prepared = dg.read_prepared(config)
+  sources, _ = dg.open_splits(prepared)
+  full = len(sources['train'])
+  records = dr.read_shard(shards[0])
+  before = [dr.read_shard(p) for p in shards]
+  # Truncated to half: one line naming the shard and the command; nothing is read.
+  with open(shards[0], 'r+b') as f:
+    f.truncate(os.path.getsize(shards[0]) // 2)
+  with pytest.raises(dr.RecordError) as e:
+    dg.open_splits(prepared)
+  message = str(e.value)
+  assert message.startswith(f'{shards[0]}: damaged shard (') and 'when it was written' in message
+  assert 'gesture-jax prepare' in message and 'skip_damaged_shards=True' in message
+  assert '\n' not in message
+  from gesture_jax.cli import main as cli_main
+  assert cli_main([
+      'train-dynamic', '--config', 'dynamic_skeletons:tiny', f'--config.data.prepared_dir={out}',
+      '--workdir',
+      str(tmp_path / 'run')
+  ]) == 2
+  err = capfd.readouterr().err
+  assert 'damaged shard' in err and 'Exception ignored' not in err
+  assert not os.path.exists(tmp_path / 'run' / 'summary.json')
+  # Opted in: left out and counted.
+  sources, indexes = dg.open_splits(prepared, skip_damaged=True)
+  assert len(sources['train']) == full - len(records)
+  (skipped,) = sources['train'].skipped_shards
+  assert skipped['path'] == shards[0] and skipped['num_records'] == len(records)
+  task = dg.build_task(config, prepared, sources, indexes)
+  assert task.summary['damaged_shards']['train'][0]['num_records'] == len(records)
+  # Deleted: named as missing.
+  os.remove(shards[1])
+  assert [d.problem for d in dr.check_shards(out, 'train', manifest)][1] == 'missing'
+  with pytest.raises(dr.RecordError, match='2 damaged train shard'):
+    dg.open_splits(prepared, skip_damaged=False)
+  # Re-running prepare redoes the damaged and the missing shard (with a warning), to the
+  # same records.
+  with caplog.at_level('WARNING'):
+    assert _prepare(world_copy, out, '--shards', '2') == 0
+  assert any('damaged' in m and 'preparing it again' in m for m in caplog.messages)
+  for p, want in zip(shards, before):
+    got = dr.read_shard(p)
+    assert [r['video_id'] for r in got] == [r['video_id'] for r in want]
+    np.testing.assert_array_equal(got[0]['pose'], want[0]['pose'])
+  assert dg.open_splits(dg.read_prepared(config))[0]['train'].skipped_shards == []
