@@ -36,15 +36,11 @@ decoded message. A rejected buffer is counted in ``stats`` under its reason
 (``REJECT_REASONS``) and skipped, and the receiver goes on waiting.
 Buffers over ``recv_max_size`` never reach Python and are not counted.
 
-Addresses. ``addresses`` builds each stream's address from a config mapping,
-defaulting to ``ipc://`` paths under the run directory; ``check_address``
-refuses anything that reaches beyond loopback unless ``allow_remote`` is set.
-The listening side is the producer (``FrameServer``, ``Publisher``), so a
-consumer may start first: its dial is retried in the background.
-
-Timeouts are seconds (``TransportConfig``). Nothing blocks forever: every
-receive has a timeout and returns ``None`` when it passes. All classes are
-context managers and close their socket on exit.
+Addresses: ``addresses`` (ipc under the run directory by default;
+``check_address`` refuses beyond loopback unless ``allow_remote``). The
+producer listens, so a consumer may start first (its dial is retried).
+Timeouts are seconds (``TransportConfig``); every receive has one and returns
+``None`` when it passes. All classes are context managers.
 
 Example::
 
@@ -201,9 +197,7 @@ def addresses(config: Mapping[str, str] | None, *, run_dir: str | pathlib.Path,
               allow_remote: bool = False) -> dict[str, str]:
   """The address of each of ``STREAMS``: from ``config``, else ipc under ``run_dir``.
 
-  The streams join processes, so an address must reach across them:
-  ``inproc://`` (one process only) and tcp port 0 (a port the system picks,
-  which the other side cannot know) are refused.
+  The streams join processes: ``inproc://`` and tcp port 0 are refused.
 
   Args:
     config: stream name -> address, for the streams that are not the
