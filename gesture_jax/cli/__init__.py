@@ -80,6 +80,14 @@ def main(argv=None) -> int:
       raise
     print(f'gesture-jax {args.command}: error: {e}', file=sys.stderr)
     return 2
+  except OSError as e:  # a full disk, a file size limit, an I/O error: the path and the cause
+    if args.verbose:
+      raise
+    out = getattr(args, 'out', None) or getattr(args, 'workdir', None)
+    where = e.filename or (f'writing under {out}' if out else '')
+    print(f'gesture-jax {args.command}: error: {where}{": " if where else ""}{e.strerror or e}',
+          file=sys.stderr)
+    return 1
   except KeyboardInterrupt:
     print(f'gesture-jax {args.command}: interrupted; {INTERRUPTED.get(args.command, RESUME)}',
           file=sys.stderr)

@@ -190,3 +190,24 @@ def test_demo_too_few_videos_for_a_batch_fails_before_any_data(tmp_path, capsys)
   _one_line_error(rc, err, 'give 12 training videos (6 in the top-2 pretraining)', 'batch of 32',
                   '--videos-per-class 6 or more')
   assert not (tmp_path / 'demo' / 'data').exists()
+
+
+def test_a_write_failure_is_one_line_naming_the_output(tmp_path):
+  """A file size limit (``ulimit -f``, as a full disk would) while writing: no traceback."""
+  import resource
+  import subprocess
+  import sys
+  out = tmp_path / 'static'
+
+  def limit():
+    resource.setrlimit(resource.RLIMIT_FSIZE, (50_000, 50_000))
+
+  proc = subprocess.run([
+      sys.executable, '-c', 'import sys; from gesture_jax.cli import main; sys.exit(main())',
+      'generate', 'static', '--out',
+      str(out), '--subjects', '3', '--frames-per-class', '1'
+  ], preexec_fn=limit, capture_output=True, text=True, timeout=300, check=False)
+  lines = [line for line in proc.stderr.splitlines() if 'error' in line]
+  assert proc.returncode == 1, proc.stderr[-2000:]
+  assert lines == [f'gesture-jax generate: error: writing under {out}: File too large']
+  assert 'Traceback' not in proc.stderr
