@@ -47,6 +47,7 @@ def check_extra() -> None:
 
 def run(args, overrides=()) -> dict:
   import os
+  import sys
 
   from gesture_jax import config as config_lib
   check_extra()
@@ -57,6 +58,18 @@ def run(args, overrides=()) -> dict:
   result = supervisor.up(cfg.to_dict())
   print(f"runtime: stopped by {result['stopped_by']}; controller exit "
         f"{result['controller_exit']}; restarts {result['restarts']}")
+  failed = result.get('failed')
+  if failed:
+    print(
+        f"gesture-jax runtime: error: the {failed['node']} node died {len(failed['exits'])} "
+        f"times; the robot was stopped; last: {failed['last_error'] or '(empty log)'} "
+        f"(see {failed['log']})", file=sys.stderr)
+    raise SystemExit(1)
+  if result['controller_exit'] not in (0, None):
+    print(
+        f"gesture-jax runtime: error: the controller exited with {result['controller_exit']} "
+        f"(see {os.path.join(cfg.run_dir, 'logs', 'controller.log')})", file=sys.stderr)
+    raise SystemExit(1)
   if args.action == 'scenario':
     report = finish_scenario(cfg.to_dict())
     failed = [name for name, (ok, _) in report['checks'].items() if not ok]

@@ -130,7 +130,8 @@ def get_config(arg=None):
   })
   c.supervisor = ml_collections.ConfigDict({
       'restart': True,
-      'max_restarts': 3,
+      'max_restarts': 3,  # within restart_window_s; then the run stops and exits 1
+      'restart_window_s': 60.0,
       'restart_delay_s': 0.2,
       'stop_timeout_s': 10.0,
       'nodes': ['source', 'skeleton', 'gesture', 'controller'],

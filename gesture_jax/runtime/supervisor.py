@@ -12,7 +12,9 @@ to ``<run_dir>/logs/<node>.log``). Then it watches them:
   * another node dying is reported to the controller at once (a ``halt``
     Command naming the node and its exit code: the robot goes to a
     monitored stop), and the node is restarted after ``restart_delay_s``,
-    at most ``max_restarts`` times; once every restarted node runs its loop
+    at most ``max_restarts`` times within ``restart_window_s`` (then the
+    run stops, with the node and the last line of its log in ``failed``,
+    and ``gesture-jax runtime`` exits 1); once every restarted node runs its loop
     again (its ``nodes/<node>.json`` names its new pid), a ``resume``
     Command clears that cause (the controller's own message timeouts still
     hold the stop until the messages are back);
@@ -154,6 +156,7 @@ class _Node:
     self.log_path = os.path.join(run_dir, 'logs', f'{name}.log')
     self.proc: subprocess.Popen | None = None
     self.pids, self.exits, self.restarts = [], [], 0
+    self.restart_times: list[float] = []
     self.down_since: float | None = None
 
   def start(self) -> None:
@@ -172,6 +175,17 @@ class _Node:
 
   def record(self) -> dict:
     return {'pids': self.pids, 'exits': self.exits, 'restarts': self.restarts, 'log': self.log_path}
+
+
+def last_log_line(path: str, tail_bytes: int = 4096) -> str:
+  """The last non-empty line of a node's log (its traceback's error), or ''."""
+  try:
+    with open(path, 'rb') as f:
+      f.seek(max(0, os.path.getsize(path) - tail_bytes))
+      lines = f.read().decode('utf-8', 'replace').splitlines()
+  except OSError:
+    return ''
+  return next((line.strip() for line in reversed(lines) if line.strip()), '')
 
 
 def _send(pub: transport.Publisher, seq: int, kind: str, reason: str) -> None:
@@ -221,6 +235,7 @@ def up(config: Mapping, *, stop: threading.Event | None = None,
           if node.proc is None:  # waiting to be restarted
             if now - node.down_since >= float(sup['restart_delay_s']):
               node.restarts += 1
+              node.restart_times.append(now)
               node.start()
             continue
           rc = node.poll()
@@ -250,8 +265,17 @@ def up(config: Mapping, *, stop: threading.Event | None = None,
           log.warning('%s', down[name])
           _send(commands, seq, 'halt', '; '.join(down.values()))
           seq += 1
-          if not sup['restart'] or node.restarts >= int(sup['max_restarts']):
+          window = float(sup.get('restart_window_s', 60.0))
+          recent = [t for t in node.restart_times if now - t <= window]
+          if not sup['restart'] or len(recent) >= int(sup['max_restarts']):
             result['stopped_by'] = f'{name} died {len(node.exits)} times'
+            result['failed'] = {
+                'node': name, 'exits': list(node.exits), 'last_error': last_log_line(node.log_path),
+                'log': node.log_path
+            }
+            log.error('%s died %d times (%d restarts within %g s); last: %s; see %s', name,
+                      len(node.exits), len(recent), window, result['failed']['last_error'],
+                      node.log_path)
             stop.set()
             break
           node.down_since = now

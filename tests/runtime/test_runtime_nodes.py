@@ -409,3 +409,25 @@ def test_source_node_plays_an_opensign_recording_and_ends_the_run(tmp_path):
     want = want_mm / 1000.0
     np.testing.assert_allclose(depth[want_mm > 0], want[want_mm > 0], rtol=1e-6)
     assert np.isnan(depth[want_mm <= 0]).all() and (want_mm <= 0).any()
+
+
+def test_a_node_that_keeps_dying_stops_the_run_loudly(tmp_path):
+  """A tcp address already in use: the gesture node dies at each start; after max_restarts the
+  supervisor stops the robot, names the node and its last error, and the command exits 1."""
+  import socket
+  with socket.socket() as held:
+    held.bind(('127.0.0.1', 0))
+    held.listen()
+    port = held.getsockname()[1]
+    proc = subprocess.run(
+        CLI + [
+            'runtime', 'up', '--out',
+            str(tmp_path / 'run'), f'--config.addresses.gesture=tcp://127.0.0.1:{port}',
+            '--config.supervisor.max_restarts=1', '--config.controller.duration_s=60'
+        ], capture_output=True, text=True, timeout=180, check=False)
+  assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
+  errors = [line for line in proc.stderr.splitlines() if line.startswith('gesture-jax runtime:')]
+  assert len(errors) == 1 and 'the gesture node died 2 times' in errors[0], proc.stderr[-2000:]
+  assert 'the robot was stopped' in errors[0] and 'ddress' in errors[0]  # "Address in use"
+  record = json.load(open(tmp_path / 'run' / 'supervisor.json'))
+  assert record['failed']['node'] == 'gesture' and record['stopped_by'] == 'gesture died 2 times'
