@@ -835,6 +835,13 @@ def _finished(out_dir: str, task: ShardTask) -> bool:
   return not problem
 
 
+def _checksum(out_dir: str, name: str, info: Mapping) -> dict:
+  """The manifest's record of a shard: from its done marker (or computed, for older markers)."""
+  if 'sha256' in info:
+    return {k: info[k] for k in ('num_records', 'bytes', 'sha256')}
+  return records_lib.shard_checksum(os.path.join(out_dir, name), info['num_records'])
+
+
 def _fingerprint(config: PrepareConfig, embedder: str | None, depth: str | None) -> str:
   doc = json.dumps(
       {
@@ -934,11 +941,8 @@ def prepare(jobs: Mapping[str, Sequence[VideoJob]], out_dir: str, config: Prepar
     names = [records_lib.shard_name(split, i['index'], i['num_shards']) for i in mine]
     split_info[split] = {
         'num_records': sum(i['num_records'] for i in mine), 'num_shards': len(mine),
-        'shards': names, 'checksums': {
-            name: {k: i[k] for k in ('num_records', 'bytes', 'sha256')}
-                  if 'sha256' in i else records_lib.shard_checksum(os.path.join(
-                      out_dir, name), i['num_records']) for name, i in zip(names, mine)
-        }
+        'shards': names,
+        'checksums': {name: _checksum(out_dir, name, info) for name, info in zip(names, mine)}
     }
     label_counts[split] = {str(k): counts[k] for k in sorted(counts)}
   stats_path = os.path.join(out_dir, records_lib.STATS)
