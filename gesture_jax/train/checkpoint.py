@@ -69,11 +69,24 @@ class Restored:
   skipped: tuple[tuple[int, str], ...] = ()
 
 
+class _NotReadOnlyNote(logging.Filter):
+  """Drops orbax's 'Given directory is read only' warning: reading is what was asked."""
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    return not str(record.msg).startswith('Given directory is read only')
+
+
 def _manager(directory: str, options: ocp.CheckpointManagerOptions) -> ocp.CheckpointManager:
   # Explicit handlers: item metadata can then be read without a restore call.
-  return ocp.CheckpointManager(
-      os.path.abspath(directory), options=options,
-      item_handlers={'state': ocp.StandardCheckpointHandler(), 'meta': ocp.JsonCheckpointHandler()})
+  absl_logger, note = logging.getLogger('absl'), _NotReadOnlyNote()
+  absl_logger.addFilter(note)
+  try:
+    return ocp.CheckpointManager(
+        os.path.abspath(directory), options=options, item_handlers={
+            'state': ocp.StandardCheckpointHandler(), 'meta': ocp.JsonCheckpointHandler()
+        })
+  finally:
+    absl_logger.removeFilter(note)
 
 
 class Checkpointer:

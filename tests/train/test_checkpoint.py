@@ -204,3 +204,18 @@ def test_best_series_writes_only_the_steps_it_keeps(tmp_path, mode):
   ckpt.wait()
   assert written == [1, 2, 4, 6, 7]
   ckpt.close()
+
+
+def test_reading_a_checkpoint_logs_no_read_only_warning(full_run, caplog, monkeypatch):
+  workdir, _ = full_run
+  with caplog.at_level(logging.INFO):
+    state, meta = ckpt_lib.restore_variables(os.path.join(workdir, 'checkpoints'))
+  assert meta['step'] == state['step'] > 0
+  assert not [r for r in caplog.records if 'read only' in r.getMessage()], caplog.text
+  # The filter is gone afterwards (orbax's other warnings still show).
+  assert not logging.getLogger('absl').filters
+  # Without the filter orbax does log it: the test reads what it claims to remove.
+  monkeypatch.setattr(ckpt_lib._NotReadOnlyNote, 'filter', lambda self, record: True)
+  with caplog.at_level(logging.INFO):
+    ckpt_lib.restore_variables(os.path.join(workdir, 'checkpoints'))
+  assert [r for r in caplog.records if 'Given directory is read only' in r.getMessage()]
