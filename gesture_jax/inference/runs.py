@@ -64,6 +64,8 @@ def read_run(run_dir: str, which: str = 'best') -> tuple[dict, dict]:
   except FileNotFoundError as e:
     line = _first_line(e)
     raise FileNotFoundError(line if series in line else f'{series}: {line}') from None
+  except ckpt_lib.DamagedCheckpointError as e:  # one line already, naming the step
+    raise ValueError(str(e)) from None
   except Exception as e:  # orbax / TensorStore raise many types for damaged files.
     raise ValueError(f'{series}: cannot restore the checkpoint (damaged?): '
                      f'{type(e).__name__}: {_first_line(e)}') from None

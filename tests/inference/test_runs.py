@@ -108,8 +108,20 @@ def test_damaged_checkpoint_is_one_line_naming_the_folder(static_run, tmp_path):
   with pytest.raises(ValueError) as e:
     inference.load_static_classifier(run)
   message = str(e.value)
-  assert message.startswith(os.path.join(run, 'best')) and 'cannot restore' in message
+  # The series' newest step and the cause's innermost detail, once (not wrapped twice and cut).
+  assert message.startswith(os.path.join(run, 'best', '')) and 'checkpoint is damaged' in message
+  assert message.count('checkpoint is damaged') == 1 and not message.endswith('...')
   assert '\n' not in message and len(message) < 500
+  # From the command line: that line, and nothing from TensorStore's destructors.
+  import subprocess
+  import sys
+  proc = subprocess.run([
+      sys.executable, '-c', 'import sys; from gesture_jax.cli import main; sys.exit(main())',
+      'export', run, '--out',
+      str(tmp_path / 'x.gjx')
+  ], capture_output=True, text=True, timeout=300, check=False)
+  assert proc.returncode == 2
+  assert proc.stderr.strip().splitlines() == [f'gesture-jax export: error: {message}']
 
 
 def test_checkpoint_of_another_model_names_the_parameters(static_run, tmp_path):
