@@ -15,7 +15,8 @@ One control period (``period_s``, 5 ms as the thesis's FRI loop):
      ``motion_velocity``): hand guiding (admittance: velocity =
      ``admittance`` x external force), going to a waypoint (proportional,
      at most ``max_speed``), the task (force regulation along its axis),
-     back to the waypoint after it, stopped;
+     back to the waypoint after it, stopped (easing off a press beyond the
+     task's force);
   5. safety: the velocity limit of the closest confident, unoccluded body
      part (``safety.separation_monitor``, jitted) scales the command of
      every autonomous motion; hand guiding follows the force as in ch. 3.5
@@ -106,8 +107,7 @@ class Motion(NamedTuple):
     goal: ``('goto', index, pose [3])`` (to a waypoint, or back to it after
       its task), ``('task', index)`` (the force task there) or None.
     task_elapsed: seconds of the force task done.
-    pressing: the force task, or the way back to its waypoint (when the
-      arm leaves the surface it pressed on).
+    pressing: the force task, or the way back up from it to its waypoint.
   """
   guiding: bool = False
   stopped: bool = False
@@ -260,18 +260,22 @@ def motion_velocity(motion: Motion, phase: fsm.Phase, pose, force,
   Hand guiding (TEACH): ``admittance`` x the external force. To a waypoint:
   ``position_gain`` x the way left. The force task: along its axis,
   ``task_admittance`` x (task force - the surface's reaction), so the arm
-  presses until the surface pushes back with the task's force.
+  presses until the surface pushes back with the task's force. Stopped while
+  pressing, it only eases off a press beyond the task's force (ours: a hand
+  caught under the tool, or one that pushed it down and let go, is freed).
   """
   velocity = np.zeros(3)
   moving = phase is fsm.Phase.REPLAY and not motion.stopped and motion.goal is not None
+  axis = np.asarray(config.task_axis, np.float64)
+  error = config.task_force_n - task_reaction(force, axis)
   if phase is fsm.Phase.TEACH and motion.guiding:
     velocity = config.admittance * np.asarray(force, np.float64)
   elif moving and motion.goal[0] == 'goto':
     velocity = config.position_gain * (motion.goal[2] - np.asarray(pose, np.float64))
   elif moving:
-    axis = np.asarray(config.task_axis, np.float64)
-    error = config.task_force_n - task_reaction(force, axis)
     velocity = config.task_admittance * error * axis
+  elif motion.stopped and motion.pressing:
+    velocity = config.task_admittance * min(error, 0.0) * axis
   norm = float(np.linalg.norm(velocity))
   if norm > config.max_speed:
     velocity = velocity * (config.max_speed / norm)
@@ -442,13 +446,9 @@ def run(ctx) -> int:  # pylint: disable=too-many-locals,too-many-branches,too-ma
         end_at = now + float(cfg['end_linger_s'])
     if after.phase is not before.phase:
       changed = True
+      name = type(event).__name__ + (f' {event.label}' if isinstance(event, fsm.Gesture) else '')
       session.transitions.append({
-          't':
-              session.rel(now), 'from':
-                  before.phase.value, 'to':
-                      after.phase.value,
-          'event':
-              type(event).__name__ + (f' {event.label}' if isinstance(event, fsm.Gesture) else '')
+          't': session.rel(now), 'from': before.phase.value, 'to': after.phase.value, 'event': name
       })
       log.info('%s -> %s (%s)', before.phase.value, after.phase.value, event)
 
@@ -478,10 +478,10 @@ def run(ctx) -> int:  # pylint: disable=too-many-locals,too-many-branches,too-ma
        transport.Subscriber(ctx.addresses['gesture'], ('gesture',), ctx.transport) as gest_sub, \
        transport.Subscriber(ctx.addresses['command'], ('command',), ctx.transport) as cmd_sub, \
        transport.Publisher(ctx.addresses['status'], ctx.transport) as status_pub:
+    subs = {'skeleton_sub': skel_sub, 'gesture_sub': gest_sub, 'command_sub': cmd_sub}
     ctx.snapshot = lambda: {
         'phase': state.phase.value, 'waypoints': len(state.waypoints), 'faults': sorted(faulted),
-        **counts, 'skeleton_sub': dict(skel_sub.stats), 'gesture_sub': dict(
-            gest_sub.stats), 'command_sub': dict(cmd_sub.stats)
+        **counts, **{name: dict(sub.stats) for name, sub in subs.items()}
     }
     next_tick = time.monotonic()
     try:

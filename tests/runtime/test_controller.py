@@ -215,3 +215,30 @@ def test_motion_config_names_a_bad_key():
     controller.motion_config({'ssm_in_teach': 'yes'}, FSM_CONFIG)
   config = controller.motion_config({'admittance': 0.02, 'ssm_in_teach': True}, FSM_CONFIG)
   assert config.admittance == 0.02 and config.ssm_in_teach and config.task_force_n == 30.0
+
+
+def test_a_push_along_the_task_axis_released_mid_task_ends_its_monitored_stop():
+  """A hand pressing the tool down during the task hides in the task's force: the regulation
+  presses deeper to keep 30 N on the sensor. When the hand lets go, the surface pushes back
+  beyond the task's force, a contact, and the monitored stop must not clamp there for good: the
+  arm eases off along the axis until the excess is gone, then the task goes on."""
+  state, motion = _replay_started()
+  push = lambda t: np.array([0.0, 0.0, -20.0]) if 3.5 <= t < 3.9 else 0.0
+  _, rows = _session(state, motion, 12.0, push=push)
+  events = [(t, type(e).__name__, a.phase.value) for t, e, a in _events(rows)]
+  names = [name for _, name, _ in events]
+  assert names[:4] == ['WaypointReached', 'ContactStart', 'ContactEnd', 'TaskDone'], events
+  (_, _, _), (t_start, _, held), (t_end, _, back), _ = events[:4]
+  assert held == 'monitored_stop' and back == 'replay'
+  assert t_start == pytest.approx(3.9, abs=2 * PERIOD)  # when the hand let go
+  assert t_end - t_start < 1.0
+  t = np.array([row['t'] for row in rows])
+  during = (t >= t_start) & (t < t_end)
+  # The hold only eases the press: along the axis, upwards, within the limit.
+  command = np.array([row['command'] for row in rows])[during]
+  assert np.all(command[:, :2] == 0.0) and np.all(command[:, 2] >= 0.0) and command[:, 2].max() > 0
+  assert all(row['speed'] <= row['limit'] + 1e-6 for row, d in zip(rows, during) if d)
+  # The excess went: at the contact's end the reaction is back near the task's force.
+  force = np.array([row['force'] for row in rows])
+  assert force[np.flatnonzero(t <= t_end)[-1], 2] < FSM_CONFIG.task_force_n + THRESHOLD / 2
+  assert rows[-1]['state'].phase is fsm.Phase.DONE
