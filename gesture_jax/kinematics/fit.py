@@ -43,9 +43,13 @@ the end against rounding.
 
 Status per frame (int32): OK (0): the fit meets the tolerance: its
 reprojection RMSE (`reprojection_rmse`, input pixels) is at most
-`tolerance_px` (default: the restart threshold, DEFAULT_TOLERANCE_PX = 3 px
-without restarts), whether or not the solver used up its budget;
-NOT_FITTABLE (1): no neck, or no hip centre in 'lower' / 'full' ('upper'
+DEFAULT_TOLERANCE_TRUNK (4 %) of the person's trunk in the image
+(`trunk_px`), or what `tolerance_trunk` / `tolerance_px` set, whether or
+not the solver used up its budget. Relative, as the keypoints' noise and
+the model's misfit on a real body both grow with the person's size in the
+image (ours, calibrated in docs/pose3d_tolerance.md: synthetic 2 px noise
+is ~1 % of its 180 px trunk; correct-looking fits of real signers lie at
+0.3-3.4 %); NOT_FITTABLE (1): no neck, or no hip centre in 'lower' / 'full' ('upper'
 takes its reference from the neck, shoulders and nose when the hips are
 missing or weak; see `normalize`): the angles
 are the start (`init`, or the last fitted pose in `fit_sequence`),
@@ -54,7 +58,7 @@ tolerance (a local minimum, a budget too short, or keypoints no pose within
 the limits explains); the angles are the best found. (The solver's own
 criterion, the objective stopped improving within the budget, said
 NOT_CONVERGED for 90 % of the frames of the short first pass that fit
-within the noise; `finish(..., tolerance_px=None)` still applies it.)
+within the noise; `finish(..., tolerance=None)` still applies it.)
 No output is ever NaN.
 
 The host-side wrappers (`fit_pose_3d`, `evaluate_pose`, `fit_sequence`) pad
@@ -145,9 +149,9 @@ DISTANCES = ('observed', 'fixed')
 DEFAULT_RESTART_ABOVE_PX = 3.0
 DEFAULT_FIRST_ITERATIONS = {'lm': 3, 'bfgs': 200}
 DEFAULT_RESTART_ITERATIONS = {'lm': 8, 'bfgs': 200}
-# A fit is OK when its reprojection RMSE is at most this (input pixels),
-# where no restart threshold gives the tolerance.
-DEFAULT_TOLERANCE_PX = DEFAULT_RESTART_ABOVE_PX
+# A fit is OK when its reprojection RMSE is at most this fraction of the
+# person's trunk in the image (`PoseFit.trunk_px`; module docstring: Status).
+DEFAULT_TOLERANCE_TRUNK = 0.04
 
 # In `fit_sequence`, an alternative start replaces the warm start's result
 # only when its objective is below this fraction of it: noise alone makes
@@ -175,6 +179,10 @@ class PoseFit(NamedTuple):
       pixels (thesis Fig. 5.3's yellow dots); missing keypoints sit on the
       model's hip centre.
     model2d: [..., 14, 2] the model projection in virtual-camera pixels.
+    trunk_px: [...] the person's trunk (neck to hip centre) in input pixels,
+      the scale of the relative tolerance: measured, or with the upper-body
+      reference the trunk its scale implies (`normalize.reference_size_m`);
+      0 for NOT_FITTABLE frames.
     bones: `body.Bones` of [...] float32 arrays: each frame's bone lengths
       (metres; the same for every frame of a call or clip: the given bones,
       or those `fit_sequence(estimate_bones=True)` estimated). Pass it back
@@ -189,10 +197,11 @@ class PoseFit(NamedTuple):
   reprojection_rmse: np.ndarray
   normalized: np.ndarray
   model2d: np.ndarray
+  trunk_px: np.ndarray
   bones: body.Bones
 
 
-def finish(angles, cost, iterations, converged, obs, cam, bones, mode, tolerance_px=None):
+def finish(angles, cost, iterations, converged, obs, cam, bones, mode, tolerance=None):
   """PoseFit of a batch of solved frames [B] (vectorized, jittable).
 
   Args:
@@ -201,8 +210,9 @@ def finish(angles, cost, iterations, converged, obs, cam, bones, mode, tolerance
     obs: `normalize.Observation` of the frames [B].
     cam: their virtual cameras [B]; bones: `body.Bones` of scalars.
     mode: a key of `MODES` (static).
-    tolerance_px: [] the status rule (module docstring): OK where the
-      reprojection RMSE is at most this; None: where `converged`.
+    tolerance: [2] the status rule (module docstring): OK where the
+      reprojection RMSE is at most both tolerance[0] pixels and tolerance[1]
+      x the trunk (`trunk_px`; inf: no such bound); None: where `converged`.
   """
   angles = clip_to_limits(angles)
   joints = fk.forward_kinematics(angles, bones)
@@ -215,23 +225,28 @@ def finish(angles, cost, iterations, converged, obs, cam, bones, mode, tolerance
   err = jnp.sum((projected[..., kp, :] - obs.xy[..., kp, :])**2, axis=-1)
   count = jnp.sum(seen, axis=-1)
   rmse = jnp.sqrt(jnp.sum(err * seen, axis=-1) / jnp.maximum(2.0 * count, 1.0))
-  good = converged if tolerance_px is None else rmse <= tolerance_px
-  status = jnp.where(~obs.fittable, NOT_FITTABLE, jnp.where(good, OK,
-                                                            NOT_CONVERGED)).astype(jnp.int32)
   fittable = obs.fittable
+  trunk_px = jnp.where(fittable,
+                       obs.scale * bones.trunk / normalize_lib.reference_size_m(obs, bones), 0.0)
+  if tolerance is None:
+    good = converged
+  else:
+    tolerance = jnp.asarray(tolerance, rmse.dtype)
+    good = (rmse <= tolerance[0]) & (rmse <= tolerance[1] * trunk_px)
+  status = jnp.where(~fittable, NOT_FITTABLE, jnp.where(good, OK, NOT_CONVERGED)).astype(jnp.int32)
   return PoseFit(
       angles=angles, joints3d=joints, projected=projected, loss=jnp.where(fittable, cost, 0.0),
       iterations=jnp.where(fittable, iterations, 0).astype(jnp.int32), status=status,
       reprojection_rmse=jnp.where(fittable, rmse, 0.0), normalized=normalized, model2d=p,
-      bones=body.Bones(
+      trunk_px=trunk_px, bones=body.Bones(
           *(jnp.broadcast_to(jnp.asarray(v, angles.dtype), cost.shape) for v in bones)))
 
 
 # ---------------------------------------------------------- jitted cores --
 
 
-def _fit_batch(keypoints, init, guess, cam, bones, max_iterations,
-               tolerance_px=DEFAULT_TOLERANCE_PX, *, mode, solver, num_starts, distance, refit=0):
+def _fit_batch(keypoints, init, guess, cam, bones, max_iterations, tolerance, *, mode, solver,
+               num_starts, distance, refit=0):
   """The jitted core of `fit_pose_3d`: pure, for use inside other JAX code.
 
   Args:
@@ -242,7 +257,7 @@ def _fit_batch(keypoints, init, guess, cam, bones, max_iterations,
     cam: the virtual camera (`camera.Camera`).
     bones: `body.Bones` of arrays.
     max_iterations: [] int, per start (traced: no recompile per budget).
-    tolerance_px: [] float, the status rule (`finish`; traced).
+    tolerance: [2] float, the status rule (`finish`; traced).
     mode, solver, distance: as in `fit_pose_3d` (static).
     num_starts: 1 + multi_start (static).
     refit: (static) 0: a first fit (below). 1: fit again from the best
@@ -289,7 +304,7 @@ def _fit_batch(keypoints, init, guess, cam, bones, max_iterations,
     angles, cost, its, conv = jax.vmap(lambda *a: one(a))(obs, init, cams)
   else:
     angles, cost, its, conv = jax.lax.map(one, (obs, init, cams))
-  return finish(angles, cost, its, conv, obs, cams, bones, mode, tolerance_px)
+  return finish(angles, cost, its, conv, obs, cams, bones, mode, tolerance)
 
 
 # `_fit_batch(refit=...)`: a first fit, then the restart rounds of
@@ -303,7 +318,7 @@ fit_batch = jax.jit(_fit_batch, static_argnames=_STATIC)
 _FIELD_SHAPES = dict(angles=(body.NUM_ANGLES,), joints3d=(body.NUM_KEYPOINTS, 3),
                      projected=(body.NUM_KEYPOINTS, 2), loss=(), iterations=(), status=(),
                      reprojection_rmse=(), normalized=(body.NUM_KEYPOINTS, 2),
-                     model2d=(body.NUM_KEYPOINTS, 2))
+                     model2d=(body.NUM_KEYPOINTS, 2), trunk_px=())
 _INT_FIELDS = ('iterations', 'status')
 # `bones` is not packed: the host knows the bones it passed.
 _FLOAT_FIELDS = tuple(f for f in _FIELD_SHAPES if f not in _INT_FIELDS)
@@ -439,7 +454,8 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
                 max_iterations: int | None = None, multi_start: int = 0,
                 restart_above_px: float | None = DEFAULT_RESTART_ABOVE_PX,
                 restart_iterations: int | None = None, restart_rounds: int = MAX_RESTART_ROUNDS,
-                distance: str = 'observed', tolerance_px: float | None = None) -> PoseFit:
+                distance: str = 'observed', tolerance_trunk: float | None = None,
+                tolerance_px: float | None = None) -> PoseFit:
   """Fits the body model to every frame independently (thesis ch. 5.5).
 
   Args:
@@ -488,10 +504,11 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
       where they are needed.
     restart_rounds: 1 (limb alternatives only) or 2 (default: then the
       mirrored trunk).
-    tolerance_px: a frame is OK when its reprojection RMSE is at most this
-      (input pixels), else NOT_CONVERGED (module docstring: Status);
-      default `restart_above_px` (a frame good enough not to be refitted is
-      good enough), or DEFAULT_TOLERANCE_PX (3 px) without restarts.
+    tolerance_trunk, tolerance_px: a frame is OK when its reprojection RMSE
+      is at most `tolerance_trunk` x its `trunk_px` and at most
+      `tolerance_px` input pixels (each where given), else NOT_CONVERGED
+      (module docstring: Status); default (neither given):
+      DEFAULT_TOLERANCE_TRUNK (4 % of the trunk).
 
   Returns:
     PoseFit of NumPy arrays with leading shape [...] (host-side wrapper:
@@ -513,7 +530,7 @@ def fit_pose_3d(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *
     raise ValueError(f'restart_above_px must be >= 0 pixels, got {restart_above_px}')
   if restart_iterations is not None and restart_above_px is None:
     raise ValueError('restart_iterations needs restart_above_px (the frames to refit)')
-  tolerance = _tolerance(tolerance_px, restart_above_px)
+  tolerance = _tolerance(tolerance_trunk, tolerance_px)
   if restart_above_px is None:
     budget = _budget(max_iterations, solver)
     restart_budget = budget
@@ -557,17 +574,22 @@ def _fit_padded(keypoints, m0, *, num_starts, guess, cam, bones, budget, mode, s
   floats, ints = jax.device_get(
       PROGRAMS('fit', _fit_batch_packed, batching.pad_to(keypoints, size),
                batching.pad_to(m0, size, NEUTRAL_ANGLES), np.asarray(guess), cam, bones,
-               np.int32(budget), np.float32(tolerance), mode=mode, solver=solver,
-               num_starts=num_starts, distance=distance, refit=refit))
+               np.int32(budget), tolerance, mode=mode, solver=solver, num_starts=num_starts,
+               distance=distance, refit=refit))
   return _unpack(np.array(floats[:n]), np.array(ints[:n]), host_bones)
 
 
-def _tolerance(tolerance_px, restart_above_px) -> float:
-  if tolerance_px is None:
-    return float(DEFAULT_TOLERANCE_PX if restart_above_px is None else restart_above_px)
-  if not float(tolerance_px) >= 0.0:  # NaN too
-    raise ValueError(f'tolerance_px must be >= 0 pixels, got {tolerance_px}')
-  return float(tolerance_px)
+def _tolerance(tolerance_trunk, tolerance_px) -> np.ndarray:
+  """The traced status rule [2] (pixels, fraction of the trunk) of the public arguments."""
+  if tolerance_trunk is None and tolerance_px is None:
+    tolerance_trunk = DEFAULT_TOLERANCE_TRUNK
+  bounds = []
+  for name, value, unit in (('tolerance_px', tolerance_px, 'pixels'),
+                            ('tolerance_trunk', tolerance_trunk, '(a fraction of the trunk)')):
+    if value is not None and not float(value) >= 0.0:  # NaN too
+      raise ValueError(f'{name} must be >= 0 {unit}, got {value}')
+    bounds.append(np.inf if value is None else float(value))
+  return np.asarray(bounds, np.float32)
 
 
 def _budget(max_iterations, solver, name='max_iterations', default=DEFAULT_MAX_ITERATIONS) -> int:
@@ -630,8 +652,8 @@ def _empty(lead, bones: body.Bones) -> PoseFit:
 # ------------------------------------------------------------- sequences --
 
 
-def _fit_track(keypoints, init, guess_first, smoothness, cam, bones, max_iterations,
-               tolerance_px=DEFAULT_TOLERANCE_PX, *, mode, solver, multi_start, distance):
+def _fit_track(keypoints, init, guess_first, smoothness, cam, bones, max_iterations, tolerance, *,
+               mode, solver, multi_start, distance):
   """keypoints [T, 25, 3], init [19] -> PoseFit [T] (warm-started scan)."""
   obs = normalize_lib.observe(keypoints, hips_optional=MODES[mode].hips_optional)
   cams = objective.frame_cameras(cam, obs, bones, distance)
@@ -658,29 +680,29 @@ def _fit_track(keypoints, init, guess_first, smoothness, cam, bones, max_iterati
     return (new, have_prev | fitted), (new, cost, its, conv)
 
   _, (angles, cost, its, conv) = jax.lax.scan(step, (init, jnp.asarray(False)), (obs, cams))
-  return finish(angles, cost, its, conv, obs, cams, bones, mode, tolerance_px)
+  return finish(angles, cost, its, conv, obs, cams, bones, mode, tolerance)
 
 
 def _fit_track_bones(keypoints, init, guess_first, smoothness, cam, bones, max_iterations,
-                     tolerance_px=DEFAULT_TOLERANCE_PX, **static):
+                     tolerance, **static):
   """`_fit_track` with the clip's bones estimated (`bones_lib.estimate`, from a
   first track with `bones`), then the clip tracked again with them."""
   args = (init, guess_first, smoothness, cam)
-  first = _fit_track(keypoints, *args, bones, max_iterations, tolerance_px, **static)
+  first = _fit_track(keypoints, *args, bones, max_iterations, tolerance, **static)
   mode = static['mode']
   obs = normalize_lib.observe(keypoints, hips_optional=MODES[mode].hips_optional)
   factors, _, _ = bones_lib.estimate(obs, cam, first.angles, bones, mode=mode,
                                      distance=static['distance'])
-  return _fit_track(keypoints, *args, bones_lib.scaled(bones, factors), max_iterations,
-                    tolerance_px, **static)
+  return _fit_track(keypoints, *args, bones_lib.scaled(bones, factors), max_iterations, tolerance,
+                    **static)
 
 
 def fit_sequence(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', *,
                  smoothness: float = 0.0, multi_start: bool = True,
                  camera: camera_lib.Camera | None = None, bones: body.Bones | None = None,
                  max_iterations: int | None = None, distance: str = 'observed',
-                 estimate_bones: bool = False,
-                 tolerance_px: float = DEFAULT_TOLERANCE_PX) -> PoseFit:
+                 estimate_bones: bool = False, tolerance_trunk: float | None = None,
+                 tolerance_px: float | None = None) -> PoseFit:
   """Fits a clip frame by frame, each frame warm-started from the last fit.
 
   Args:
@@ -703,7 +725,7 @@ def fit_sequence(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', 
       towards `bones`): a first fit, `bones.ROUNDS` rounds of a bone step
       and a refit of every frame (LM), then the clip fitted again with the
       estimate (`PoseFit.bones`). Costs 3-6x a fit (benchmarks/pose3d_fit.py).
-    tolerance_px: the status rule (module docstring; 3 px).
+    tolerance_trunk, tolerance_px: the status rule, as in `fit_pose_3d`.
 
   Returns:
     PoseFit of NumPy arrays with leading shape [..., T]. Unfittable frames
@@ -717,7 +739,7 @@ def fit_sequence(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', 
                      f'{tuple(keypoints.shape)}')
   if not np.isfinite(smoothness) or smoothness < 0:
     raise ValueError(f'smoothness must be >= 0, got {smoothness}')
-  tolerance = _tolerance(tolerance_px, None)
+  tolerance = _tolerance(tolerance_trunk, tolerance_px)
   bones_tree, cam = bones_and_camera(bones, camera)
   lead, t = keypoints.shape[:-3], keypoints.shape[-3]
   if any(d == 0 for d in lead):
@@ -729,7 +751,7 @@ def fit_sequence(keypoints, mode: str = 'upper', init=None, solver: str = 'lm', 
   size = batching.bucket_size(t)  # padded with empty (unfittable) frames at the end
   flat = batching.pad_to(keypoints.reshape((n, t, 25, 3)), size, axis=1)
   dynamic = (m0, np.asarray(init is None), np.float32(smoothness), cam, bones_tree,
-             np.int32(_budget(max_iterations, solver)), np.float32(tolerance))
+             np.int32(_budget(max_iterations, solver)), tolerance)
   name, track = ('track_bones', _fit_track_bones) if estimate_bones else ('track', _fit_track)
   outs = jax.device_get([
       PROGRAMS(name, track, flat[i], *dynamic, mode=mode, solver=solver,

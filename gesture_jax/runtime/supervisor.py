@@ -220,9 +220,14 @@ def up(config: Mapping, *, stop: threading.Event | None = None,
   stop = stop or threading.Event()
   procs = {name: _Node(name, config_path, run_dir) for name in sup['nodes']}
   result = {'run_dir': run_dir, 'controller_exit': None, 'stopped_by': None}
-  previous = signal.getsignal(signal.SIGTERM)
-  if threading.current_thread() is threading.main_thread():
+  # SIGTERM and Ctrl-C set `stop`: the loop then shuts down in order (a
+  # KeyboardInterrupt could land inside a socket or process call instead).
+  interrupted = threading.Event()
+  main = threading.current_thread() is threading.main_thread()
+  previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+  if main:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: (interrupted.set(), stop.set()))
   seq = 0
   try:
     with transport.Publisher(addrs['command'], tc) as commands:
@@ -282,6 +287,8 @@ def up(config: Mapping, *, stop: threading.Event | None = None,
         if on_tick is not None:
           on_tick({n: (p.proc.pid if p.proc is not None else None) for n, p in procs.items()})
         stop.wait(POLL_S)
+      if interrupted.is_set():
+        result['stopped_by'] = 'interrupted'
       if result['stopped_by'] is None:
         result['stopped_by'] = 'stop requested'
       _send(commands, seq, 'shutdown', result['stopped_by'])
@@ -291,8 +298,9 @@ def up(config: Mapping, *, stop: threading.Event | None = None,
     raise
   finally:
     _stop_all(procs, float(sup['stop_timeout_s']))  # (a no-op when the nodes are stopped)
-    if threading.current_thread() is threading.main_thread():
-      signal.signal(signal.SIGTERM, previous)
+    if main:
+      for sig, handler in previous.items():
+        signal.signal(sig, handler)
     controller = procs.get('controller')
     if controller is not None and result['controller_exit'] is None and controller.exits:
       result['controller_exit'] = controller.exits[-1]
@@ -300,6 +308,8 @@ def up(config: Mapping, *, stop: threading.Event | None = None,
     result['nodes'] = {name: node.record() for name, node in procs.items()}
     frame_ring.remove_rings(tc.ring_dir, ring_key)
     files.write_json(os.path.join(run_dir, 'supervisor.json'), result)
+  if interrupted.is_set():
+    raise KeyboardInterrupt('interrupted')  # the command line's Ctrl-C message and status
   return result
 
 

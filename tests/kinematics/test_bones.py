@@ -114,7 +114,9 @@ def test_estimated_bones_fed_back_to_fit_pose_3d(scaled_subject):
   # The default (adaptive) fit with them: within 1.5x the noise, like with the true bones.
   default = fit.fit_pose_3d(s['kp'], mode='full', bones=est.bones)
   assert np.mean(default.reprojection_rmse <= 1.5 * NOISE_PX) >= 0.9
-  np.testing.assert_array_equal(default.status == fit.OK, default.reprojection_rmse <= 3.0)
+  np.testing.assert_array_equal(
+      default.status == fit.OK, default.reprojection_rmse
+      <= fit.DEFAULT_TOLERANCE_TRUNK * default.trunk_px)
   # Another bones value reuses the compiled programs.
   programs = fit.PROGRAMS.max_programs
   fit.PROGRAMS.max_programs = 10**6

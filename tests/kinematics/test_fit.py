@@ -17,7 +17,7 @@ from gesture_jax import batching
 from gesture_jax.kinematics import body, camera, fit, fk, modes, objective
 from gesture_jax.pose import skeleton
 from tests.kinematics.synthetic import (CAMERA, HI, LO, random_poses, smooth_motion,
-                                        synthetic_frames)
+                                        synthetic_frames, without_hips)
 
 
 def assert_within_limits(angles):
@@ -280,7 +280,7 @@ def test_adaptive_restarts_refit_only_the_bad_frames():
   # The single 20-iteration pass (restart_above_px=None; the default restarts).
   single = fit.fit_pose_3d(kp, mode='full', restart_above_px=None)
   never = fit.fit_pose_3d(kp, mode='full', multi_start=3, restart_above_px=np.inf,
-                          max_iterations=20, tolerance_px=fit.DEFAULT_TOLERANCE_PX)
+                          max_iterations=20)
   for a, b in zip(never, single):
     np.testing.assert_array_equal(a, b)
   threshold = float(np.median(single.reprojection_rmse))
@@ -444,7 +444,7 @@ def test_default_is_the_adaptive_setting_and_none_the_single_pass():
   kp = synthetic_frames(random_poses(8, seed=31, upright=False, spread=0.8), noise_px=2.0, seed=32)
   default = fit.fit_pose_3d(kp, mode='full')
   adaptive = fit.fit_pose_3d(kp, mode='full', max_iterations=3, restart_above_px=3.0,
-                             restart_iterations=8, tolerance_px=3.0)
+                             restart_iterations=8, tolerance_trunk=fit.DEFAULT_TOLERANCE_TRUNK)
   for name, a, b in zip(fit.PoseFit._fields, default, adaptive):
     np.testing.assert_array_equal(a, b, err_msg=name)
   # The first pass stops at 3 iterations; only frames worse than 3 px go on.
@@ -457,6 +457,31 @@ def test_default_is_the_adaptive_setting_and_none_the_single_pass():
   assert single.iterations.max() > 8  # 20 iterations, no restarts
 
 
+def test_the_tolerance_follows_the_person_s_size_in_the_image():
+  """The same people filmed at twice the resolution (pixel coordinates and noise x2, the camera's
+  focal length given): the trunk, the reprojection error and so the status scale together; a
+  fixed 3 px would fail the large ones."""
+  truth = random_poses(16, seed=35)
+  small = synthetic_frames(truth, noise_px=3.0, seed=36)
+  large = small.copy()
+  large[..., :2] *= 2.0
+  size = tuple(2 * v for v in camera.KINECT_V2_IMAGE_SIZE)
+  a = fit.fit_pose_3d(small, mode='upper')
+  b = fit.fit_pose_3d(large, mode='upper', restart_above_px=2.0 * fit.DEFAULT_RESTART_ABOVE_PX,
+                      camera=camera.default_camera(focal=2.0 * camera.KINECT_V2_FOCAL_PX,
+                                                   image_size=size))
+  np.testing.assert_allclose(b.trunk_px, 2.0 * a.trunk_px, rtol=1e-3)
+  np.testing.assert_allclose(b.reprojection_rmse, 2.0 * a.reprojection_rmse, rtol=0.05, atol=0.05)
+  np.testing.assert_array_equal(a.status, fit.OK)
+  np.testing.assert_array_equal(b.status, fit.OK)
+  assert np.mean(b.reprojection_rmse > 3.0) > 0.25
+  # Without hips (the upper-body reference) the trunk is the one the shoulders and nose imply:
+  # within 25 % frame by frame (the turn the shoulders show is noisy), 5 % over the frames.
+  hipless = fit.fit_pose_3d(without_hips(small), mode='upper')
+  np.testing.assert_allclose(hipless.trunk_px, a.trunk_px, rtol=0.25)
+  assert np.median(hipless.trunk_px / a.trunk_px) == pytest.approx(1.0, abs=0.05)
+
+
 def test_status_means_the_fit_meets_the_tolerance():
   truth = random_poses(8, seed=33)
   kp = synthetic_frames(truth)
@@ -464,7 +489,9 @@ def test_status_means_the_fit_meets_the_tolerance():
   # before the solver converges, but the fit explains the keypoints.
   short = fit.fit_pose_3d(kp, mode='full', max_iterations=1, restart_above_px=None)
   np.testing.assert_array_equal(short.iterations, 1)
-  close = short.reprojection_rmse <= fit.DEFAULT_TOLERANCE_PX
+  # OK: within 4 % of the trunk in the image (180 px here, 3 m from a Kinect V2).
+  np.testing.assert_allclose(short.trunk_px, 1081.37 * body.DEFAULT_BONES.trunk / 3.0, rtol=0.02)
+  close = short.reprojection_rmse <= fit.DEFAULT_TOLERANCE_TRUNK * short.trunk_px
   assert close.sum() >= 4
   np.testing.assert_array_equal(short.status[close], fit.OK)
   np.testing.assert_array_equal(short.status[~close], fit.NOT_CONVERGED)
@@ -474,13 +501,14 @@ def test_status_means_the_fit_meets_the_tolerance():
                                                                   skeleton.RWRIST)):
     bad[:, wrist, :2] = bad[:, shoulder, :2] + 3.0 * (bad[:, wrist, :2] - bad[:, shoulder, :2])
   r = fit.fit_pose_3d(bad, mode='full')
-  assert np.all(r.reprojection_rmse > fit.DEFAULT_TOLERANCE_PX)
+  assert np.all(r.reprojection_rmse > fit.DEFAULT_TOLERANCE_TRUNK * r.trunk_px)
   np.testing.assert_array_equal(r.status, fit.NOT_CONVERGED)
   # The tolerance is the rule: generous enough, the same fits are OK.
   lenient = fit.fit_pose_3d(bad, mode='full', tolerance_px=1e6)
   np.testing.assert_array_equal(lenient.status, fit.OK)
   np.testing.assert_array_equal(lenient.angles, r.angles)
-  # The rule in the jitted core: tolerance_px=None is the solver's own criterion.
+  # The rule in the jitted core: tolerance=None is the solver's own criterion; else
+  # (pixels, fraction of the trunk), both bounds holding.
   import jax
   from gesture_jax.kinematics import normalize
   obs = normalize.observe(kp)
@@ -491,6 +519,8 @@ def test_status_means_the_fit_meets_the_tolerance():
   kw = dict(cost=np.zeros(n, np.float32), iterations=np.ones(n, np.int32),
             converged=np.zeros(n, bool), obs=obs, cam=cams, bones=bones, mode='full')
   np.testing.assert_array_equal(fit.finish(m, **kw).status, fit.NOT_CONVERGED)
-  np.testing.assert_array_equal(
-      fit.finish(m, **kw, tolerance_px=3.0).status,
-      np.where(short.reprojection_rmse <= 3.0, fit.OK, fit.NOT_CONVERGED))
+  for tolerance, bound in (((3.0, np.inf), 3.0), ((np.inf, 0.01), 0.01 * short.trunk_px),
+                           ((3.0, 0.01), np.minimum(3.0, 0.01 * short.trunk_px))):
+    np.testing.assert_array_equal(
+        fit.finish(m, **kw, tolerance=np.float32(tolerance)).status,
+        np.where(short.reprojection_rmse <= bound, fit.OK, fit.NOT_CONVERGED))

@@ -336,7 +336,8 @@ def test_ctrl_c_stops_every_node(tmp_path):
   pids = _wait(lambda: all(_node_pids(run_dir)) and _node_pids(run_dir), 90, 'four nodes')
   proc.send_signal(signal.SIGINT)
   out, _ = proc.communicate(timeout=60)
-  assert proc.returncode == 130, out.decode()[-2000:]
+  logs = {p.name: p.read_text()[-800:] for p in (run_dir / 'logs').glob('*.log')}
+  assert proc.returncode == 130, (out.decode()[-2000:], logs)
   # A robot session does not resume: the message says so (not "re-run ... to resume").
   assert 'a new run starts a new session' in out.decode() and 'to resume' not in out.decode()
   assert not [pid for pid in pids if _alive(pid)]
