@@ -4,12 +4,16 @@
 
 Reads a folder of OpenPose `*_keypoints.json` files in any naming OpenPose writes
 (video, webcam or image-folder output; `gesture_jax.pose.openpose`),
-fits the 19-angle body model frame by frame (`kinematics.fit.fit_sequence`:
-warm start from the previous frame), and writes to --out:
+estimates the subject's proportions on up to 96 of its frames (unless
+--no-estimate-bones), fits the 19-angle body model frame by frame
+(`kinematics.fit.fit_sequence`: warm start from the previous frame), and
+writes to --out:
 
   pose3d.json   per frame: frame index, status, angles, 3D joints (metres,
                 body frame; null when the frame is not fittable), loss,
-                reprojection RMSE, iterations;
+                reprojection RMSE and the trunk in pixels, iterations; a
+                frame is OK when the RMSE is at most --tolerance (4 %) of the
+                trunk;
   pose3d.npz    the same as arrays (angles [T, 19], joints3d [T, 14, 3],
                 projected [T, 14, 2], status [T], ...) plus the input keypoints;
   plots/        PNGs like thesis Fig. 5.3: the normalized 2D observation
@@ -100,9 +104,14 @@ def add_parser(sub) -> None:
                  help="virtual camera distance: from the observed trunk size, or ch. 5.3's fixed")
   p.add_argument('--height-m', type=float, default=1.75, help='subject height for bone lengths')
   p.add_argument(
-      '--estimate-bones', action='store_true',
+      '--estimate-bones', action=argparse.BooleanOptionalAction, default=True,
       help='estimate the subject\'s proportions (each segment within +-25 %% of '
-      '--height-m\'s, fitted jointly over up to 96 frames) before fitting the clip')
+      '--height-m\'s, fitted jointly over up to 96 frames) before fitting the clip (default; '
+      '--no-estimate-bones: the proportions of --height-m)')
+  p.add_argument(
+      '--tolerance', type=float, default=None,
+      help='a frame is OK when the reprojection RMSE is at most this fraction of the person\'s '
+      'trunk in the image (default 0.04)')
   p.add_argument('--focal-px', type=float, default=None,
                  help='focal length of the real camera (default: Kinect V2 colour, 1081.37)')
   p.add_argument('--max-plots', type=int, default=20,
@@ -111,12 +120,13 @@ def add_parser(sub) -> None:
 
 
 def fit_clip(keypoints, *, mode, solver='lm', smoothness=0.0, multi_start=True, distance='observed',
-             camera=None, bones=None, progress=True):
+             camera=None, bones=None, tolerance=None, progress=True):
   """`fit_sequence` over a clip in CHUNK_FRAMES pieces, with a progress bar.
 
   Each chunk starts from the last fitted pose of the one before, so the
-  result is a warm-started fit of the whole clip. Returns a PoseFit of numpy
-  arrays with leading shape [T].
+  result is a warm-started fit of the whole clip. `tolerance`: the status
+  rule's fraction of the trunk (`fit_sequence(tolerance_trunk=...)`).
+  Returns a PoseFit of numpy arrays with leading shape [T].
   """
   import jax
   import numpy as np
@@ -132,9 +142,10 @@ def fit_clip(keypoints, *, mode, solver='lm', smoothness=0.0, multi_start=True, 
       n = chunk.shape[0]
       # Pad to a full chunk with empty frames (they come last, so they change
       # nothing before them) to reuse one compiled program.
-      res = fit.fit_sequence(batching.pad_to(chunk, CHUNK_FRAMES), mode=mode, init=init,
-                             solver=solver, smoothness=smoothness, multi_start=multi_start,
-                             camera=camera, bones=bones, distance=distance)
+      res = fit.fit_sequence(batching.pad_to(chunk,
+                                             CHUNK_FRAMES), mode=mode, init=init, solver=solver,
+                             smoothness=smoothness, multi_start=multi_start, camera=camera,
+                             bones=bones, distance=distance, tolerance_trunk=tolerance)
       res = jax.tree.map(lambda a: np.asarray(a)[:n], res)
       fitted = np.nonzero(res.status != fit.NOT_FITTABLE)[0]
       if fitted.size:
@@ -175,6 +186,9 @@ def run(args, overrides=()) -> dict:
   # Everything a user can get wrong is checked before the (long) fit.
   if not np.isfinite(args.height_m) or args.height_m <= 0:
     raise ValueError(f'--height-m must be a positive height in metres, got {args.height_m}')
+  tolerance = fit.DEFAULT_TOLERANCE_TRUNK if args.tolerance is None else args.tolerance
+  if not (np.isfinite(tolerance) and tolerance > 0):
+    raise ValueError(f'--tolerance must be a positive fraction of the trunk, got {tolerance}')
   if not os.path.isdir(args.keypoints):
     raise FileNotFoundError(f'--keypoints {args.keypoints}: no such folder')
   try:
@@ -197,7 +211,8 @@ def run(args, overrides=()) -> dict:
                                  distance=args.distance)
     bones_source = f'estimated on {used} frames' if used else 'height (no fittable frame)'
   res = fit_clip(seq.pose, mode=args.mode, solver=args.solver, smoothness=args.smoothness,
-                 multi_start=args.multi_start, distance=args.distance, camera=cam, bones=bones)
+                 multi_start=args.multi_start, distance=args.distance, camera=cam, bones=bones,
+                 tolerance=tolerance)
 
   names = [fit.STATUS_NAMES[s] for s in res.status]
   frames = []
@@ -212,6 +227,7 @@ def run(args, overrides=()) -> dict:
         'joints3d': np.round(res.joints3d[i], 5).tolist() if ok else None,
         'loss': float(res.loss[i]),
         'reprojection_rmse_px': float(res.reprojection_rmse[i]),
+        'trunk_px': float(res.trunk_px[i]),
         'iterations': int(res.iterations[i]),
     })
   counts = {name: names.count(name) for name in fit.STATUS_NAMES}
@@ -224,7 +240,12 @@ def run(args, overrides=()) -> dict:
       'units': {
           'angles': 'radians', 'joints3d': 'metres, body frame: x forward, y left, '
                                            'z up, origin at the hip centre',
-          'reprojection_rmse_px': 'input pixels'
+          'reprojection_rmse_px': 'input pixels', 'trunk_px': 'input pixels'
+      },
+      'tolerance': {
+          'trunk_fraction': tolerance,
+          'rule': 'OK: reprojection_rmse_px <= trunk_fraction x trunk_px (the person\'s trunk, '
+                  'neck to hip centre, in the image)'
       },
       'status_counts': counts,
       'person': {
@@ -247,9 +268,9 @@ def run(args, overrides=()) -> dict:
   with files.atomic_write(npz_path, 'wb') as f:
     np.savez(f, angles=res.angles, joints3d=res.joints3d, projected=res.projected,
              status=res.status, loss=res.loss, iterations=res.iterations,
-             reprojection_rmse=res.reprojection_rmse, frame_index=seq.frame_index,
-             keypoints=seq.pose, angle_names=np.array(body.ANGLE_NAMES),
-             keypoint_names=np.array(body.KEYPOINT_NAMES))
+             reprojection_rmse=res.reprojection_rmse, trunk_px=res.trunk_px,
+             frame_index=seq.frame_index, keypoints=seq.pose,
+             angle_names=np.array(body.ANGLE_NAMES), keypoint_names=np.array(body.KEYPOINT_NAMES))
 
   fitted = np.nonzero(res.status != fit.NOT_FITTABLE)[0]
   if args.max_plots < 0 or args.max_plots >= fitted.size:
@@ -272,8 +293,11 @@ def run(args, overrides=()) -> dict:
       'nonfinite_files': len(seq.nonfinite_files), 'plots': int(chosen.size),
       'json': os.path.abspath(json_path), 'npz': os.path.abspath(npz_path)
   }
-  ok_rmse = res.reprojection_rmse[res.status == fit.OK]
-  rmse = f', median reprojection RMSE {np.median(ok_rmse):.2f} px' if ok_rmse.size else ''
+  rmse = ''
+  if fitted.size:
+    px, trunk = res.reprojection_rmse[fitted], res.trunk_px[fitted]
+    rmse = (f'; median reprojection RMSE {np.median(px):.2f} px, {100 * np.median(px / trunk):.1f} '
+            f'% of the trunk (OK: <= {100 * tolerance:g} %)')
   print(f'pose3d: {len(frames)} frames: {counts["OK"]} OK, {counts["NOT_CONVERGED"]} not '
         f'converged, {counts["NOT_FITTABLE"]} not fittable ({len(seq.bad_files)} unreadable '
         f'files){rmse}')

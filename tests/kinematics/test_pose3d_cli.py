@@ -223,10 +223,10 @@ def test_pose3d_estimate_bones_reports_bounded_bones(tmp_path):
       _parse([
           'pose3d', '--keypoints',
           str(clip), '--out',
-          str(out), '--mode', 'upper', '--estimate-bones', '--max-plots', '0'
+          str(out), '--mode', 'upper', '--max-plots', '0'
       ]))
   doc = json.loads((out / 'pose3d.json').read_text())
-  assert doc['bones_source'] == 'estimated on 5 frames'  # the 5 fittable of 7
+  assert doc['bones_source'] == 'estimated on 5 frames'  # the default; the 5 fittable of 7
   reference = body.bone_lengths(1.75)
   for name, value in doc['bones_m'].items():
     assert 0.75 * getattr(reference, name) - 1e-5 <= value <= 1.25 * getattr(reference, name) + 1e-5
@@ -234,3 +234,36 @@ def test_pose3d_estimate_bones_reports_bounded_bones(tmp_path):
   for f in doc['frames']:
     if f['status'] != 'NOT_FITTABLE':
       assert f['reprojection_rmse_px'] < 3.0
+
+
+def test_pose3d_status_is_relative_to_the_trunk_and_bones_can_stay_the_height_s(tmp_path, capsys):
+  clip = tmp_path / 'json'
+  clip.mkdir()
+  _write_clip(clip)
+  runs = {}
+  for name, extra in (('height', ['--no-estimate-bones']), ('strict', ['--tolerance', '0.001'])):
+    out = tmp_path / name
+    pose3d_cli.run(
+        _parse(['pose3d', '--keypoints',
+                str(clip), '--out',
+                str(out), '--max-plots', '0'] + extra))
+    runs[name] = json.loads((out / 'pose3d.json').read_text())
+  assert runs['height']['bones_source'] == 'height'
+  assert runs['strict']['tolerance']['trunk_fraction'] == 0.001
+  for doc in runs.values():
+    fitted = [f for f in doc['frames'] if f['status'] != 'NOT_FITTABLE']
+    assert len(fitted) == 5
+    for f in fitted:
+      # 3 m from a Kinect V2: a 0.5 m trunk is ~180 px.
+      assert f['trunk_px'] == pytest.approx(1081.37 * body.bone_lengths(1.75).trunk / 3.0, rel=0.1)
+      limit = doc['tolerance']['trunk_fraction'] * f['trunk_px']
+      assert (f['status'] == 'OK') == (f['reprojection_rmse_px'] <= limit)
+  assert all(f['status'] == 'OK' for f in runs['height']['frames'] if f['trunk_px'])
+  assert not any(f['status'] == 'OK' for f in runs['strict']['frames'])  # 0.18 px: none within
+  assert '% of the trunk (OK: <= 0.1 %)' in capsys.readouterr().out
+  with pytest.raises(ValueError, match='--tolerance'):
+    pose3d_cli.run(
+        _parse(
+            ['pose3d', '--keypoints',
+             str(clip), '--out',
+             str(tmp_path / 'x'), '--tolerance', '-1']))
