@@ -32,7 +32,7 @@ def get_config(arg=None):
   arg = arg or 'scenario'
   c = ml_collections.ConfigDict()
   c.run_dir = ''  # set by the command line (--out)
-  # Stream -> address ('' = ipc://<run_dir>/<stream>.ipc), e.g.
+  # Stream -> address ('' = ipc://<run_dir>/sockets/<stream>.ipc, a 0700 folder), e.g.
   # --config.addresses.gesture=tcp://127.0.0.1:5599.
   c.addresses = ml_collections.ConfigDict({s: '' for s in messages.STREAMS})
   c.transport = ml_collections.ConfigDict({
@@ -41,6 +41,12 @@ def get_config(arg=None):
       'queue': 4,
       'reconnect': 0.05,
       'allow_remote': False,
+      # The frame source answers each connection at most this often (a
+      # token bucket; ours: 3x a 30 fps camera); after greedy_refusals
+      # refused requests it closes that connection.
+      'peer_requests_per_s': 100.0,
+      'peer_burst': 20,
+      'greedy_refusals': 200,
       # Frames between the nodes: through a shared-memory ring in ring_dir
       # ('ring'), in the messages ('inline'), or the ring when possible ('auto').
       'frames': 'auto',

@@ -36,11 +36,17 @@ decoded message. A rejected buffer is counted in ``stats`` under its reason
 (``REJECT_REASONS``) and skipped, and the receiver goes on waiting.
 Buffers over ``recv_max_size`` never reach Python and are not counted.
 
-Addresses: ``addresses`` (ipc under the run directory by default;
+Addresses: ``addresses`` (ipc in the run's private ``sockets`` folder by
+default; every ipc folder must be the user's own, mode 0700: ``ipc``;
 ``check_address`` refuses beyond loopback unless ``allow_remote``). The
-producer listens, so a consumer may start first (its dial is retried).
+producer listens, so a consumer may start first (its dial is retried); a
+listener refuses an ipc path someone else holds (``ipc.check_socket_path``).
 Timeouts are seconds (``TransportConfig``); every receive has one and returns
 ``None`` when it passes. All classes are context managers.
+
+Why one module: the four socket kinds share ``_Endpoint``'s limits, the
+verification and its counters, and the address rules; apart, those private
+pieces would have to become public API.
 
 Example::
 
@@ -71,7 +77,7 @@ from typing import Mapping, NamedTuple, Sequence
 
 import pynng
 
-from gesture_jax.runtime import frame_ring, messages
+from gesture_jax.runtime import frame_ring, ipc, messages
 
 STREAMS = messages.STREAMS  # The streams between the nodes and the kinds each carries.
 # Why a received buffer was rejected (the order of messages.decode's checks).
@@ -81,7 +87,7 @@ SCHEMES = ('ipc', 'inproc', 'tcp')
 # bytes with the terminating NUL.
 MAX_IPC_PATH_BYTES = 107
 # A frame request: how long the client waits for the reply (seconds,
-# float64). The server answers the newest unexpired request.
+# float64). The server answers the requests in the order they arrive.
 REQUEST = struct.Struct('<d')
 MAX_REQUEST_WAIT = 3600.0
 # The server expires a request this much (at most a quarter of its wait)
@@ -104,6 +110,11 @@ class TransportConfig(NamedTuple):
     reconnect: the dialer's first retry interval (nng's
       ``reconnect-time-min``); retries back off to 10 times that.
     allow_remote: accept addresses beyond loopback.
+    peer_requests_per_s, peer_burst: each frame client's request rate, and
+      the burst above it, that a ``FrameServer`` accepts (a token bucket
+      per connection); a request beyond them is refused unanswered.
+    greedy_refusals: after this many refused requests the server closes
+      that client's connection (a greedy peer; it may dial again).
     frames: how frames travel (``frame_ring``): 'ring' (written once into
       the source's shared-memory ring, a reference sent), 'inline' (in
       ``Frame`` messages), or 'auto' (the ring, or inline when it cannot be
@@ -116,6 +127,9 @@ class TransportConfig(NamedTuple):
   queue: int = 4
   reconnect: float = 0.05
   allow_remote: bool = False
+  peer_requests_per_s: float = 100.0
+  peer_burst: int = 20
+  greedy_refusals: int = 200
   frames: str = 'auto'
   ring_slots: int = 8
   ring_dir: str = '/dev/shm'
@@ -134,6 +148,13 @@ class TransportConfig(NamedTuple):
         raise ValueError(f'{name} = {value!r} must be a finite number of seconds >= 0')
     if not (isinstance(config.queue, int) and 1 <= config.queue <= 8192):
       raise ValueError(f'queue = {config.queue!r} must be an integer in [1, 8192] (nng\'s limit)')
+    rate = config.peer_requests_per_s
+    if not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0):
+      raise ValueError(f'peer_requests_per_s = {rate!r} must be a positive number of requests')
+    for name in ('peer_burst', 'greedy_refusals'):
+      value = getattr(config, name)
+      if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+        raise ValueError(f'{name} = {value!r} must be an integer >= 1')
     frame_ring.check_settings(config._asdict())
     return config
 
@@ -201,7 +222,9 @@ def addresses(config: Mapping[str, str] | None, *, run_dir: str | pathlib.Path,
 
   Args:
     config: stream name -> address, for the streams that are not the
-      default ``ipc://<run_dir>/<stream>.ipc`` ('' or None: the default).
+      default ``ipc://<run_dir>/sockets/<stream>.ipc`` ('' or None: the
+      default). The folder of every ipc address is made (mode 0700) or
+      checked (``ipc.private_dir``).
     run_dir: the run directory; created if missing.
     allow_remote: passed to ``check_address``.
 
@@ -211,6 +234,7 @@ def addresses(config: Mapping[str, str] | None, *, run_dir: str | pathlib.Path,
   Raises:
     ValueError: an unknown stream name, or an address ``check_address``
       refuses or that does not cross processes (naming the stream).
+    PermissionError: an ipc folder of another user, or one others may enter.
   """
   config = {k: (None if v in ('', None) else v) for k, v in dict(config or {}).items()}
   unknown = sorted(set(config) - set(STREAMS))
@@ -221,12 +245,13 @@ def addresses(config: Mapping[str, str] | None, *, run_dir: str | pathlib.Path,
   for stream in STREAMS:
     address = config.get(stream)
     if address is None:
-      run_dir.mkdir(parents=True, exist_ok=True)
-      address = f'ipc://{run_dir / stream}.ipc'
+      address = f'ipc://{run_dir / "sockets" / stream}.ipc'
     try:
       result[stream] = _check_across_processes(check_address(address, allow_remote))
-    except ValueError as e:
-      raise ValueError(f'addresses.{stream}: {e}') from None
+      if address.startswith('ipc://'):
+        ipc.private_dir(pathlib.Path(address[len('ipc://'):]).parent)
+    except (ValueError, PermissionError) as e:
+      raise type(e)(f'addresses.{stream}: {e}') from None
   return result
 
 
@@ -313,6 +338,8 @@ class _Endpoint:
                                 reconnect_time_max=_ms(10 * config.reconnect), **kwargs)
     try:
       if listen:
+        if self.address.startswith('ipc://'):
+          ipc.check_socket_path(self.address[len('ipc://'):])
         self._socket.listen(self.address)
       else:
         self._socket.dial(self.address, block=False)  # retried until the peer listens
@@ -336,10 +363,14 @@ class _Endpoint:
 
   def _recv(self, timeout: float) -> bytes | None:
     """One message within ``timeout`` seconds, or None."""
+    msg = self._recv_msg(timeout)
+    return None if msg is None else msg.bytes
+
+  def _recv_msg(self, timeout: float) -> pynng.Message | None:
     self._socket.recv_timeout = _ms(max(0.0, timeout))
     try:
       # recv_msg, not recv: pynng's recv fails on an empty message.
-      return self._socket.recv_msg().bytes
+      return self._socket.recv_msg()
     except pynng.Timeout:
       return None
 
@@ -362,24 +393,32 @@ class FrameServer(_Endpoint):
   """The frame source's side: holds the newest frame and hands it out on request.
 
   ``offer`` (the capture loop) and ``serve_once`` / ``serve`` (one serving
-  thread, or the same loop) may run in different threads. It serves one
-  client (one extractor): rep0 without contexts answers the latest request.
+  thread, or the same loop) may run in different threads.
 
-  A request carries how long its client waits (``REQUEST``). A request
-  that expired unanswered (``EXPIRY_MARGIN`` early), or that a newer one
-  superseded, is dropped rather than answered, so that no frame goes to a
-  client that stopped listening.
+  A request carries how long its client waits (``REQUEST``). One request is
+  answered at a time, in the order they arrive from every client (nng
+  reads the connections in turn), and no later request takes its place: a
+  client cannot push another's request out by asking more often. A
+  request that expired unanswered (``EXPIRY_MARGIN`` early) is dropped
+  rather than answered, so that no frame goes to a client that stopped
+  listening. Each connection may ask ``peer_requests_per_s`` times a
+  second (with a burst of ``peer_burst``); requests beyond that are
+  refused unanswered, and after ``greedy_refusals`` of them the connection
+  is closed.
 
   Attributes:
     stats: ``offered``; ``sent`` (replies); ``stale``, frames replaced
       before any request took them; ``expired``, requests whose client gave
       up before a frame came; ``bad_requests``, requests that were not a
-      ``REQUEST`` (ignored).
+      ``REQUEST`` (ignored); ``refused``, requests over their client's
+      rate; ``greedy_peers``, connections closed for it.
   """
 
   def __init__(self, address: str, config: TransportConfig = TransportConfig()):
     super().__init__(pynng.Rep0, address, config, listen=True, max_bytes=MAX_REQUEST_BYTES)
-    self.stats = dict.fromkeys(('offered', 'sent', 'stale', 'expired', 'bad_requests'), 0)
+    self.stats = dict.fromkeys(
+        ('offered', 'sent', 'stale', 'expired', 'bad_requests', 'refused', 'greedy_peers'), 0)
+    self._buckets: dict[int, list] = {}  # connection id -> [tokens, at, refused]
     self._slot: bytes | None = None
     self._fresh = threading.Condition()
     self._expiry: float | None = None  # when the request waiting for a reply expires
@@ -431,8 +470,7 @@ class FrameServer(_Endpoint):
     """
     deadline = time.monotonic() + (self.config.recv_timeout if timeout is None else timeout)
     while True:
-      self._take_requests(0.0)  # the newest request is the one to answer
-      if self._expiry is None and not self._take_requests(deadline - time.monotonic()):
+      if self._expiry is None and not self._take_request(deadline - time.monotonic()):
         return False
       now = time.monotonic()
       if self._expiry <= now:
@@ -458,26 +496,47 @@ class FrameServer(_Endpoint):
       self.stats['sent'] += 1
       return True
 
-  def _take_requests(self, timeout: float) -> bool:
-    """Receives the requests waiting (the first within ``timeout``); True if one was taken."""
-    taken = False
-    while (request := self._recv(max(0.0, timeout))) is not None:
-      timeout = 0.0
+  def _take_request(self, timeout: float) -> bool:
+    """Receives the next acceptable request within ``timeout``; True if one was taken."""
+    deadline = time.monotonic() + timeout
+    while (msg := self._recv_msg(deadline - time.monotonic())) is not None:
       try:
-        (wait,) = REQUEST.unpack(request)
+        (wait,) = REQUEST.unpack(msg.bytes)
       except struct.error:
         wait = math.nan
       if not 0 <= wait <= MAX_REQUEST_WAIT:  # also NaN
         self.stats['bad_requests'] += 1
         continue
-      if self._expiry is not None:
-        self.stats['expired'] += 1  # superseded: its client asked again
+      if not self._within_rate(msg.pipe):
+        continue
       # Expire early rather than late: a frame sent after the client gave up
       # would be lost, while one held past an early expiry goes out on the
       # next request.
       self._expiry = time.monotonic() + wait - min(EXPIRY_MARGIN, wait / 4)
-      taken = True
-    return taken
+      return True
+    return False
+
+  def _within_rate(self, pipe) -> bool:
+    """The token bucket of ``pipe``'s connection: takes a token, or counts a refusal."""
+    if pipe is None:
+      return True
+    now, c = time.monotonic(), self.config
+    if pipe.id not in self._buckets and len(self._buckets) >= 64:  # forget closed connections
+      live = {p.id for p in self._socket.pipes}
+      self._buckets = {k: v for k, v in self._buckets.items() if k in live}
+    bucket = self._buckets.setdefault(pipe.id, [float(c.peer_burst), now, 0])
+    bucket[0] = min(float(c.peer_burst), bucket[0] + (now - bucket[1]) * c.peer_requests_per_s)
+    bucket[1] = now
+    if bucket[0] >= 1.0:
+      bucket[0] -= 1.0
+      return True
+    self.stats['refused'] += 1
+    bucket[2] += 1
+    if bucket[2] >= c.greedy_refusals:
+      self.stats['greedy_peers'] += 1
+      del self._buckets[pipe.id]
+      pipe.close()
+    return False
 
   def serve(self, stop: threading.Event, poll: float = 0.05) -> None:
     """Serves requests until ``stop`` is set or the server is closed."""

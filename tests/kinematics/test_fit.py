@@ -467,9 +467,9 @@ def test_the_tolerance_follows_the_person_s_size_in_the_image():
   large[..., :2] *= 2.0
   size = tuple(2 * v for v in camera.KINECT_V2_IMAGE_SIZE)
   a = fit.fit_pose_3d(small, mode='upper')
-  b = fit.fit_pose_3d(large, mode='upper', restart_above_px=2.0 * fit.DEFAULT_RESTART_ABOVE_PX,
-                      camera=camera.default_camera(focal=2.0 * camera.KINECT_V2_FOCAL_PX,
-                                                   image_size=size))
+  b = fit.fit_pose_3d(
+      large, mode='upper', restart_above_px=2.0 * fit.DEFAULT_RESTART_ABOVE_PX,
+      camera=camera.default_camera(focal=2.0 * camera.KINECT_V2_FOCAL_PX, image_size=size))
   np.testing.assert_allclose(b.trunk_px, 2.0 * a.trunk_px, rtol=1e-3)
   np.testing.assert_allclose(b.reprojection_rmse, 2.0 * a.reprojection_rmse, rtol=0.05, atol=0.05)
   np.testing.assert_array_equal(a.status, fit.OK)

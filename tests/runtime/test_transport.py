@@ -97,6 +97,53 @@ def test_frame_round_trip(address, serving):
     assert client.stats['delivered'] == 2 and client.stats['timeouts'] == 1
 
 
+def test_a_greedy_peer_is_refused_and_the_extractor_keeps_getting_frames(tmp_path, serving):
+  """A local process asks the frame server for frames as fast as it answers (as one could to
+  starve the skeleton node and force monitored stops). Its requests never push the extractor's
+  out, those beyond its rate are refused and counted, and its connection is closed; the
+  extractor, asking 10 times a second, gets a frame each time."""
+  address = f'ipc://{tmp_path}/frames.ipc'
+  config = CONFIG._replace(peer_requests_per_s=30.0, peer_burst=5, greedy_refusals=50)
+  stop = threading.Event()
+  sent = {'greedy': 0}
+
+  def capture(server):  # 100 fps
+    seq = 0
+    while not stop.is_set():
+      seq += 1
+      server.offer(_frame(seq))
+      time.sleep(0.01)
+
+  def flood():
+    with pynng.Req0(dial=address, send_timeout=20, reconnect_time_min=10) as greedy:
+      while not stop.is_set():
+        try:
+          greedy.send(transport.REQUEST.pack(1.0))  # a valid request, again and again
+          sent['greedy'] += 1
+        except pynng.Timeout:
+          pass
+
+  with transport.FrameServer(address, config) as server, \
+       transport.FrameClient(address, config) as client:
+    serving(server)
+    threads = [threading.Thread(target=capture, args=(server,)), threading.Thread(target=flood)]
+    for thread in threads:
+      thread.start()
+    try:
+      time.sleep(0.3)
+      answered = 0
+      for _ in range(30):
+        answered += client.request(timeout=0.2) is not None
+        time.sleep(0.1)
+    finally:
+      stop.set()
+      for thread in threads:
+        thread.join(5)
+  assert sent['greedy'] > 10 * 30 * 4  # ten times its rate over the ~4 s
+  assert server.stats['refused'] >= 50 and server.stats['greedy_peers'] >= 1, server.stats
+  assert answered >= 27, (answered, server.stats)  # of 30
+
+
 def test_stale_frames_are_dropped_and_counted(address):
   with transport.FrameServer(address, CONFIG) as server, \
        transport.FrameClient(address, CONFIG) as client:
@@ -109,7 +156,10 @@ def test_stale_frames_are_dropped_and_counted(address):
     assert server.serve_once(timeout=2.0)  # the same loop serves, as a single-threaded source
     thread.join()
     assert messages.decode(result['buf'], 'frame').seq == 10
-    assert server.stats == {'offered': 10, 'sent': 1, 'stale': 9, 'expired': 0, 'bad_requests': 0}
+    assert server.stats == {
+        'offered': 10, 'sent': 1, 'stale': 9, 'expired': 0, 'bad_requests': 0, 'refused': 0,
+        'greedy_peers': 0
+    }
 
 
 def test_frame_flood_holds_one_frame(tmp_path):
@@ -311,7 +361,8 @@ def test_addresses(tmp_path):
   addrs = transport.addresses({'gesture': 'tcp://127.0.0.1:7001'}, run_dir=run_dir)
   assert set(addrs) == set(transport.STREAMS)
   assert addrs['gesture'] == 'tcp://127.0.0.1:7001'
-  assert addrs['frames'] == f'ipc://{run_dir}/frames.ipc' and run_dir.is_dir()
+  assert addrs['frames'] == f'ipc://{run_dir}/sockets/frames.ipc'
+  assert (run_dir / 'sockets').stat().st_mode & 0o777 == 0o700  # only its owner may enter
   with pytest.raises(ValueError, match='unknown streams'):
     transport.addresses({'gestures': 'ipc:///tmp/g.ipc'}, run_dir=run_dir)
   with pytest.raises(ValueError, match='beyond loopback'):
