@@ -185,6 +185,21 @@ def read_index(path: str, pose_dir: str | None = None) -> ClipIndex:
     raise FileNotFoundError(f'--index {path}: no such file')
   base = os.path.dirname(os.path.abspath(path))
   pose_dir = os.path.abspath(pose_dir) if pose_dir else os.path.join(base, POSE_FOLDER)
+  try:
+    return _read_rows(path, base, pose_dir)
+  except UnicodeDecodeError as e:
+    with open(path, 'rb') as f:
+      data = f.read()
+    try:
+      data.decode('utf-8-sig')
+      where = ''
+    except UnicodeDecodeError as whole:  # its offset is the file's (the first one's, a block's)
+      where = ':' + str(data[:whole.start].count(b'\n') + 1)
+    raise IndexFileError(f'{path}{where}: not UTF-8 text ({e.reason}): save the index as '
+                         'UTF-8') from None
+
+
+def _read_rows(path: str, base: str, pose_dir: str) -> ClipIndex:
   clips, bad, seen = [], [], {}
   with open(path, newline='', encoding='utf-8-sig') as f:
     reader = csv.reader(f)

@@ -24,11 +24,14 @@ the config builds, the error is one line (`DamagedCheckpointError`,
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno as errno_lib
 import logging
 import math
 import os
 import re
+import shutil
 import sys
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -89,6 +92,56 @@ def _manager(directory: str, options: ocp.CheckpointManagerOptions) -> ocp.Check
     absl_logger.removeFilter(note)
 
 
+class _OrbaxWriteFailure(logging.Filter):
+  """Drops orbax's own error reports (each with a traceback) of a save that failed.
+
+  Its background threads log them, before or after the save or wait call
+  that raises; the failure reaches the caller as one ``OSError``
+  (``_writing``). With debug logging (``gesture-jax -v``) they pass.
+  Installed on the absl logger by the first Checkpointer.
+  """
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    return not (record.levelno >= logging.ERROR and f'{os.sep}orbax{os.sep}' in record.pathname and
+                not logging.getLogger().isEnabledFor(logging.DEBUG))
+
+
+_OS_ERROR_CODE = re.compile(r"os_error_code='?(\d+)")
+
+
+@contextlib.contextmanager
+def _writing(manager: ocp.CheckpointManager):
+  """Orbax's save of ``manager``'s folder; a failed write becomes one ``OSError`` naming it.
+
+  TensorStore reports a failed write (a full disk, a file-size limit) as a
+  ``ValueError`` whose text carries the system's error code; it becomes
+  ``OSError(errno, '<folder>: cannot write the checkpoint: <strerror>')``;
+  the step's unfinished folders (``*.orbax-checkpoint-tmp*``) are removed.
+  """
+  try:
+    yield
+  except OSError as e:
+    _remove_unfinished(manager)
+    raise OSError(e.errno, f'{manager.directory}: cannot write the checkpoint: '
+                  f'{e.strerror or e}') from None
+  except Exception as e:  # pylint: disable=broad-except
+    code = _OS_ERROR_CODE.search(str(e))
+    if code is None:
+      raise
+    _remove_unfinished(manager)
+    number = int(code.group(1))
+    raise OSError(
+        number, f'{manager.directory}: cannot write the checkpoint: '
+        f'{os.strerror(number)} ({errno_lib.errorcode.get(number, number)})') from None
+
+
+def _remove_unfinished(manager: ocp.CheckpointManager) -> None:
+  folder = os.fspath(manager.directory)
+  for name in os.listdir(folder) if os.path.isdir(folder) else ():
+    if '.orbax-checkpoint-tmp' in name:
+      shutil.rmtree(os.path.join(folder, name), ignore_errors=True)
+
+
 class Checkpointer:
   """Latest (keep-N) and best (keep-1 by `best_metric`, max or min) checkpoints."""
 
@@ -97,6 +150,10 @@ class Checkpointer:
     self.best_metric, self.best_mode = best_metric, best_mode
     self._best_value = None  # The kept best step's metric (None: not known yet).
     self._closed = False
+    _drop_closed_loop_reports()
+    absl_logger = logging.getLogger('absl')
+    if not any(isinstance(f, _OrbaxWriteFailure) for f in absl_logger.filters):
+      absl_logger.addFilter(_OrbaxWriteFailure())
     # Both series can save the same step; on several hosts each needs barriers
     # of its own (orbax names them by step).
     self.latest = _manager(
@@ -129,12 +186,14 @@ class Checkpointer:
     after writing and pruning it).
     """
     if latest:
-      self.latest.save(step, args=self._args(state, meta), force=True)
+      with _writing(self.latest):
+        self.latest.save(step, args=self._args(state, meta), force=True)
     if self.best is not None and metrics and self.best_metric in metrics:
       value = float(metrics[self.best_metric])
       if not self._worse_than_kept(value):
-        self.best.save(step, args=self._args(state, meta),
-                       metrics={k: float(v) for k, v in metrics.items()}, force=True)
+        with _writing(self.best):
+          self.best.save(step, args=self._args(state, meta),
+                         metrics={k: float(v) for k, v in metrics.items()}, force=True)
         self._best_value = value
 
   def _worse_than_kept(self, value: float) -> bool:
@@ -151,9 +210,10 @@ class Checkpointer:
     return value < best if self.best_mode == 'max' else value > best
 
   def wait(self) -> None:
-    self.latest.wait_until_finished()
-    if self.best is not None:
-      self.best.wait_until_finished()
+    for manager in (self.latest, self.best):
+      if manager is not None:
+        with _writing(manager):
+          manager.wait_until_finished()
 
   def restore_latest(self, abstract_for: Callable[[dict], Any]) -> Restored | None:
     """The newest intact step of the latest series (read-only; see `discard_after`).
@@ -363,24 +423,35 @@ def _set_aside(manager: ocp.CheckpointManager, step: int) -> None:
 
 
 def _drop_closed_loop_reports() -> None:
-  """Silences the stray 'Event loop is closed' reports of a failed orbax read.
+  """Silences the stray 'Event loop is closed' reports of a failed orbax read or write.
 
-  When one file of a damaged checkpoint fails to read, orbax closes its
-  event loop while TensorStore still completes the other reads in flight;
-  each completion then reports ``RuntimeError('Event loop is closed')``
-  through `sys.unraisablehook`, dozens of tracebacks after the one-line
-  error. Only those reports are dropped; every other one reaches the hook
-  that was installed before. Installed once, on the first restore.
+  When one file of a checkpoint fails to read or write, orbax closes its
+  event loop while TensorStore still completes the other operations in
+  flight; each completion then reports ``RuntimeError('Event loop is
+  closed')`` through `sys.unraisablehook` or `sys.excepthook`, dozens of
+  tracebacks around the one-line error. Only those reports are dropped;
+  every other one reaches the hook that was installed before. Installed
+  once, by the first Checkpointer or restore.
   """
+
+  def closed_loop(value) -> bool:
+    return isinstance(value, RuntimeError) and str(value) == 'Event loop is closed'
+
   previous = sys.unraisablehook
-  if getattr(previous, 'drops_closed_loop_reports', False):
-    return
+  if not getattr(previous, 'drops_closed_loop_reports', False):
 
-  def hook(report):
-    if isinstance(report.exc_value, RuntimeError) and str(
-        report.exc_value) == ('Event loop is closed'):
-      return
-    previous(report)
+    def unraisable(report):
+      if not closed_loop(report.exc_value):
+        previous(report)
 
-  hook.drops_closed_loop_reports = True
-  sys.unraisablehook = hook
+    unraisable.drops_closed_loop_reports = True
+    sys.unraisablehook = unraisable
+  previous_except = sys.excepthook
+  if not getattr(previous_except, 'drops_closed_loop_reports', False):
+
+    def excepthook(kind, value, traceback):
+      if not closed_loop(value):
+        previous_except(kind, value, traceback)
+
+    excepthook.drops_closed_loop_reports = True
+    sys.excepthook = excepthook

@@ -154,6 +154,16 @@ def test_header_and_all_bad_errors_name_the_file(tmp_path, text, message):
   assert str(e.value).startswith(f'{path}: ') and '\n' not in str(e.value)
 
 
+def test_an_index_that_is_not_utf8_names_the_file_and_line(tmp_path, capsys):
+  path = tmp_path / 'latin1.csv'
+  # Line 3 holds a Latin-1 e-acute (0xe9): not UTF-8.
+  path.write_bytes(b'label,subject,keypoints\nwave,anna,a\nwave,ren\xe9,b\n' + b'x,y,z\n' * 3000)
+  with pytest.raises(ci.IndexFileError, match=rf'^{path}:3: not UTF-8 text'):
+    ci.read_index(str(path))
+  assert cli_main(['prepare', 'index', '--index', str(path), '--out', str(tmp_path / 'out')]) == 2
+  assert f'{path}:3: not UTF-8 text' in capsys.readouterr().err
+
+
 def test_cli_exits_nonzero_when_every_row_is_bad(tmp_path, capsys):
   path = write(tmp_path / 'bad.csv', 'label,subject,keypoints\nwave,anna,missing\n')
   code = cli_main(['prepare', 'index', '--index', path, '--out', str(tmp_path / 'out')])

@@ -463,3 +463,31 @@ def test_confusion_png_readable_at_249_classes(tmp_path):
   plots.save_confusion_png(np.eye(10, dtype=int), [str(i) for i in range(10)], small)
   assert Image.open(small).size == (math.floor(
       (0.6 * 10 + 2) * 120), math.floor((0.6 * 10 + 1.5) * 120))
+
+
+def test_a_checkpoint_write_failure_is_one_line(tmp_path):
+  """A file size limit (``ulimit -f``, as a full disk would) when the first checkpoint is written:
+  one line naming the checkpoint folder and the cause, exit 1, none of orbax's threads' reports,
+  and no unfinished step folder left (issue 27 item 8)."""
+  import resource
+  import subprocess
+  import sys
+  folder = write_prepared(tmp_path / 'prep', COUNTS)
+  workdir = tmp_path / 'run'
+
+  def limit():
+    resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+
+  proc = subprocess.run([
+      sys.executable, '-c', 'import sys; from gesture_jax.cli import main; sys.exit(main())',
+      'train-dynamic', '--config', 'dynamic_synthetic:tiny', f'--config.data.prepared_dir={folder}',
+      '--workdir',
+      str(workdir)
+  ], preexec_fn=limit, capture_output=True, text=True, timeout=600, check=False)
+  assert proc.returncode == 1, proc.stderr[-3000:]
+  errors = [line for line in proc.stderr.splitlines() if 'error' in line.lower()]
+  assert len(errors) == 1, proc.stderr[-3000:]
+  assert errors[0].startswith('gesture-jax train-dynamic: error: writing under')
+  assert 'cannot write the checkpoint: File too large (EFBIG)' in errors[0]
+  assert 'Traceback' not in proc.stderr and 'Event loop is closed' not in proc.stderr
+  assert not [p for p in workdir.rglob('*') if '.orbax-checkpoint-tmp' in p.name]

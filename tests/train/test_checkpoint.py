@@ -212,8 +212,11 @@ def test_reading_a_checkpoint_logs_no_read_only_warning(full_run, caplog, monkey
     state, meta = ckpt_lib.restore_variables(os.path.join(workdir, 'checkpoints'))
   assert meta['step'] == state['step'] > 0
   assert not [r for r in caplog.records if 'read only' in r.getMessage()], caplog.text
-  # The filter is gone afterwards (orbax's other warnings still show).
-  assert not logging.getLogger('absl').filters
+  # The filter is gone afterwards (orbax's other warnings still show; a Checkpointer's filter of
+  # orbax's failed-save reports may stay).
+  assert not [
+      f for f in logging.getLogger('absl').filters if isinstance(f, ckpt_lib._NotReadOnlyNote)
+  ]
   # Without the filter orbax does log it: the test reads what it claims to remove.
   monkeypatch.setattr(ckpt_lib._NotReadOnlyNote, 'filter', lambda self, record: True)
   with caplog.at_level(logging.INFO):
