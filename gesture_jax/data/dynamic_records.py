@@ -53,6 +53,7 @@ returns them as float32.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import hashlib
 import json
 import os
@@ -153,13 +154,17 @@ def write_shard(path: str | os.PathLike, records: Sequence[Mapping],
   from array_record.python import array_record_module
   payloads = [encode_record(r, emb_dtype) for r in records]
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  with files.atomic_path(path) as tmp:
-    writer = array_record_module.ArrayRecordWriter(tmp, 'group_size:1')
-    try:
-      for p in payloads:
-        writer.write(p)
-    finally:
-      writer.close()
+  try:
+    with files.atomic_path(path) as tmp:
+      writer = array_record_module.ArrayRecordWriter(tmp, 'group_size:1')
+      try:
+        for p in payloads:
+          writer.write(p)
+      finally:
+        writer.close()
+  except RuntimeError as e:  # ArrayRecord's C++ reports a failed write (a full disk) so
+    number = next((n for n in errno.errorcode if os.strerror(n) in str(e)), errno.EIO)
+    raise OSError(number, f'{path}: cannot write the shard: {os.strerror(number)}') from None
 
 
 def read_shard(path: str | os.PathLike) -> list[dict]:

@@ -255,3 +255,29 @@ def test_prepare_index_then_train_pose_only_to_test_accuracy(clips, tmp_path, ca
   test = summary['test']
   assert test['num_examples'] == manifest['splits']['test']['num_records']
   assert test['accuracy'] >= 0.6  # 3 classes: chance is 1/3.
+
+
+def test_a_full_disk_while_writing_shards_is_one_line(clips, tmp_path):
+  """``ulimit -f`` (as a full disk would) while ArrayRecord writes a shard: its C++ RuntimeError
+  becomes one line naming the shard and the cause, exit 1, and no shard is left half written."""
+  import resource
+  import subprocess
+  import sys
+  _, _, path, _ = clips
+  out = tmp_path / 'prepared'
+
+  def limit():
+    resource.setrlimit(resource.RLIMIT_FSIZE, (4_000, 4_000))
+
+  proc = subprocess.run([
+      sys.executable, '-c', 'import sys; from gesture_jax.cli import main; sys.exit(main())',
+      'prepare', 'index', '--index', path, '--out',
+      str(out), '--shards', '1'
+  ], preexec_fn=limit, capture_output=True, text=True, timeout=300, check=False)
+  assert proc.returncode == 1, proc.stderr[-2000:]
+  errors = [line for line in proc.stderr.splitlines() if 'error' in line]
+  assert len(errors) == 1 and errors[0].startswith('gesture-jax prepare: error: writing under'), \
+      proc.stderr[-2000:]
+  assert 'array_record: cannot write the shard: File too large' in errors[0]
+  assert 'Traceback' not in proc.stderr
+  assert not list(out.glob('*.array_record*'))
