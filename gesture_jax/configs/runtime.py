@@ -41,9 +41,9 @@ def get_config(arg=None):
       'queue': 4,
       'reconnect': 0.05,
       'allow_remote': False,
-      # The frame source answers each connection at most this often (a
-      # token bucket; ours: 3x a 30 fps camera); after greedy_refusals
-      # refused requests it closes that connection.
+      # While several clients share the frame source, it answers each at
+      # most this often (a token bucket; ours: 3x a 30 fps camera); after
+      # greedy_refusals refused requests it closes that connection.
       'peer_requests_per_s': 100.0,
       'peer_burst': 20,
       'greedy_refusals': 200,

@@ -401,10 +401,10 @@ class FrameServer(_Endpoint):
   client cannot push another's request out by asking more often. A
   request that expired unanswered (``EXPIRY_MARGIN`` early) is dropped
   rather than answered, so that no frame goes to a client that stopped
-  listening. Each connection may ask ``peer_requests_per_s`` times a
-  second (with a burst of ``peer_burst``); requests beyond that are
-  refused unanswered, and after ``greedy_refusals`` of them the connection
-  is closed.
+  listening. While several clients are connected, each may ask
+  ``peer_requests_per_s`` times a second (with a burst of ``peer_burst``);
+  requests beyond that are refused unanswered, and after
+  ``greedy_refusals`` of them the connection is closed.
 
   Attributes:
     stats: ``offered``; ``sent`` (replies); ``stale``, frames replaced
@@ -517,8 +517,13 @@ class FrameServer(_Endpoint):
     return False
 
   def _within_rate(self, pipe) -> bool:
-    """The token bucket of ``pipe``'s connection: takes a token, or counts a refusal."""
-    if pipe is None:
+    """The token bucket of ``pipe``'s connection: takes a token, or counts a refusal.
+
+    A client alone asks as often as it likes (the extractor at the capture
+    rate, a benchmark flat out); the buckets apply while several share the
+    server.
+    """
+    if pipe is None or len(self._socket.pipes) < 2:
       return True
     now, c = time.monotonic(), self.config
     if pipe.id not in self._buckets and len(self._buckets) >= 64:  # forget closed connections
