@@ -97,6 +97,21 @@ def test_frame_round_trip(address, serving):
     assert client.stats['delivered'] == 2 and client.stats['timeouts'] == 1
 
 
+def test_a_client_alone_is_not_rate_limited(tmp_path, serving):
+  """The buckets apply only while clients share the server: one asking flat out, far above
+  peer_requests_per_s, gets every frame it asks for."""
+  address = f'ipc://{tmp_path}/frames.ipc'
+  config = CONFIG._replace(peer_requests_per_s=10.0, peer_burst=1, greedy_refusals=5)
+  with transport.FrameServer(address, config) as server, \
+       transport.FrameClient(address, config) as client:
+    serving(server)
+    answered = 0
+    for seq in range(200):
+      server.offer(_frame(seq))
+      answered += client.request(timeout=1.0) is not None
+  assert answered == 200 and server.stats['refused'] == 0, server.stats
+
+
 def test_a_greedy_peer_is_refused_and_the_extractor_keeps_getting_frames(tmp_path, serving):
   """A local process asks the frame server for frames as fast as it answers (as one could to
   starve the skeleton node and force monitored stops). Its requests never push the extractor's
