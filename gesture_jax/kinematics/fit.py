@@ -48,8 +48,8 @@ DEFAULT_TOLERANCE_TRUNK (4 %) of the person's trunk in the image
 not the solver used up its budget. Relative, as the keypoints' noise and
 the model's misfit on a real body both grow with the person's size in the
 image (ours, calibrated in docs/pose3d_tolerance.md: synthetic 2 px noise
-is ~1 % of its 180 px trunk; correct-looking fits of real signers lie at
-0.3-3.4 %); NOT_FITTABLE (1): no neck, or no hip centre in 'lower' / 'full' ('upper'
+is ~1 % of its 180 px trunk; on four real signers' clips the median is
+0.2-3.1 %); NOT_FITTABLE (1): no neck, or no hip centre in 'lower' / 'full' ('upper'
 takes its reference from the neck, shoulders and nose when the hips are
 missing or weak; see `normalize`): the angles
 are the start (`init`, or the last fitted pose in `fit_sequence`),

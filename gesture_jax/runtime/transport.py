@@ -111,8 +111,9 @@ class TransportConfig(NamedTuple):
       ``reconnect-time-min``); retries back off to 10 times that.
     allow_remote: accept addresses beyond loopback.
     peer_requests_per_s, peer_burst: each frame client's request rate, and
-      the burst above it, that a ``FrameServer`` accepts (a token bucket
-      per connection); a request beyond them is refused unanswered.
+      the burst above it, that a ``FrameServer`` accepts while several
+      clients are connected (a token bucket per connection); a request
+      beyond them is refused unanswered.
     greedy_refusals: after this many refused requests the server closes
       that client's connection (a greedy peer; it may dial again).
     frames: how frames travel (``frame_ring``): 'ring' (written once into
