@@ -27,7 +27,6 @@ from gesture_jax.kinematics import body, camera, fk
 from gesture_jax.pose import depth_features, features, filtering, focus, hands, openpose
 from gesture_jax.train import checkpoint as ckpt_lib
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXPERIMENT = 'depth_estimators'
 FOCAL = camera.KINECT_V2_FOCAL_PX
 
