@@ -215,6 +215,26 @@ def run(args, overrides=()) -> dict:
                  tolerance=tolerance)
 
   names = [fit.STATUS_NAMES[s] for s in res.status]
+  frames = _frame_rows(seq, res, names)
+  counts = {name: names.count(name) for name in fit.STATUS_NAMES}
+  fit_info = {'bones': bones, 'bones_source': bones_source, 'tolerance': tolerance}
+  json_path, npz_path = _write_results(args, seq, res, frames, counts, fit_info)
+  plotted, plot_dir = _plot_frames(args, seq, res, names)
+  _print_summary(seq, res, counts, tolerance)
+  print(f'wrote {json_path}, {npz_path} and {plotted} PNGs to {plot_dir}')
+  return {
+      'frames': len(frames), 'status_counts': counts, 'bad_files': len(seq.bad_files),
+      'person_frames': int(seq.present.sum()), 'track_id': seq.track_id,
+      'nonfinite_files': len(seq.nonfinite_files), 'plots': plotted,
+      'json': os.path.abspath(json_path), 'npz': os.path.abspath(npz_path)
+  }
+
+
+def _frame_rows(seq, res, names) -> list[dict]:
+  """pose3d.json's ``frames``: one row per frame of the clip."""
+  import numpy as np
+
+  from gesture_jax.kinematics import fit
   frames = []
   for i, frame_number in enumerate(seq.frame_index):
     ok = res.status[i] != fit.NOT_FITTABLE
@@ -230,7 +250,16 @@ def run(args, overrides=()) -> dict:
         'trunk_px': float(res.trunk_px[i]),
         'iterations': int(res.iterations[i]),
     })
-  counts = {name: names.count(name) for name in fit.STATUS_NAMES}
+  return frames
+
+
+def _write_results(args, seq, res, frames, counts, fit_info) -> tuple[str, str]:
+  """Writes pose3d.json and pose3d.npz to --out; returns their paths."""
+  import numpy as np
+
+  from gesture_jax.kinematics import body
+  person_rule = ('largest_confident'
+                 if args.person is None else 'index' if isinstance(args.person, int) else 'point')
   document = {
       'video': seq.video,
       'mode': args.mode,
@@ -238,24 +267,25 @@ def run(args, overrides=()) -> dict:
       'angle_names': list(body.ANGLE_NAMES),
       'keypoint_names': list(body.KEYPOINT_NAMES),
       'units': {
-          'angles': 'radians', 'joints3d': 'metres, body frame: x forward, y left, '
-                                           'z up, origin at the hip centre',
+          'angles': 'radians',
+          'joints3d': 'metres, body frame: x forward, y left, z up, origin at the hip centre',
           'reprojection_rmse_px': 'input pixels', 'trunk_px': 'input pixels'
       },
       'tolerance': {
-          'trunk_fraction': tolerance,
+          'trunk_fraction': fit_info['tolerance'],
           'rule': 'OK: reprojection_rmse_px <= trunk_fraction x trunk_px (the person\'s trunk, '
                   'neck to hip centre, in the image)'
       },
       'status_counts': counts,
       'person': {
-          'rule': ('largest_confident' if args.person is None else
-                   'index' if isinstance(args.person, int) else 'point'), 'track_id': seq.track_id,
-          'handed_over_to': list(seq.handed_over_to), 'frames_present': int(seq.present.sum()),
+          'rule': person_rule, 'track_id': seq.track_id, 'handed_over_to': list(seq.handed_over_to),
+          'frames_present': int(seq.present.sum()),
           'max_people_in_view': int(seq.num_people.max(initial=0))
       },
-      'bones_m': {name: round(float(v), 5) for name, v in zip(body.Bones._fields, bones)},
-      'bones_source': bones_source,
+      'bones_m': {
+          name: round(float(v), 5) for name, v in zip(body.Bones._fields, fit_info['bones'])
+      },
+      'bones_source': fit_info['bones_source'],
       'confidence_thresholds': {'body': args.body_confidence, 'hand': args.hand_confidence},
       'bad_files': list(seq.bad_files),
       'nonfinite_files': list(seq.nonfinite_files),
@@ -271,7 +301,14 @@ def run(args, overrides=()) -> dict:
              reprojection_rmse=res.reprojection_rmse, trunk_px=res.trunk_px,
              frame_index=seq.frame_index, keypoints=seq.pose,
              angle_names=np.array(body.ANGLE_NAMES), keypoint_names=np.array(body.KEYPOINT_NAMES))
+  return json_path, npz_path
 
+
+def _plot_frames(args, seq, res, names) -> tuple[int, str]:
+  """Fig. 5.3-style PNGs of up to --max-plots fitted frames, evenly spaced: (count, folder)."""
+  import numpy as np
+
+  from gesture_jax.kinematics import fit
   fitted = np.nonzero(res.status != fit.NOT_FITTABLE)[0]
   if args.max_plots < 0 or args.max_plots >= fitted.size:
     chosen = fitted
@@ -286,24 +323,23 @@ def run(args, overrides=()) -> dict:
     number = int(seq.frame_index[i])
     plots.save_pose3d_frame_png(os.path.join(plot_dir, f'frame_{number:012d}.png'), res, i, number,
                                 args.mode, names[i])
+  return int(chosen.size), plot_dir
 
-  summary = {
-      'frames': len(frames), 'status_counts': counts, 'bad_files': len(seq.bad_files),
-      'person_frames': int(seq.present.sum()), 'track_id': seq.track_id,
-      'nonfinite_files': len(seq.nonfinite_files), 'plots': int(chosen.size),
-      'json': os.path.abspath(json_path), 'npz': os.path.abspath(npz_path)
-  }
+
+def _print_summary(seq, res, counts, tolerance) -> None:
+  import numpy as np
+
+  from gesture_jax.kinematics import fit
+  fitted = res.status != fit.NOT_FITTABLE
   rmse = ''
-  if fitted.size:
+  if fitted.any():
     px, trunk = res.reprojection_rmse[fitted], res.trunk_px[fitted]
     rmse = (f'; median reprojection RMSE {np.median(px):.2f} px, {100 * np.median(px / trunk):.1f} '
             f'% of the trunk (OK: <= {100 * tolerance:g} %)')
-  print(f'pose3d: {len(frames)} frames: {counts["OK"]} OK, {counts["NOT_CONVERGED"]} not '
+  print(f'pose3d: {len(res.status)} frames: {counts["OK"]} OK, {counts["NOT_CONVERGED"]} not '
         f'converged, {counts["NOT_FITTABLE"]} not fittable ({len(seq.bad_files)} unreadable '
         f'files){rmse}')
   if int(seq.num_people.max(initial=0)) > 1:
     print(f'pose3d: followed one person (track {seq.track_id}) through '
-          f'{int(seq.present.sum())} of {len(frames)} frames; up to '
+          f'{int(seq.present.sum())} of {len(res.status)} frames; up to '
           f'{int(seq.num_people.max())} people in view')
-  print(f'wrote {json_path}, {npz_path} and {int(chosen.size)} PNGs to {plot_dir}')
-  return summary
