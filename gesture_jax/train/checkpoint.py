@@ -96,14 +96,18 @@ class _OrbaxWriteFailure(logging.Filter):
   """Drops orbax's own error reports (each with a traceback) of a save that failed.
 
   Its background threads log them, before or after the save or wait call
-  that raises; the failure reaches the caller as one ``OSError``
+  that raises, and asyncio may report a gathered write's failure as never
+  retrieved; the failure reaches the caller as one ``OSError``
   (``_writing``). With debug logging (``gesture-jax -v``) they pass.
-  Installed on the absl logger by the first Checkpointer.
+  Installed on the absl and asyncio loggers by the first Checkpointer.
   """
 
   def filter(self, record: logging.LogRecord) -> bool:
-    return not (record.levelno >= logging.ERROR and f'{os.sep}orbax{os.sep}' in record.pathname and
-                not logging.getLogger().isEnabledFor(logging.DEBUG))
+    if record.levelno < logging.ERROR or logging.getLogger().isEnabledFor(logging.DEBUG):
+      return True
+    if record.name == 'asyncio':  # a gathered write's failure that no one retrieved
+      return 'os_error_code' not in record.getMessage()
+    return f'{os.sep}orbax{os.sep}' not in record.pathname
 
 
 _OS_ERROR_CODE = re.compile(r"os_error_code='?(\d+)")
@@ -151,9 +155,10 @@ class Checkpointer:
     self._best_value = None  # The kept best step's metric (None: not known yet).
     self._closed = False
     _drop_closed_loop_reports()
-    absl_logger = logging.getLogger('absl')
-    if not any(isinstance(f, _OrbaxWriteFailure) for f in absl_logger.filters):
-      absl_logger.addFilter(_OrbaxWriteFailure())
+    for name in ('absl', 'asyncio'):
+      logger = logging.getLogger(name)
+      if not any(isinstance(f, _OrbaxWriteFailure) for f in logger.filters):
+        logger.addFilter(_OrbaxWriteFailure())
     # Both series can save the same step; on several hosts each needs barriers
     # of its own (orbax names them by step).
     self.latest = _manager(
