@@ -162,8 +162,10 @@ def write_shard(path: str | os.PathLike, records: Sequence[Mapping],
           writer.write(p)
       finally:
         writer.close()
-  except RuntimeError as e:  # ArrayRecord's C++ reports a failed write (a full disk) so
-    number = next((n for n in errno.errorcode if os.strerror(n) in str(e)), errno.EIO)
+  except RuntimeError as e:  # ArrayRecord's C++ reports a failed write (a full disk) as one
+    number = next((n for n in errno.errorcode if os.strerror(n) in str(e)), None)
+    if number is None:
+      raise
     raise OSError(number, f'{path}: cannot write the shard: {os.strerror(number)}') from None
 
 
